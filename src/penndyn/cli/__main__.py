@@ -1,0 +1,5 @@
+import sys
+
+from penndyn.cli import main
+
+sys.exit(main())

@@ -1,0 +1,268 @@
+"""Sub-commands of ``penndyn``; each handler takes parsed arguments and returns a status."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from penndyn import robots, sim
+from penndyn._io import atomic_write_text
+from penndyn.data import Dataset, plot_dataset, read_csv
+from penndyn.errors import DataError, PenndynError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="penndyn",
+        description="Physics-embedded neural networks for robot dynamics.",
+    )
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND")
+
+    p = sub.add_parser("run", help="the main job: simulate the default robot and summarise")
+    p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
+    p.add_argument("--trajectories", type=int, default=6)
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("penndyn-run"), help="report folder")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures here")
+    p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("robots", help="list the robots with the magnitudes of H and g")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--samples", type=int, default=2000, help="joint positions averaged over")
+    p.set_defaults(handler=cmd_robots)
+
+    p = sub.add_parser("simulate", help="simulate a robot under computed-torque control")
+    _simulation_arguments(p)
+    p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    p.set_defaults(handler=cmd_simulate)
+
+    data = sub.add_parser("data", help="inspect and import data sets")
+    dsub = data.add_subparsers(title="data commands", metavar="COMMAND")
+    p = dsub.add_parser("info", help="summarise a data set (.npz)")
+    p.add_argument("file", type=Path)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(handler=cmd_data_info)
+    p = dsub.add_parser("import", help="import a CSV log of a real robot")
+    p.add_argument("file", type=Path)
+    p.add_argument("--robot-dof", type=int, required=True, help="number of joints")
+    p.add_argument("--robot", help="check the DoF against this robot")
+    p.add_argument(
+        "--map", action="append", default=[], metavar="FIELD=PATTERN",
+        help="column pattern per field, {i} is the joint number, e.g. q=pos_{i}, t=time",
+    )
+    p.add_argument("--index-base", type=int, default=1, help="number of the first joint")
+    p.add_argument("--rate", type=float, help="sample rate (Hz) when there is no time column")
+    p.add_argument("--savgol-window", type=int, default=15)
+    p.add_argument("--savgol-order", type=int, default=3)
+    p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
+    p.set_defaults(handler=cmd_data_import)
+    return parser
+
+
+def _simulation_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
+    p.add_argument("--trajectories", type=int, default=1)
+    p.add_argument("--kind", default="mixed", choices=["mixed", "sinusoid", "via"])
+    p.add_argument("--friction", help="viscous friction beta (N m s/rad): one value or per joint")
+    p.add_argument(
+        "--noise", default="", metavar="KEY=STD,...",
+        help="Gaussian measurement noise, e.g. q=1e-4,qd=1e-3,qdd=0.05,tau_m=0.01 (SI units)",
+    )
+    p.add_argument("--kp", type=float, default=sim.Gains.kp, help="PD gain kp (1/s^2)")
+    p.add_argument("--kd", type=float, default=sim.Gains.kd, help="PD gain kd (1/s)")
+    p.add_argument("--rtol", type=float, default=1e-3, help="RK45 relative tolerance")
+    p.add_argument("--atol", type=float, default=1e-6, help="RK45 absolute tolerance")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _floats(text: str, what: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise DataError(f"{what} must be numbers separated by commas, got {text!r}") from None
+    return values
+
+
+def _noise(text: str) -> sim.Noise:
+    if not text:
+        return sim.Noise()
+    values: dict[str, float] = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in ("q", "qd", "qdd", "tau_m"):
+            raise DataError(
+                f"--noise takes q=, qd=, qdd=, tau_m= standard deviations, got {item!r}"
+            )
+        values[key.strip()] = float(_floats(value, "--noise")[0])
+    if any(v < 0 for v in values.values()):
+        raise DataError("--noise standard deviations must be >= 0")
+    return sim.Noise(**values)
+
+
+def _simulate_from_args(args: argparse.Namespace, progress: bool) -> Dataset:
+    friction = None if args.friction is None else _floats(args.friction, "--friction")
+    robot = robots.load(args.robot, friction)
+    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, args.kind, args.seed)
+    return sim.simulate(
+        robot, refs, args.seconds, args.rate, gains=sim.Gains(args.kp, args.kd),
+        noise=_noise(args.noise), rtol=args.rtol, atol=args.atol, seed=args.seed,
+        progress=progress,
+    )
+
+
+def _write_json(path: Path | None, payload: dict[str, Any]) -> None:
+    if path is not None:
+        atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
+
+
+def _progress() -> bool:
+    return sys.stderr.isatty()
+
+
+# -- handlers ---------------------------------------------------------------------------
+def cmd_robots(args: argparse.Namespace) -> int:
+    names = list(robots.PRESETS)
+    if robots.real_robots_available():
+        names += list(robots.REAL_ROBOTS)
+    rows = []
+    for name in names:
+        robot = robots.load(name)
+        mag = robots.magnitudes(robot, samples=args.samples)
+        target = robots.TABLE1_MAGNITUDES.get(name)
+        rows.append({
+            "name": name,
+            "dof": robot.dof,
+            "mean_abs_H": mag.mass_matrix,
+            "mean_abs_g": mag.gravity,
+            "table1_magnitude": target,
+            "ratio_to_table1": None if target is None else mag.mass_matrix / target,
+            "friction": robot.friction_coefficients.tolist(),
+            "description": robot.description,
+        })
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'robot':<15} {'dof':>3} {'mean|H| kg m^2':>15} {'mean|g| N m':>12} "
+          f"{'Table I':>8}  description")
+    for r in rows:
+        target = "" if r["table1_magnitude"] is None else f"{r['table1_magnitude']:g}"
+        print(f"{r['name']:<15} {r['dof']:>3} {r['mean_abs_H']:>15.4g} {r['mean_abs_g']:>12.4g} "
+              f"{target:>8}  {r['description']}")
+    if not robots.real_robots_available():
+        print("(panda, ur5: pip install 'penndyn[robots]')")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    data = _simulate_from_args(args, _progress())
+    data.save(args.out)
+    summary = data.summary()
+    _print_summary(summary, args.out)
+    _write_json(args.json, summary)
+    return 0
+
+
+def cmd_data_info(args: argparse.Namespace) -> int:
+    data = Dataset.load(args.file)
+    summary = {**data.summary(), "metadata": data.metadata}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_summary(summary, args.file)
+    return 0
+
+
+def cmd_data_import(args: argparse.Namespace) -> int:
+    columns = {}
+    for item in args.map:
+        key, sep, pattern = item.partition("=")
+        if not sep:
+            raise DataError(f"--map takes FIELD=PATTERN, got {item!r}")
+        columns[key.strip()] = pattern.strip()
+    meta: dict[str, Any] = {}
+    if args.robot:
+        robot = robots.load(args.robot)
+        if robot.dof != args.robot_dof:
+            raise DataError(
+                f"--robot-dof {args.robot_dof} does not match robot {robot.name!r} "
+                f"with {robot.dof} joints"
+            )
+        meta["robot"] = robot.name
+    data = read_csv(
+        args.file, args.robot_dof, columns, args.index_base, args.rate, args.savgol_window,
+        args.savgol_order, metadata=meta,
+    )
+    data.save(args.out)
+    _print_summary(data.summary(), args.out)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    ns = argparse.Namespace(
+        robot=args.robot, seconds=args.seconds, rate=args.rate, trajectories=args.trajectories,
+        kind="mixed", friction=None, noise="", kp=sim.Gains.kp, kd=sim.Gains.kd, rtol=1e-3,
+        atol=1e-6, seed=args.seed,
+    )
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise PenndynError(f"--out {out} exists and is not a folder")
+    print(f"penndyn run: simulating {args.trajectories} x {args.seconds:g} s of {args.robot} "
+          f"at {args.rate:g} Hz", flush=True)
+    data = _simulate_from_args(ns, _progress())
+    path = data.save(out / "data.npz")
+    plot = plot_dataset(data, out / "data.png")
+    summary = data.summary()
+    summary["simulation_wall_s"] = data.metadata["wall_seconds"]
+    summary["simulated_s_per_wall_s"] = summary["duration_s"] / data.metadata["wall_seconds"]
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "report.md", _report(data, summary, plot.name))
+    _print_summary(summary, path)
+    print(f"report: {out / 'report.md'} (plot {plot})")
+    _write_json(args.json, summary)
+    return 0
+
+
+# -- printing ---------------------------------------------------------------------------
+def _print_summary(summary: dict[str, Any], path: Path) -> None:
+    print(f"{path}: {summary['samples']} samples, {summary['dof']} DoF, "
+          f"{summary['trajectories']} trajectories, {summary['duration_s']:.3g} s")
+    if "robot" in summary:
+        print(f"  robot {summary['robot']}, rate {summary.get('rate_hz', '?')} Hz")
+    th = summary["static_thresholds"]
+    print(f"  static samples: {summary['static_samples']} (|qd| <= {th['speed_rad_s']} rad/s, "
+          f"|qdd| <= {th['accel_rad_s2']} rad/s^2)")
+    if "tracking_rms_rad" in summary:
+        print(f"  controller tracking RMS error: {summary['tracking_rms_rad']:.3g} rad")
+    for name, rms in summary["rms"].items():
+        unit = summary["units"].get(name, "")
+        print(f"  RMS {name:<6} ({unit:>7}): " + "  ".join(f"{v:9.4g}" for v in rms))
+
+
+def _report(data: Dataset, summary: dict[str, Any], plot_name: str) -> str:
+    lines = [
+        f"# penndyn run: {summary.get('robot', 'data set')}",
+        "",
+        f"{summary['samples']} samples at {summary.get('rate_hz')} Hz in "
+        f"{summary['trajectories']} trajectories ({summary['duration_s']:.3g} s of motion, "
+        f"simulated in {summary['simulation_wall_s']:.2f} s of wall time). "
+        f"Computed-torque tracking RMS error {summary['tracking_rms_rad']:.3g} rad; "
+        f"{summary['static_samples']} static samples.",
+        "",
+        "| signal | unit | " + " | ".join(f"joint {j + 1}" for j in range(data.dof)) + " |",
+        "|---|---|" + "---|" * data.dof,
+    ]
+    for name, rms in summary["rms"].items():
+        lines.append(f"| RMS {name} | {summary['units'].get(name, '')} | "
+                     + " | ".join(f"{v:.4g}" for v in rms) + " |")
+    lines += ["", f"![first trajectory]({plot_name})", ""]
+    return "\n".join(lines)

@@ -1,0 +1,23 @@
+"""Data sets: (t, q, qd, qdd, tau_m) with ground-truth latent terms when known.
+
+>>> from penndyn.data import Dataset
+>>> data = Dataset.load("robot.npz")           # doctest: +SKIP
+>>> train, val, test = data.split(seed=0)      # by trajectory    # doctest: +SKIP
+>>> rest = data.static(speed_tol=1e-3)         # samples at rest  # doctest: +SKIP
+"""
+
+from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
+from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
+from penndyn.data._plot import plot_dataset
+
+__all__ = [
+    "DEFAULT_COLUMNS",
+    "FORMAT",
+    "LATENTS",
+    "SIGNALS",
+    "UNITS",
+    "Dataset",
+    "plot_dataset",
+    "read_csv",
+    "write_csv",
+]

@@ -1,0 +1,213 @@
+"""CSV logs of real robots: import with a column mapping, export at full precision."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from penndyn._io import atomic_write_text
+from penndyn.data._dataset import LATENTS, SIGNALS, Dataset
+from penndyn.errors import DataError
+
+#: Default column names; ``{i}`` is the joint number (1-based by default).
+DEFAULT_COLUMNS: dict[str, str] = {
+    "t": "t",
+    "q": "q{i}",
+    "qd": "qd{i}",
+    "qdd": "qdd{i}",
+    "tau_m": "tau{i}",
+    "trajectory": "trajectory",
+}
+
+
+def read_csv(
+    path: str | os.PathLike[str],
+    dof: int,
+    columns: Mapping[str, str] | None = None,
+    index_base: int = 1,
+    rate: float | None = None,
+    savgol_window: int = 15,
+    savgol_order: int = 3,
+    uniform_tolerance: float = 0.05,
+    metadata: Mapping | None = None,
+) -> Dataset:
+    """Import a CSV log with a header row into a ``Dataset``.
+
+    Args:
+        path: the CSV file.
+        dof: the robot's number of joints; the file must have exactly this many.
+        columns: patterns overriding ``DEFAULT_COLUMNS`` per field (t, q, qd, qdd, tau_m,
+            trajectory, and H_qdd, c, g, tau_f if the log has them); ``{i}`` is the joint
+            number. Units must be SI (rad, rad/s, rad/s^2, N m, s).
+        index_base: the number of the first joint in column names (1 or 0).
+        rate: sampling rate (Hz) to make t from when the log has no time column.
+        savgol_window, savgol_order: Savitzky-Golay window (samples, odd) and polynomial
+            order used to derive missing qd and qdd from q (uniform sampling needed).
+        uniform_tolerance: largest relative deviation of a time step from the median
+            step accepted when deriving qd and qdd.
+
+    q and tau_m are required; qd and qdd are derived from q when absent.
+    """
+    source = Path(path)
+    if not source.is_file():
+        raise DataError(f"CSV file not found: {source}")
+    if dof < 1:
+        raise DataError(f"dof must be >= 1, got {dof}")
+    patterns = {**DEFAULT_COLUMNS, **(columns or {})}
+    unknown = set(patterns) - set(DEFAULT_COLUMNS) - set(LATENTS)
+    if unknown:
+        raise DataError(f"unknown column mapping fields {sorted(unknown)}")
+    header, table = _read_table(source)
+    col = {name: k for k, name in enumerate(header)}
+
+    def joint_columns(field: str) -> list[str]:
+        return [patterns[field].format(i=j + index_base) for j in range(dof)]
+
+    def take(field: str, required: bool) -> np.ndarray | None:
+        names = joint_columns(field)
+        have = [n in col for n in names]
+        if not any(have):
+            if required:
+                raise DataError(f"{source.name}: missing columns for {field}: {', '.join(names)}")
+            return None
+        if not all(have):
+            lacking = [n for n, h in zip(names, have, strict=True) if not h]
+            raise DataError(f"{source.name}: missing columns {', '.join(lacking)} for {field}")
+        return table[:, [col[n] for n in names]]
+
+    extra = patterns["q"].format(i=dof + index_base)
+    if extra in col:
+        raise DataError(
+            f"{source.name} has a column {extra!r}: the log has more joints than dof={dof}"
+        )
+    q = take("q", True)
+    tau_m = take("tau_m", True)
+    if patterns["t"] in col:
+        t = table[:, col[patterns["t"]]]
+    elif rate is not None and rate > 0:
+        t = np.arange(table.shape[0]) / rate
+    else:
+        raise DataError(
+            f"{source.name}: no time column {patterns['t']!r}; map it or give the rate in Hz"
+        )
+    traj = None
+    if patterns["trajectory"] in col:
+        raw = table[:, col[patterns["trajectory"]]]
+        if np.any(raw != np.round(raw)):
+            raise DataError(f"{source.name}: trajectory ids must be integers")
+        traj = raw.astype(np.int64)
+    ids = np.zeros(t.size, np.int64) if traj is None else traj
+    qd, qdd = take("qd", False), take("qdd", False)
+    derived = []
+    if qd is None or qdd is None:
+        d1, d2 = _derivatives(
+            q, t, ids, savgol_window, savgol_order, uniform_tolerance, source.name
+        )
+        if qd is None:
+            qd, derived = d1, [*derived, "qd"]
+        if qdd is None:
+            qdd, derived = d2, [*derived, "qdd"]
+    latents = {name: take(name, False) for name in LATENTS}
+    if any(v is None for v in latents.values()):
+        latents = {}
+    meta = {
+        "source": str(source),
+        "dof": dof,
+        "derived": {
+            name: {"method": "savgol", "window": savgol_window, "order": savgol_order}
+            for name in derived
+        },
+        **(metadata or {}),
+    }
+    return Dataset(t=t, q=q, qd=qd, qdd=qdd, tau_m=tau_m, trajectory=traj, **latents,
+                   metadata=meta)
+
+
+def write_csv(data: Dataset, path: str | os.PathLike[str]) -> Path:
+    """Write ``data`` as CSV (header t, q1.., qd1.., qdd1.., tau1.., trajectory, latents)
+    with 17 significant digits, so that ``read_csv`` gets every value back exactly."""
+    names, blocks = ["t"], [data.t[:, None]]
+    for field in (*SIGNALS, *LATENTS):
+        arr = getattr(data, field)
+        if arr is None:
+            continue
+        pattern = DEFAULT_COLUMNS.get(field, field + "{i}")
+        names += [pattern.format(i=j + 1) for j in range(data.dof)]
+        blocks.append(arr)
+    names.append("trajectory")
+    blocks.append(data.trajectory[:, None].astype(np.float64))
+    buffer = io.StringIO()
+    np.savetxt(buffer, np.hstack(blocks), delimiter=",", fmt="%.17g",
+               header=",".join(names), comments="")
+    target = Path(path)
+    atomic_write_text(target, buffer.getvalue())
+    return target
+
+
+def _read_table(source: Path) -> tuple[list[str], np.ndarray]:
+    with source.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    rows = [r for r in rows if r and any(cell.strip() for cell in r)]
+    if len(rows) < 2:
+        raise DataError(f"{source.name}: needs a header row and at least one data row")
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        raise DataError(f"{source.name}: duplicate column names in the header")
+    values = np.empty((len(rows) - 1, len(header)))
+    for r, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise DataError(
+                f"{source.name}: row {r} has {len(row)} fields, the header has {len(header)}"
+            )
+        try:
+            values[r - 2] = [float(cell) for cell in row]
+        except ValueError:
+            bad = next(c for c in row if not _is_float(c))
+            raise DataError(f"{source.name}: row {r} has a non-number {bad!r}") from None
+    if not np.all(np.isfinite(values)):
+        r, c = np.argwhere(~np.isfinite(values))[0]
+        raise DataError(
+            f"{source.name}: NaN or inf in column {header[c]!r} at row {r + 2}; drop or "
+            "repair those rows"
+        )
+    return header, values
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _derivatives(q, t, ids, window, order, tolerance, name):
+    if window % 2 == 0 or window <= order:
+        raise DataError(f"savgol window must be odd and > order, got {window}, {order}")
+    qd = np.empty_like(q)
+    qdd = np.empty_like(q)
+    for tid in np.unique(ids):
+        idx = np.flatnonzero(ids == tid)
+        if idx.size < window:
+            raise DataError(
+                f"{name}: trajectory {tid} has {idx.size} samples, fewer than the Savitzky-"
+                f"Golay window {window}; give qd and qdd columns or a smaller window"
+            )
+        dt = np.diff(t[idx])
+        step = float(np.median(dt))
+        if step <= 0:
+            raise DataError(f"{name}: time stamps must increase")
+        if np.max(np.abs(dt - step)) > tolerance * step:
+            raise DataError(
+                f"{name}: time steps range from {dt.min():.6g} to {dt.max():.6g} s; deriving "
+                "qd and qdd needs uniform sampling: resample the log or give qd and qdd"
+            )
+        for deriv, out in ((1, qd), (2, qdd)):
+            out[idx] = savgol_filter(q[idx], window, order, deriv=deriv, delta=step, axis=0)
+    return qd, qdd

@@ -1,0 +1,196 @@
+"""Robot constructors: a serial-arm builder, URDF loading, real arms of example-robot-data."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from penndyn.errors import RobotError
+from penndyn.robots._robot import Robot
+
+_JOINTS = {"x": pin.JointModelRX, "y": pin.JointModelRY, "z": pin.JointModelRZ}
+
+
+def cylinder_inertia(mass: float, length: float, radius: float) -> pin.Inertia:
+    """Spatial inertia of a solid cylinder along the local z axis, base at the origin.
+
+    mass in kg, length and radius in m; the centre of mass lies at (0, 0, length / 2).
+    """
+    izz = 0.5 * mass * radius**2
+    ixx = mass * (3.0 * radius**2 + length**2) / 12.0
+    return pin.Inertia(mass, np.array([0.0, 0.0, length / 2.0]), np.diag([ixx, ixx, izz]))
+
+
+def serial_arm(
+    name: str,
+    lengths: Sequence[float],
+    masses: Sequence[float],
+    radius: float | Sequence[float] = 0.02,
+    axes: str | None = None,
+    lower: Sequence[float] | None = None,
+    upper: Sequence[float] | None = None,
+    friction: float | Sequence[float] = 0.0,
+    armature: float | Sequence[float] = 0.0,
+    max_velocity: float = 10.0,
+    max_effort: float = 1.0e4,
+    description: str = "",
+) -> Robot:
+    """Build a serial arm of revolute joints with cylindrical links.
+
+    Joint i+1 sits at the tip of link i; every link is a solid cylinder along its
+    joint frame's z axis (so the arm points straight up at q = 0). ``axes`` gives each
+    joint's rotation axis, by default ``"z"`` for the first joint and ``"y"`` for the
+    rest (a typical arm: base yaw, then pitch joints).
+
+    Args:
+        lengths: link lengths (m), one per joint.
+        masses: link masses (kg).
+        radius: link radius (m), > 0 so that H(q) is never singular.
+        axes: rotation axes, a string of x, y, z of length dof.
+        lower, upper: joint position limits (rad); by default +-pi for z joints and
+            +-2 rad for the others.
+        friction: viscous friction coefficients beta (N m s/rad), scalar or per joint.
+        armature: reflected rotor inertia of each joint's motor (kg m^2), added to the
+            diagonal of H(q) (Pinocchio's ``model.armature``).
+        max_velocity, max_effort: limits stored in the model (rad/s, N m).
+    """
+    lengths_a = np.asarray(lengths, dtype=float)
+    masses_a = np.asarray(masses, dtype=float)
+    n = lengths_a.size
+    if n == 0 or lengths_a.ndim != 1 or masses_a.shape != lengths_a.shape:
+        raise RobotError(
+            f"serial_arm needs as many masses as lengths (>= 1), got {lengths_a.size} "
+            f"lengths and {masses_a.size} masses"
+        )
+    radii = np.broadcast_to(np.asarray(radius, dtype=float), (n,))
+    for label, values in (("lengths", lengths_a), ("masses", masses_a), ("radius", radii)):
+        if not np.all(np.isfinite(values)) or np.any(values <= 0):
+            raise RobotError(f"serial_arm {label} must be finite and > 0, got {values}")
+    axes = axes if axes is not None else "z" + "y" * (n - 1)
+    if len(axes) != n or any(a not in _JOINTS for a in axes):
+        raise RobotError(f"axes must be a string of {n} letters from x, y, z, got {axes!r}")
+    default_lo = np.array([-math.pi if a == "z" else -2.0 for a in axes])
+    lo = default_lo if lower is None else np.asarray(lower, dtype=float)
+    hi = -default_lo if upper is None else np.asarray(upper, dtype=float)
+    if lo.shape != (n,) or hi.shape != (n,) or np.any(lo >= hi):
+        raise RobotError(f"joint limits must be {n} pairs with lower < upper, got {lo}, {hi}")
+    beta = np.broadcast_to(np.asarray(friction, dtype=float), (n,))
+    rotor = np.broadcast_to(np.asarray(armature, dtype=float), (n,))
+    if not np.all(np.isfinite(rotor)) or np.any(rotor < 0):
+        raise RobotError(f"armature must be finite and >= 0, got {rotor}")
+
+    model = pin.Model()
+    model.name = name
+    parent = 0
+    placement = pin.SE3.Identity()
+    for i in range(n):
+        joint = _JOINTS[axes[i]]()
+        parent = model.addJoint(
+            parent,
+            joint,
+            placement,
+            f"joint{i + 1}",
+            np.array([max_effort]),
+            np.array([max_velocity]),
+            lo[i : i + 1],
+            hi[i : i + 1],
+        )
+        model.appendBodyToJoint(
+            parent, cylinder_inertia(masses_a[i], lengths_a[i], radii[i]), pin.SE3.Identity()
+        )
+        placement = pin.SE3(np.eye(3), np.array([0.0, 0.0, lengths_a[i]]))
+    model.damping = beta.copy()
+    model.armature = rotor.copy()
+    return Robot(name, model, beta, description)
+
+
+def from_urdf(
+    path: str | os.PathLike[str],
+    friction: float | Sequence[float] | None = None,
+    locked_joints: Sequence[str] = (),
+    name: str | None = None,
+) -> Robot:
+    """Load a robot from a URDF file (kinematics and inertias; meshes are not needed).
+
+    Args:
+        path: the URDF file.
+        friction: viscous friction beta (N m s/rad); by default the joints' URDF
+            ``<dynamics damping=...>`` values.
+        locked_joints: names of joints to lock at their neutral position (for example a
+            gripper's fingers), removing them from the model.
+        name: the robot's name; by default the URDF's.
+    """
+    file = Path(path)
+    if not file.is_file():
+        raise RobotError(f"URDF file not found: {file}")
+    try:
+        model = pin.buildModelFromUrdf(str(file))
+    except (RuntimeError, ValueError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RobotError(f"could not read URDF {file}: {first}") from None
+    return _finish(model, friction, locked_joints, name or model.name or file.stem, str(file))
+
+
+def _finish(
+    model: pin.Model,
+    friction: float | Sequence[float] | None,
+    locked_joints: Sequence[str],
+    name: str,
+    source: str,
+) -> Robot:
+    if locked_joints:
+        ids = []
+        for joint in locked_joints:
+            if not model.existJointName(joint):
+                known = ", ".join(model.names[1:])
+                raise RobotError(f"no joint named {joint!r} to lock in {source}; joints: {known}")
+            ids.append(model.getJointId(joint))
+        model = pin.buildReducedModel(model, ids, pin.neutral(model))
+    if model.nv == 0:
+        raise RobotError(f"{source} has no moving joints")
+    beta = np.array(model.damping) if friction is None else np.asarray(friction, dtype=float)
+    if beta.ndim not in (0, 1) or (beta.ndim == 1 and beta.size != model.nv):
+        raise RobotError(
+            f"friction must be a scalar or {model.nv} values for {name}, got {beta.size}"
+        )
+    lo, hi = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
+    if model.nq == model.nv and (np.any(~np.isfinite(lo)) or np.any(~np.isfinite(hi))):
+        raise RobotError(f"{source}: every joint needs finite position limits")
+    return Robot(name, model, np.broadcast_to(beta, (model.nv,)).copy(), f"from {source}")
+
+
+#: Real arms from the optional ``example-robot-data-loaders`` package: name -> (loader
+#: name, joints to lock).
+REAL_ROBOTS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "panda": ("panda", ("panda_finger_joint1", "panda_finger_joint2")),
+    "ur5": ("ur5", ()),
+}
+
+
+def real_robots_available() -> bool:
+    """Whether the optional example-robot-data package is installed."""
+    return importlib.util.find_spec("example_robot_data") is not None
+
+
+def load_real(name: str, friction: float | Sequence[float] | None = None) -> Robot:
+    """Load a real arm (``panda``: Franka Panda, 7 arm joints; ``ur5``) offline.
+
+    Needs the optional extra ``pip install 'penndyn[robots]'``.
+    """
+    if name not in REAL_ROBOTS:
+        raise RobotError(f"unknown real robot {name!r}; known: {', '.join(REAL_ROBOTS)}")
+    if not real_robots_available():
+        raise RobotError(
+            f"robot {name!r} needs example-robot-data: pip install 'penndyn[robots]'"
+        )
+    import example_robot_data  # noqa: PLC0415 (optional dependency)
+
+    loader, locked = REAL_ROBOTS[name]
+    model = example_robot_data.load(loader).model
+    return _finish(pin.Model(model), friction, locked, name, f"example-robot-data:{loader}")

@@ -1,0 +1,243 @@
+"""Closed-loop simulation: computed-torque control of a robot with friction it does not know."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from tqdm.auto import tqdm
+
+from penndyn.data import Dataset
+from penndyn.errors import SimulationError
+from penndyn.robots import Robot
+from penndyn.sim._trajectories import SinusoidTrajectory, Trajectory, ViaPointTrajectory
+
+#: The controller's model of the dynamics: (q, qd, qdd_command) -> torque (N m), batched.
+InverseDynamics = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """PD gains of the computed-torque controller: kp (1/s^2) and kd (1/s) per joint."""
+
+    kp: float | tuple[float, ...] = 900.0
+    kd: float | tuple[float, ...] = 60.0
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Standard deviations of Gaussian measurement noise added to the stored signals.
+
+    q in rad, qd in rad/s, qdd in rad/s^2, tau_m in N m. The ground-truth latent terms
+    are computed at the true state and carry no noise.
+    """
+
+    q: float = 0.0
+    qd: float = 0.0
+    qdd: float = 0.0
+    tau_m: float = 0.0
+
+    @property
+    def any(self) -> bool:
+        return any(v > 0 for v in asdict(self).values())
+
+
+def computed_torque(
+    inverse_dynamics: InverseDynamics,
+    gains: Gains,
+    q: np.ndarray,
+    qd: np.ndarray,
+    q_ref: np.ndarray,
+    qd_ref: np.ndarray,
+    qdd_ref: np.ndarray,
+) -> np.ndarray:
+    """Computed-torque law tau = ID(q, qd, qdd_ref + kp (q_ref - q) + kd (qd_ref - qd)).
+
+    Arrays are batches (B, dof); returns the motor torque (N m).
+    """
+    command = qdd_ref + np.asarray(gains.kp) * (q_ref - q) + np.asarray(gains.kd) * (qd_ref - qd)
+    return inverse_dynamics(q, qd, command)
+
+
+def rigid_body_model(robot: Robot) -> InverseDynamics:
+    """The controller's default model: the robot's exact rigid-body dynamics, no friction."""
+    pool = robot._pool  # noqa: SLF001 (same package family; avoids re-validation per call)
+    return lambda q, qd, qdd: robot._rnea(pool, q, qd, qdd)  # noqa: SLF001
+
+
+def random_trajectories(
+    robot: Robot, count: int, seconds: float, kind: str = "mixed", seed: int = 0
+) -> list[Trajectory]:
+    """``count`` random references: ``sinusoid``, ``via`` (via points with holds), or
+    ``mixed`` (alternating, starting with via points so that static samples exist)."""
+    if kind not in ("sinusoid", "via", "mixed"):
+        raise SimulationError(f"unknown trajectory kind {kind!r}; use sinusoid, via or mixed")
+    if count < 1:
+        raise SimulationError(f"need at least one trajectory, got {count}")
+    rng = np.random.default_rng(seed)
+    out: list[Trajectory] = []
+    for i in range(count):
+        use_via = kind == "via" or (kind == "mixed" and i % 2 == 0)
+        if use_via:
+            out.append(ViaPointTrajectory.random(robot, rng, seconds))
+        else:
+            out.append(SinusoidTrajectory.random(robot, rng))
+    return out
+
+
+def simulate(
+    robot: Robot,
+    trajectories: Sequence[Trajectory],
+    seconds: float,
+    rate: float = 1000.0,
+    gains: Gains = Gains(),
+    noise: Noise = Noise(),
+    rtol: float = 1e-3,
+    atol: float = 1e-6,
+    method: str = "RK45",
+    seed: int = 0,
+    batch: int = 8,
+    progress: bool = False,
+    controller_model: InverseDynamics | None = None,
+    metadata: dict | None = None,
+) -> Dataset:
+    """Simulate ``robot`` tracking each trajectory for ``seconds`` under computed torque.
+
+    The controller uses ``controller_model`` (by default the exact rigid-body dynamics
+    without friction: it does not know the friction); the plant integrates the forward
+    dynamics with friction by ``scipy.integrate.solve_ivp`` (RK45 with MATLAB ode45's
+    default tolerances rtol=1e-3, atol=1e-6 unless told otherwise). Up to ``batch``
+    trajectories are integrated together as one system with Pinocchio's batched RNEA
+    and ABA. Samples are taken at ``rate`` Hz from the solver's dense output; the labels
+    (tau_m, qdd and the latent terms H qdd, c, g, tau_f) are computed exactly at the
+    sample states, so ``tau_m + tau_f = H qdd + c + g`` holds on every sample.
+
+    Returns a ``Dataset`` with one trajectory id per reference.
+    """
+    if not np.isfinite(seconds) or seconds <= 0 or not np.isfinite(rate) or rate <= 0:
+        raise SimulationError(f"seconds and rate must be > 0, got {seconds} s at {rate} Hz")
+    if seconds * rate < 2:
+        raise SimulationError(f"{seconds} s at {rate} Hz gives fewer than 2 samples")
+    if not trajectories:
+        raise SimulationError("no trajectories to simulate")
+    if batch < 1:
+        raise SimulationError(f"batch must be >= 1, got {batch}")
+    model = controller_model or rigid_body_model(robot)
+    rng = np.random.default_rng(seed)
+    n = robot.dof
+    t_samples = np.arange(int(round(seconds * rate))) / rate
+    parts = []
+    started = time.perf_counter()
+    bar = tqdm(
+        total=round(seconds * len(trajectories), 3), unit="sim s", disable=not progress,
+        desc=f"simulate {robot.name}", leave=False,
+    )
+    stats = {"rhs_evaluations": 0}
+    with bar:
+        for first in range(0, len(trajectories), batch):
+            group = list(trajectories[first : first + batch])
+            q, qd, ref = _integrate(
+                robot, model, gains, group, t_samples, rtol, atol, method, bar, stats
+            )
+            for j, (qj, qdj, refj) in enumerate(zip(q, qd, ref, strict=True)):
+                parts.append(_labels(robot, model, gains, t_samples, qj, qdj, refj, first + j))
+    wall = time.perf_counter() - started
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    tracking = data.pop("tracking_error")
+    if noise.any:
+        for key in ("q", "qd", "qdd", "tau_m"):
+            data[key] = data[key] + getattr(noise, key) * rng.standard_normal(data[key].shape)
+    meta = {
+        "robot": robot.name,
+        "dof": n,
+        "rate_hz": rate,
+        "seconds_per_trajectory": seconds,
+        "trajectories": len(trajectories),
+        "friction_coefficients": robot.friction_coefficients.tolist(),
+        "generator": {
+            "simulator": "penndyn.sim.simulate",
+            "controller": "computed torque (no friction model)",
+            "gains": {"kp": gains.kp, "kd": gains.kd},
+            "integrator": method,
+            "rtol": rtol,
+            "atol": atol,
+            "noise": asdict(noise),
+            "seed": seed,
+            "trajectory_kinds": [type(tr).__name__ for tr in trajectories],
+        },
+        "tracking_rms_rad": float(np.sqrt(np.mean(tracking**2))),
+        "tracking_rms_per_joint_rad": np.sqrt(np.mean(tracking**2, axis=0)).tolist(),
+        "wall_seconds": wall,
+        "solver": stats,
+        **(metadata or {}),
+    }
+    return Dataset(**data, metadata=meta)
+
+
+def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, stats):
+    """Integrate a group of trajectories as one ODE; returns states at the sample times."""
+    k, n = len(group), robot.dof
+    refs0 = [tr.evaluate(np.zeros(1)) for tr in group]
+    x0 = np.concatenate([np.concatenate([r[0][0], r[1][0]]) for r in refs0])
+    beta = robot.friction_coefficients
+    q_ref = np.empty((k, n))
+    qd_ref = np.empty((k, n))
+    qdd_ref = np.empty((k, n))
+    shown = [0.0]
+
+    def rhs(t: float, x: np.ndarray) -> np.ndarray:
+        state = x.reshape(k, 2, n)
+        q, qd = state[:, 0], state[:, 1]
+        tt = np.array([t])
+        for i, tr in enumerate(group):
+            q_ref[i], qd_ref[i], qdd_ref[i] = (a[0] for a in tr.evaluate(tt))
+        tau = computed_torque(model, gains, q, qd, q_ref, qd_ref, qdd_ref)
+        qdd = robot._aba(q, qd, tau - beta * qd)  # noqa: SLF001
+        if t - shown[0] > 0.05:
+            bar.update(round((t - shown[0]) * k, 3))
+            shown[0] = t
+        out = np.empty_like(state)
+        out[:, 0] = qd
+        out[:, 1] = qdd
+        return out.reshape(-1)
+
+    sol = solve_ivp(
+        rhs, (0.0, float(t_samples[-1])), x0, method=method, t_eval=t_samples,
+        rtol=rtol, atol=atol,
+    )
+    if sol.status != 0 or not np.all(np.isfinite(sol.y)):
+        raise SimulationError(f"integration failed: {sol.message}")
+    bar.update(max(0.0, round((t_samples[-1] - shown[0]) * k, 3)))
+    stats["rhs_evaluations"] += int(sol.nfev)
+    y = sol.y.T.reshape(len(t_samples), k, 2, n)
+    refs = [tr.evaluate(t_samples) for tr in group]
+    return y[:, :, 0].transpose(1, 0, 2), y[:, :, 1].transpose(1, 0, 2), refs
+
+
+def _labels(robot, model, gains, t, q, qd, ref, trajectory_id):
+    """Exact labels at the sample states (batched over samples)."""
+    q = np.ascontiguousarray(q)
+    qd = np.ascontiguousarray(qd)
+    tau_m = computed_torque(model, gains, q, qd, *ref)
+    tau_f = -robot.friction_coefficients * qd
+    qdd = robot._aba(q, qd, tau_m + tau_f)  # noqa: SLF001
+    zeros = np.zeros_like(q)
+    g = robot._rnea(robot._pool, q, zeros, zeros)  # noqa: SLF001
+    c = robot._rnea(robot._pool_no_gravity, q, qd, zeros)  # noqa: SLF001
+    h_qdd = robot._rnea(robot._pool_no_gravity, q, zeros, qdd)  # noqa: SLF001
+    return {
+        "t": t.copy(),
+        "q": q,
+        "qd": qd,
+        "qdd": qdd,
+        "tau_m": tau_m,
+        "H_qdd": h_qdd,
+        "c": c,
+        "g": g,
+        "tau_f": tau_f,
+        "trajectory": np.full(t.shape, trajectory_id, dtype=np.int64),
+        "tracking_error": ref[0] - q,
+    }
