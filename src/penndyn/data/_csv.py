@@ -23,6 +23,10 @@ DEFAULT_COLUMNS: dict[str, str] = {
     "qdd": "qdd{i}",
     "tau_m": "tau{i}",
     "trajectory": "trajectory",
+    "H_qdd": "H_qdd{i}",
+    "c": "c{i}",
+    "g": "g{i}",
+    "tau_f": "tau_f{i}",
 }
 
 
@@ -60,7 +64,7 @@ def read_csv(
     if dof < 1:
         raise DataError(f"dof must be >= 1, got {dof}")
     patterns = {**DEFAULT_COLUMNS, **(columns or {})}
-    unknown = set(patterns) - set(DEFAULT_COLUMNS) - set(LATENTS)
+    unknown = set(patterns) - set(DEFAULT_COLUMNS)
     if unknown:
         raise DataError(f"unknown column mapping fields {sorted(unknown)}")
     header, table = _read_table(source)
@@ -137,8 +141,7 @@ def write_csv(data: Dataset, path: str | os.PathLike[str]) -> Path:
         arr = getattr(data, field)
         if arr is None:
             continue
-        pattern = DEFAULT_COLUMNS.get(field, field + "{i}")
-        names += [pattern.format(i=j + 1) for j in range(data.dof)]
+        names += [DEFAULT_COLUMNS[field].format(i=j + 1) for j in range(data.dof)]
         blocks.append(arr)
     names.append("trajectory")
     blocks.append(data.trajectory[:, None].astype(np.float64))

@@ -61,9 +61,13 @@ class Robot:
             )
         if model.nv == 0:
             raise RobotError(f"robot {self.name!r} has no moving joints")
-        beta = np.broadcast_to(
-            np.asarray(self.friction_coefficients, dtype=np.float64), (model.nv,)
-        ).copy()
+        beta = np.asarray(self.friction_coefficients, dtype=np.float64)
+        if beta.ndim > 1 or beta.size not in (1, model.nv):
+            raise RobotError(
+                f"friction of {self.name!r} needs one value or {model.nv} (one per joint), "
+                f"got {beta.size}"
+            )
+        beta = np.broadcast_to(beta.reshape(-1), (model.nv,)).copy()
         if not np.all(np.isfinite(beta)) or np.any(beta < 0):
             raise RobotError(
                 f"friction coefficients of {self.name!r} must be finite and >= 0, got {beta}"
@@ -163,10 +167,12 @@ class Robot:
 
     # -- raw batched kernels (no validation; arrays (B, dof), float64) ---------------
     def _rnea(self, pool: pin.ModelPool, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):
-        return pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T).T
+        out = pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T)
+        return out.reshape(q.shape[1], q.shape[0]).T  # a batch of one comes back 1-D
 
     def _aba(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        return pin.abaInParallel(1, self._pool, q.T, qd.T, tau.T).T
+        out = pin.abaInParallel(1, self._pool, q.T, qd.T, tau.T)
+        return out.reshape(q.shape[1], q.shape[0]).T
 
 
 def _same_batch(*arrays: np.ndarray) -> None:

@@ -1,0 +1,161 @@
+"""Robot ground truth against Pinocchio and independent references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from conftest import arm_urdf, random_states
+
+from penndyn import robots
+from penndyn.errors import DataError, RobotError
+
+PRESETS = list(robots.PRESETS)
+
+
+def rel(a, b):
+    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_terms_sum_to_rnea(name):
+    robot = robots.load(name)
+    q, qd, qdd = random_states(robot, 50, seed=1)
+    H = robot.mass_matrix(q)
+    total = np.einsum("bij,bj->bi", H, qdd) + robot.coriolis(q, qd) + robot.gravity(q)
+    data = robot.model.createData()
+    ref = np.array([pin.rnea(robot.model, data, *s) for s in zip(q, qd, qdd, strict=True)])
+    assert rel(total, ref) < 1e-10
+    assert rel(robot.rigid_body_torque(q, qd, qdd), ref) < 1e-12
+    assert rel(robot.inertia_torque(q, qdd), np.einsum("bij,bj->bi", H, qdd)) < 1e-10
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_mass_matrix_symmetric_positive_definite(name):
+    robot = robots.load(name)
+    q, _, _ = random_states(robot, 200, seed=2)
+    H = robot.mass_matrix(q)
+    assert np.allclose(H, np.transpose(H, (0, 2, 1)), rtol=0, atol=1e-15 * np.abs(H).max())
+    assert np.all(np.linalg.eigvalsh(H)[:, 0] > 0)
+
+
+def test_table1_magnitudes_follow_the_paper():
+    for name, target in robots.TABLE1_MAGNITUDES.items():
+        measured = robots.magnitudes(robots.load(name)).mass_matrix
+        assert target / 1.5 <= measured <= target * 1.5, (name, measured, target)
+    # Robots b..g are exact scalings of robot-a: masses s^3, lengths s.
+    a, g = robots.load("robot-a"), robots.load("robot-g")
+    s = robots.table1_scale("robot-g")
+    assert np.isclose(g.model.inertias[3].mass, s**3 * a.model.inertias[3].mass)
+    ratio = robots.magnitudes(g).gravity / robots.magnitudes(a).gravity
+    assert np.isclose(ratio, s**4, rtol=1e-9)
+
+
+def test_single_link_pendulum_matches_hand_formulae():
+    m, length, r, armature = 0.7, 0.4, 0.03, 0.05
+    arm = robots.serial_arm("pendulum", [length], [m], r, axes="y", armature=armature)
+    q = np.linspace(-1.5, 1.5, 7)[:, None]
+    # Link along z, rotating about y: COM height (l/2) cos q, so g(q) = -m g0 (l/2) sin q.
+    g0 = 9.81
+    assert np.allclose(arm.gravity(q)[:, 0], -m * g0 * length / 2 * np.sin(q[:, 0]), rtol=1e-12)
+    inertia = m * (3 * r**2 + length**2) / 12 + m * (length / 2) ** 2 + armature
+    assert np.allclose(arm.mass_matrix(q)[:, 0, 0], inertia, rtol=1e-12)
+    assert np.allclose(arm.coriolis(q, np.ones_like(q)), 0.0, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["robot-a", "robot-friction", "robot-7dof"])
+def test_coriolis_matches_christoffel_symbols_of_H(name):
+    """c_i = sum_jk (dH_ij/dq_k - 1/2 dH_jk/dq_i) qd_j qd_k, dH by central differences."""
+    robot = robots.load(name)
+    q, qd, _ = random_states(robot, 5, seed=4)
+    n, h = robot.dof, 1e-6
+    for qi, qdi in zip(q, qd, strict=True):
+        dH = np.empty((n, n, n))  # dH[k] = dH/dq_k
+        for k in range(n):
+            e = np.zeros(n)
+            e[k] = h
+            dH[k] = (robot.mass_matrix(qi + e) - robot.mass_matrix(qi - e)) / (2 * h)
+        c_ref = np.einsum("kij,j,k->i", dH, qdi, qdi)
+        c_ref -= 0.5 * np.einsum("ijk,j,k->i", dH, qdi, qdi)
+        atol = 1e-8 * np.abs(c_ref).max()
+        assert np.allclose(robot.coriolis(qi, qdi), c_ref, rtol=1e-6, atol=atol)
+
+
+def test_friction_and_dynamics_are_consistent(friction_robot):
+    robot = friction_robot
+    q, qd, qdd = random_states(robot, 40, seed=5)
+    beta = robot.friction_coefficients
+    assert np.array_equal(robot.friction(qd), -beta * qd)
+    tau_m = robot.inverse_dynamics(q, qd, qdd)
+    assert rel(tau_m + robot.friction(qd), robot.rigid_body_torque(q, qd, qdd)) < 1e-12
+    assert rel(robot.forward_dynamics(q, qd, tau_m), qdd) < 1e-10
+    # A single state is a batch of one.
+    assert robot.gravity(q[0]).shape == (robot.dof,)
+    assert np.array_equal(robot.gravity(q[0]), robot.gravity(q[:1])[0])
+
+
+def test_bad_states_are_rejected(robot_a):
+    with pytest.raises(DataError, match="shape"):
+        robot_a.gravity(np.zeros((4, 2)))
+    with pytest.raises(DataError, match="NaN"):
+        robot_a.gravity([0.0, np.nan, 0.0])
+    with pytest.raises(DataError, match="batch sizes"):
+        robot_a.coriolis(np.zeros((3, 3)), np.zeros((2, 3)))
+
+
+def test_builder_rejects_nonsense():
+    with pytest.raises(RobotError, match="radius"):
+        robots.serial_arm("x", [0.1], [1.0], radius=0.0)
+    with pytest.raises(RobotError, match="masses"):
+        robots.serial_arm("x", [0.1, 0.1], [1.0])
+    with pytest.raises(RobotError, match="axes"):
+        robots.serial_arm("x", [0.1], [1.0], axes="q")
+    with pytest.raises(RobotError, match="friction"):
+        robots.serial_arm("x", [0.1], [1.0], friction=-1.0)
+
+
+def test_unknown_robot_lists_known_names():
+    with pytest.raises(RobotError, match="robot-a.*robot-7dof"):
+        robots.load("robot-zz")
+
+
+def test_urdf_matches_builder(tmp_path):
+    lengths, masses, radius = (0.3, 0.25, 0.2), (1.2, 0.9, 0.5), 0.03
+    axes, lower, upper, damping = "zyy", (-3, -2, -2), (3, 2, 2), (0.4, 0.3, 0.2)
+    path = tmp_path / "arm.urdf"
+    path.write_text(arm_urdf("arm", lengths, masses, radius, axes, lower, upper, damping))
+    loaded = robots.load(path)
+    built = robots.serial_arm("arm", lengths, masses, radius, axes, lower, upper, damping)
+    assert loaded.dof == 3
+    assert np.allclose(loaded.friction_coefficients, damping)
+    assert np.allclose(loaded.lower_limits, lower) and np.allclose(loaded.upper_limits, upper)
+    q, qd, qdd = random_states(built, 30, seed=6)
+    assert rel(loaded.mass_matrix(q), built.mass_matrix(q)) < 1e-12
+    assert rel(loaded.rigid_body_torque(q, qd, qdd), built.rigid_body_torque(q, qd, qdd)) < 1e-12
+    # Locking a joint removes it.
+    assert robots.from_urdf(path, locked_joints=["joint3"]).dof == 2
+    with pytest.raises(RobotError, match="no joint named"):
+        robots.from_urdf(path, locked_joints=["elbow"])
+
+
+def test_bad_urdf_gets_clear_errors(tmp_path):
+    with pytest.raises(RobotError, match="not found"):
+        robots.from_urdf(tmp_path / "missing.urdf")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot name='x'><link name='a'><joint></robot")
+    with pytest.raises(RobotError, match="could not read URDF"):
+        robots.load(bad)
+
+
+@pytest.mark.skipif(not robots.real_robots_available(), reason="example-robot-data not installed")
+@pytest.mark.parametrize(("name", "dof"), [("panda", 7), ("ur5", 6)])
+def test_real_robots(name, dof):
+    robot = robots.load(name)
+    assert robot.dof == dof
+    q, qd, qdd = random_states(robot, 20, seed=7)
+    data = robot.model.createData()
+    ref = np.array([pin.rnea(robot.model, data, *s) for s in zip(q, qd, qdd, strict=True)])
+    total = np.einsum("bij,bj->bi", robot.mass_matrix(q), qdd)
+    total += robot.coriolis(q, qd) + robot.gravity(q)
+    assert rel(total, ref) < 1e-10
+    assert np.all(np.linalg.eigvalsh(robot.mass_matrix(q))[:, 0] > 0)
