@@ -55,13 +55,62 @@ def test_data_import_csv(capsys, tmp_path, friction_data):
 
 
 def test_run_writes_a_report(capsys, tmp_path):
-    status, out, _ = run(capsys, "run", "--seconds", "3", "--trajectories", "2", "--rate",
-                         "100", "--out", str(tmp_path / "r"))
+    status, out, _ = run(capsys, "run", "--seconds", "4", "--trajectories", "4", "--rate",
+                         "50", "--epochs", "2", "--eval-seconds", "3", "--out", str(tmp_path / "r"))
     assert status == 0
     names = sorted(p.name for p in (tmp_path / "r").iterdir())
-    assert names == ["data.npz", "data.png", "report.md", "summary.json"]
-    assert (tmp_path / "r" / "data.png").read_bytes()[:4] == b"\x89PNG"
-    assert "tracking RMS" in (tmp_path / "r" / "report.md").read_text()
+    assert names == ["data.npz", "data.png", "latents.png", "model", "report.md", "summary.json"]
+    assert (tmp_path / "r" / "latents.png").read_bytes()[:4] == b"\x89PNG"
+    report = (tmp_path / "r" / "report.md").read_text()
+    assert "TS-PENN" in report and "PD alone" in report and "true model" in report
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["training"]["kind"] == "tspenn"
+    assert set(summary["evaluation"]["mae"]) == {"tau_m", "H_qdd", "c", "g", "f"}
+
+
+def test_train_evaluate_control(capsys, tmp_path):
+    data = tmp_path / "d.npz"
+    assert main(["simulate", "--robot", "robot-friction", "--seconds", "4", "--rate", "50",
+                 "--trajectories", "4", "--out", str(data)]) == 0
+    model = tmp_path / "m"
+    metrics = tmp_path / "metrics.json"
+    status, out, _ = run(capsys, "train", str(data), "--model", "penn", "--hidden", "16,16",
+                         "--epochs", "2", "--alpha", "5", "--out", str(model),
+                         "--json", str(metrics))
+    assert status == 0 and "alpha 5 (given)" in out
+    assert json.loads(metrics.read_text())["alpha"] == 5.0
+    status, _, err = run(capsys, "train", str(data), "--model", "penn", "--out", str(model))
+    assert status == 2 and "already holds a trained model" in err
+    status, out, _ = run(capsys, "evaluate", str(model), str(data))
+    assert status == 0 and "torque error" in out and "MAE" in out
+    status, out, _ = run(capsys, "control", str(model), "--robot", "robot-friction",
+                         "--seconds", "2")
+    assert status == 0 and "PD alone" in out
+    status, _, err = run(capsys, "control", str(model), "--robot", "robot-7dof", "--seconds", "1")
+    assert status == 2 and "has 3 joints" in err
+    status, _, err = run(capsys, "train", str(data), "--model", "tspenn", "--epochs", "1",
+                         "--speed-tol", "0", "--accel-tol", "0", "--out", str(tmp_path / "t"))
+    assert status == 2 and "static samples" in err and "found 0" in err
+    status, _, err = run(capsys, "train", str(data), "--model", "lnn", "--alpha", "big",
+                         "--out", str(tmp_path / "x"))
+    assert status == 2 and "--alpha takes" in err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text("{not json")
+    status, _, err = run(capsys, "evaluate", str(bad), str(data))
+    assert status == 2 and "not valid JSON" in err
+
+
+def test_reproduce_quick(capsys, tmp_path):
+    status, out, _ = run(capsys, "reproduce", "fig5", "--quick", "--out", str(tmp_path / "f"))
+    assert status == 0 and "TS-PENN" in out and "quick mode" in out
+    assert (tmp_path / "f" / "fig5.png").exists() and (tmp_path / "f" / "fig5.json").exists()
+    status, out, _ = run(capsys, "reproduce", "table1", "--quick", "--robots", "robot-a",
+                         "--out", str(tmp_path / "t"), "--json", str(tmp_path / "t.json"))
+    assert status == 0 and "robot-a" in out
+    payload = json.loads((tmp_path / "t.json").read_text())
+    assert payload["rows"][0]["robot"] == "robot-a" and len(payload["rows"][0]["sweep"]) == 7
+    assert (tmp_path / "t" / "fig3.png").exists() and (tmp_path / "t" / "table1.csv").exists()
 
 
 @pytest.mark.parametrize(

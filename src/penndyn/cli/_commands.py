@@ -12,8 +12,9 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn._io import atomic_write_text
-from penndyn.data import Dataset, plot_dataset, read_csv
-from penndyn.errors import DataError, PenndynError
+from penndyn.cli import _learn
+from penndyn.data import Dataset, read_csv
+from penndyn.errors import DataError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,15 +24,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="the main job: simulate the default robot and summarise")
+    p = sub.add_parser("run", help="the main job: simulate, train TS-PENN, evaluate, report")
     p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
-    p.add_argument("--trajectories", type=int, default=6)
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
+    p.add_argument("--trajectories", type=int, default=12)
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate (Hz)")
+    p.add_argument("--epochs", type=int, default=150, help="training epochs per step")
+    p.add_argument("--eval-seconds", type=float, default=20.0, help="unseen motion (s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("penndyn-run"), help="report folder")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures here")
-    p.set_defaults(handler=cmd_run)
+    p.set_defaults(handler=_learn.cmd_run)
 
     p = sub.add_parser("robots", help="list the robots with the magnitudes of H and g")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -64,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--savgol-order", type=int, default=3)
     p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     p.set_defaults(handler=cmd_data_import)
+    _learn.add_parsers(sub)
     return parser
 
 
@@ -207,31 +211,6 @@ def cmd_data_import(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    ns = argparse.Namespace(
-        robot=args.robot, seconds=args.seconds, rate=args.rate, trajectories=args.trajectories,
-        kind="mixed", friction=None, noise="", kp=sim.Gains.kp, kd=sim.Gains.kd, rtol=1e-3,
-        atol=1e-6, seed=args.seed,
-    )
-    out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise PenndynError(f"--out {out} exists and is not a folder")
-    print(f"penndyn run: simulating {args.trajectories} x {args.seconds:g} s of {args.robot} "
-          f"at {args.rate:g} Hz", flush=True)
-    data = _simulate_from_args(ns, _progress())
-    path = data.save(out / "data.npz")
-    plot = plot_dataset(data, out / "data.png")
-    summary = data.summary()
-    summary["simulation_wall_s"] = data.metadata["wall_seconds"]
-    summary["simulated_s_per_wall_s"] = summary["duration_s"] / data.metadata["wall_seconds"]
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    atomic_write_text(out / "report.md", _report(data, summary, plot.name))
-    _print_summary(summary, path)
-    print(f"report: {out / 'report.md'} (plot {plot})")
-    _write_json(args.json, summary)
-    return 0
-
-
 # -- printing ---------------------------------------------------------------------------
 def _print_summary(summary: dict[str, Any], path: Path) -> None:
     print(f"{path}: {summary['samples']} samples, {summary['dof']} DoF, "
@@ -246,23 +225,3 @@ def _print_summary(summary: dict[str, Any], path: Path) -> None:
     for name, rms in summary["rms"].items():
         unit = summary["units"].get(name, "")
         print(f"  RMS {name:<6} ({unit:>7}): " + "  ".join(f"{v:9.4g}" for v in rms))
-
-
-def _report(data: Dataset, summary: dict[str, Any], plot_name: str) -> str:
-    lines = [
-        f"# penndyn run: {summary.get('robot', 'data set')}",
-        "",
-        f"{summary['samples']} samples at {summary.get('rate_hz')} Hz in "
-        f"{summary['trajectories']} trajectories ({summary['duration_s']:.3g} s of motion, "
-        f"simulated in {summary['simulation_wall_s']:.2f} s of wall time). "
-        f"Computed-torque tracking RMS error {summary['tracking_rms_rad']:.3g} rad; "
-        f"{summary['static_samples']} static samples.",
-        "",
-        "| signal | unit | " + " | ".join(f"joint {j + 1}" for j in range(data.dof)) + " |",
-        "|---|---|" + "---|" * data.dof,
-    ]
-    for name, rms in summary["rms"].items():
-        lines.append(f"| RMS {name} | {summary['units'].get(name, '')} | "
-                     + " | ".join(f"{v:.4g}" for v in rms) + " |")
-    lines += ["", f"![first trajectory]({plot_name})", ""]
-    return "\n".join(lines)

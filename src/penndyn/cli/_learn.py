@@ -1,0 +1,263 @@
+"""Sub-commands that train, evaluate, control with and reproduce: train, evaluate, control,
+reproduce, and the main job ``run``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from penndyn import robots, sim, train
+from penndyn._io import atomic_write_text
+from penndyn.data import Dataset, plot_dataset
+from penndyn.errors import PenndynError
+
+DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,64,64"}
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("train", help="train an LNN, PENN or TS-PENN on a data set")
+    p.add_argument("data", type=Path, help="data set (.npz)")
+    p.add_argument("--model", required=True, choices=["lnn", "penn", "tspenn"])
+    p.add_argument("--alpha", default="auto", help="torque scaling: auto or a number")
+    p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
+    p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
+    p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")
+    p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
+    p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
+    p.add_argument("--static-epochs", type=int, default=train.TrainConfig.static_epochs)
+    p.add_argument("--batch-size", type=int, default=train.TrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=train.TrainConfig.learning_rate)
+    p.add_argument("--patience", type=int, default=train.TrainConfig.patience)
+    p.add_argument("--speed-tol", type=float, default=train.TrainConfig.speed_tol,
+                   help="static samples: |qd| <= this (rad/s)")
+    p.add_argument("--accel-tol", type=float, default=train.TrainConfig.accel_tol,
+                   help="static samples: |qdd| <= this (rad/s^2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--compile", action="store_true", help="torch.compile the torque (faster "
+                   "steps after a compile of tens of seconds)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
+    p.add_argument("--out", type=Path, required=True, help="model folder")
+    p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics here")
+    p.set_defaults(handler=cmd_train)
+
+    p = sub.add_parser("evaluate", help="torque error and latent errors of a model on data")
+    p.add_argument("model", type=Path, help="model folder")
+    p.add_argument("data", type=Path, help="data set (.npz)")
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_evaluate)
+
+    p = sub.add_parser("control", help="closed-loop tracking with learned models")
+    p.add_argument("models", type=Path, nargs="+", help="model folders")
+    p.add_argument("--robot", required=True)
+    p.add_argument("--seconds", type=float, default=50.0)
+    p.add_argument("--seed", type=int, default=12345, help="seed of the unseen reference")
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_control)
+
+    p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
+    p.add_argument("what", choices=["table1", "fig5"])
+    p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
+    p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_reproduce)
+
+
+def _widths(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise PenndynError(f"widths must be integers separated by commas, got {text!r}") from None
+    return widths
+
+
+def _write_json(path: Path | None, payload: Any) -> None:
+    if path is not None:
+        atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
+
+
+def _progress() -> bool:
+    return sys.stderr.isatty()
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from penndyn.models import ModelConfig  # noqa: PLC0415
+
+    data = Dataset.load(args.data)
+    if args.out.exists() and (args.out / "weights.safetensors").exists() and not args.resume:
+        if not args.force:
+            raise PenndynError(f"{args.out} already holds a trained model; use --force or "
+                               "another --out")
+        shutil.rmtree(args.out)
+    alpha: float | str = args.alpha
+    if alpha != "auto":
+        try:
+            alpha = float(alpha)
+        except ValueError:
+            raise PenndynError(f"--alpha takes 'auto' or a number, got {args.alpha!r}") from None
+    config = ModelConfig(
+        args.model, data.dof, _widths(args.hidden or DEFAULT_HIDDEN[args.model]),
+        gravity_hidden=_widths(args.gravity_hidden),
+        friction_hidden=_widths(args.friction_hidden), activation=args.activation,
+    )
+    tc = train.TrainConfig(
+        epochs=args.epochs, static_epochs=args.static_epochs, batch_size=args.batch_size,
+        learning_rate=args.lr, patience=args.patience, speed_tol=args.speed_tol,
+        accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
+    )
+    result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
+                         progress=_progress())
+    m = result.metrics
+    print(f"{args.out}: {m['kind']} alpha {m['alpha']:g} ({m['alpha_source']}), "
+          f"validation error {m['validation_error_percent']:.3f} %, test error "
+          f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
+    _write_json(args.json, m)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from penndyn.eval import evaluate  # noqa: PLC0415
+
+    model = train.load_model(args.model)
+    data = Dataset.load(args.data)
+    result = evaluate(model, data)
+    print(f"{args.model} on {args.data} ({result['samples']} samples): torque error "
+          f"{result['torque_error_percent']:.3f} % (per joint "
+          + ", ".join(f"{e:.3f}" for e in result["torque_error_percent_per_joint"]) + ")")
+    print("  MAE (N m): " + "  ".join(f"{k} {v:.4g}" for k, v in result["mae"].items()))
+    _write_json(args.json, result)
+    return 0
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    from penndyn.control import compare_tracking  # noqa: PLC0415
+
+    robot = robots.load(args.robot)
+    models = {}
+    for folder in args.models:
+        model = train.load_model(folder)
+        if model.config.dof != robot.dof:
+            raise PenndynError(f"model {folder} has {model.config.dof} joints, robot "
+                               f"{robot.name} has {robot.dof}")
+        models[f"{model.config.kind} ({folder.name})"] = model
+    result = compare_tracking(robot, models, seconds=args.seconds, seed=args.seed)
+    _print_tracking(result)
+    _write_json(args.json, result)
+    return 0
+
+
+def _print_tracking(result: dict[str, Any]) -> None:
+    print(f"tracking {result['robot']} for {result['seconds']:g} s on an unseen reference:")
+    print(f"  {'controller':<28} {'RMS error (rad)':>16} {'step (us)':>10}")
+    for name, row in result["results"].items():
+        print(f"  {name:<28} {row['tracking_rms_rad']:>16.4g} {row['step_us']:>10.1f}")
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from penndyn.reproduce import reproduce_fig5, reproduce_table1  # noqa: PLC0415
+
+    out = args.out or Path("reproductions") / (args.what + ("-quick" if args.quick else ""))
+    if args.what == "table1":
+        names = args.robots.split(",") if args.robots else None
+        for name in names or []:
+            if name not in robots.TABLE1_MAGNITUDES:
+                raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
+        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=_progress())
+    else:
+        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=_progress())
+    print((out / f"{args.what}.md").read_text())
+    print(f"written to {out}")
+    _write_json(args.json, payload)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Simulate the default robot, train TS-PENN, evaluate, control, write a report."""
+    from penndyn.control import compare_tracking  # noqa: PLC0415
+    from penndyn.eval import evaluate, plot_latents  # noqa: PLC0415
+    from penndyn.models import ModelConfig  # noqa: PLC0415
+
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise PenndynError(f"--out {out} exists and is not a folder")
+    robot = robots.load(args.robot)
+    say = lambda text: print(f"penndyn run: {text}", flush=True)  # noqa: E731
+    say(f"simulating {args.trajectories} x {args.seconds:g} s of {robot.name} at "
+        f"{args.rate:g} Hz")
+    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed)
+    data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
+                        progress=_progress())
+    data.save(out / "data.npz")
+    plot_dataset(data, out / "data.png")
+    summary = data.summary()
+    say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
+        f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({args.epochs} epochs)")
+    tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs, seed=args.seed)
+    model_dir = out / "model"
+    if model_dir.exists():
+        shutil.rmtree(model_dir)
+    result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=model_dir,
+                         progress=_progress())
+    say(f"alpha {result.metrics['alpha']:g}, test torque error "
+        f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
+    ref = sim.random_trajectories(robot, 1, args.eval_seconds, "mixed", seed=args.seed + 999)
+    unseen = sim.simulate(robot, ref, args.eval_seconds, args.rate, seed=args.seed + 999)
+    scores = evaluate(result.model, unseen)
+    plot_latents(result.model, unseen, out / "latents.png")
+    tracking = compare_tracking(robot, {"TS-PENN": result.model}, seconds=args.eval_seconds,
+                                seed=args.seed + 4242)
+    report = {"data": summary, "training": result.metrics, "evaluation": scores,
+              "tracking": tracking}
+    atomic_write_text(out / "summary.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "report.md", _run_report(robot, data, report))
+    print(f"torque error on unseen motion {scores['torque_error_percent']:.3f} %; MAE (N m): "
+          + "  ".join(f"{k} {v:.4g}" for k, v in scores["mae"].items()))
+    _print_tracking(tracking)
+    say(f"report: {out / 'report.md'}")
+    _write_json(args.json, report)
+    return 0
+
+
+def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
+    s, m, e, tr = report["data"], report["training"], report["evaluation"], report["tracking"]
+    lines = [
+        f"# penndyn run: {robot.name}",
+        "",
+        "## Data",
+        f"{s['samples']} samples at {s.get('rate_hz')} Hz in {s['trajectories']} trajectories "
+        f"({s['duration_s']:.3g} s), {s['static_samples']} static; computed-torque tracking RMS "
+        f"error {s['tracking_rms_rad']:.3g} rad.",
+        "",
+        "![data](data.png)",
+        "",
+        "## TS-PENN",
+        f"alpha {m['alpha']:g} ({m['alpha_source']}); validation error "
+        f"{m['validation_error_percent']:.3f} %, test error {m['test_error_percent']:.3f} % "
+        f"(100 ||tau_hat - tau_m|| / ||tau_m||); trained in {m['train_seconds']:.0f} s.",
+        "",
+        f"On {e['samples']} samples of unseen motion: torque error "
+        f"{e['torque_error_percent']:.3f} %.",
+        "",
+        "| term | MAE (N m) |",
+        "|---|---|",
+        *[f"| {k} | {v:.4g} |" for k, v in e["mae"].items()],
+        "",
+        "![latents](latents.png)",
+        "",
+        "## Closed-loop tracking",
+        "| controller | RMS error (rad) | step (us) |",
+        "|---|---|---|",
+        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} |"
+          for k, v in tr["results"].items()],
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,62 @@
+"""Evaluation of a trained model on a data set: torque error and latent-term errors.
+
+Torque error (%), the paper's Table I metric, over the whole set::
+
+    error = 100 * ||tau_hat - tau_m||_F / ||tau_m||_F
+
+Latent errors are mean absolute errors (N m) against the simulator's ground truth:
+``tau_m`` (total), ``H_qdd`` (inertia), ``c`` (Coriolis), ``g`` (gravity) and ``f``
+(the friction estimate against tau_f).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from penndyn.data import Dataset
+from penndyn.errors import DataError
+from penndyn.metrics import mean_absolute_error, torque_error_percent
+from penndyn.models import LagrangianModel, predict
+
+#: Latent-term names in reports -> (model output, data set field).
+LATENT_PAIRS = {
+    "tau_m": ("total", "tau_m"),
+    "H_qdd": ("inertia", "H_qdd"),
+    "c": ("coriolis", "c"),
+    "g": ("gravity", "g"),
+    "f": ("friction", "tau_f"),
+}
+
+
+def evaluate(model: LagrangianModel, data: Dataset) -> dict[str, Any]:
+    """Torque error (%) overall and per joint, and latent MAEs (N m) when known."""
+    if data.dof != model.config.dof:
+        raise DataError(
+            f"the data set has {data.dof} joints but the model has {model.config.dof}"
+        )
+    pred = predict(model, data.q, data.qd, data.qdd)
+    result: dict[str, Any] = {
+        "samples": len(data),
+        "torque_error_percent": torque_error_percent(pred["total"], data.tau_m),
+        "torque_error_percent_per_joint": [
+            torque_error_percent(pred["total"][:, j], data.tau_m[:, j]) for j in range(data.dof)
+        ],
+        "mae": {"tau_m": mean_absolute_error(pred["total"], data.tau_m)},
+    }
+    if data.has_latents:
+        for name, (ours, theirs) in LATENT_PAIRS.items():
+            result["mae"][name] = mean_absolute_error(pred[ours], getattr(data, theirs))
+    return result
+
+
+def predictions(model: LagrangianModel, data: Dataset) -> dict[str, np.ndarray]:
+    """The model's latents on ``data`` (N, n) arrays by report name (tau_m, H_qdd, c, g, f)."""
+    pred = predict(model, data.q, data.qd, data.qdd)
+    return {name: pred[ours] for name, (ours, _) in LATENT_PAIRS.items()}
+
+
+from penndyn.eval._plot import plot_latents  # noqa: E402 (needs predictions above)
+
+__all__ = ["LATENT_PAIRS", "evaluate", "plot_latents", "predictions", "torque_error_percent"]

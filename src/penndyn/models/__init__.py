@@ -1,0 +1,36 @@
+"""Physics-embedded models: LNN, PENN and TS-PENN with a fast Lagrangian torque.
+
+>>> import torch
+>>> from penndyn.models import TSPENN
+>>> model = TSPENN(dof=3, alpha=100.0)
+>>> q = qd = qdd = torch.zeros(8, 3)
+>>> model.torque(q, qd, qdd).shape
+torch.Size([8, 3])
+"""
+
+from penndyn.models._config import ACTIVATIONS, KINDS, ModelConfig, ModelConfigError
+from penndyn.models._lagrangian import (
+    LATENT_NAMES,
+    LNN,
+    PENN,
+    TSPENN,
+    LagrangianModel,
+    build,
+)
+from penndyn.models._numpy import NumpyTorque
+from penndyn.models._predict import predict
+
+__all__ = [
+    "ACTIVATIONS",
+    "KINDS",
+    "LATENT_NAMES",
+    "LNN",
+    "PENN",
+    "TSPENN",
+    "LagrangianModel",
+    "ModelConfig",
+    "ModelConfigError",
+    "NumpyTorque",
+    "build",
+    "predict",
+]

@@ -1,0 +1,159 @@
+"""Lagrangian models (LNN, PENN, TS-PENN) and their fast torque.
+
+H(q) = L(q) L(q)^T with L lower triangular and diag(L) = softplus(raw + shift) + eps,
+so H is positive definite. The torque follows the Euler-Lagrange equation
+
+    tau = H qdd + c + g - f,    c = dH/dt qd - 1/2 d/dq (qd^T H qd)
+
+(minus the friction estimate f of tau_f for PENN and TS-PENN). dH/dt qd needs the
+directional derivative of L along qd: one forward-mode pass of the network. With
+v = L^T qd, d/dq (1/2 qd^T H qd) is the input gradient of T = 1/2 |v|^2, whose
+cotangent with respect to L is qd v^T (lower triangle): one reverse pass. So one torque
+costs three network passes whatever the DoF, and dH/dq (B, n, n, n) is never formed.
+
+The networks model the virtual robot ``alpha * tau``; outputs are divided by alpha.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from penndyn.models._config import ModelConfig
+from penndyn.models._mlp import MLP
+
+LATENT_NAMES = ("inertia", "coriolis", "gravity", "friction", "total")
+
+
+class LagrangianModel(nn.Module):
+    """A PENN-family model; build it with ``LNN``, ``PENN``, ``TSPENN`` or ``build``.
+
+    All methods take tensors of shape (B, dof) in SI units (rad, rad/s, rad/s^2) and
+    return N m (or kg m^2 for ``mass_matrix``), in the model's dtype.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        n = config.dof
+        self.n_entries = n * (n + 1) // 2
+        shared_g = config.kind in ("lnn", "penn")
+        self.mass_net = MLP(n, config.hidden, self.n_entries + (n if shared_g else 0),
+                            config.activation)
+        self.gravity_net = (
+            MLP(n, config.gravity_hidden, n, config.activation) if config.gravity_hidden else None
+        )
+        self.friction_net = (
+            MLP(n, config.friction_hidden, n, config.activation)
+            if config.friction_hidden else None
+        )
+        # Scatter matrix: L_flat (B, n*n) = entries (B, m) @ P, entries = [diag, lower].
+        rows, cols = torch.tril_indices(n, n, -1)
+        flat = torch.cat([torch.arange(n) * (n + 1), rows * n + cols])
+        scatter = torch.zeros(self.n_entries, n * n)
+        scatter[torch.arange(self.n_entries), flat] = 1.0
+        self.register_buffer("_scatter", scatter, persistent=False)
+        self.register_buffer("_alpha", torch.tensor(float(config.alpha)), persistent=False)
+
+    # -- pieces ----------------------------------------------------------------------------
+    def _cholesky(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """L (B, n, n) from raw entries, and d diag/d raw (B, n)."""
+        n, c = self.config.dof, self.config
+        shifted = raw[:, :n] + c.diagonal_shift
+        entries = torch.cat([F.softplus(shifted) + c.diagonal_epsilon, raw[:, n:]], dim=1)
+        return (entries @ self._scatter).view(-1, n, n), torch.sigmoid(shifted)
+
+    def _virtual_gravity(self, q: torch.Tensor, mass_out: torch.Tensor | None) -> torch.Tensor:
+        if self.gravity_net is not None:
+            return self.gravity_net(q)
+        if mass_out is None:
+            mass_out = self.mass_net(q)
+        return mass_out[:, self.n_entries:]
+
+    def _virtual_friction(self, qd: torch.Tensor) -> torch.Tensor:
+        if self.friction_net is None:
+            return torch.zeros_like(qd)
+        return self.friction_net(qd)
+
+    def _virtual_terms(self, q, qd, qdd):
+        """(H qdd, c, g, f) of the virtual robot, each (B, n)."""
+        n = self.config.dof
+        out, out_dot, slopes = self.mass_net.forward_tangent(q, qd)
+        m = self.n_entries
+        L, ddiag = self._cholesky(out[:, :m])
+        # dL/dt along qd: the diagonal goes through the softplus.
+        dentries = torch.cat([ddiag * out_dot[:, :n], out_dot[:, n:m]], dim=1)
+        L_dot = (dentries @ self._scatter).view(-1, n, n)
+        v = (L * qd.unsqueeze(2)).sum(1)  # L^T qd
+        w = (L * qdd.unsqueeze(2)).sum(1)  # L^T qdd
+        inertia = (L * w.unsqueeze(1)).sum(2)  # L L^T qdd
+        u = (L_dot * qd.unsqueeze(2)).sum(1)  # L_dot^T qd
+        h_dot_qd = (L_dot * v.unsqueeze(1)).sum(2) + (L * u.unsqueeze(1)).sum(2)
+        # Reverse pass: dT/dL = qd v^T on the lower triangle; diag through the softplus.
+        outer = (qd.unsqueeze(2) * v.unsqueeze(1)).reshape(-1, n * n)
+        entries_bar = outer @ self._scatter.T
+        raw_bar = torch.cat([entries_bar[:, :n] * ddiag, entries_bar[:, n:]], dim=1)
+        d_kinetic_dq = self.mass_net.input_gradient(slopes, raw_bar, rows=m)
+        coriolis = h_dot_qd - d_kinetic_dq
+        gravity = self._virtual_gravity(q, out)
+        friction = self._virtual_friction(qd)
+        return inertia, coriolis, gravity, friction
+
+    # -- public API ------------------------------------------------------------------------
+    def torque(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Motor torque tau_m = H qdd + c + g - f (N m)."""
+        return self.virtual_torque(q, qd, qdd) / self._alpha
+
+    def virtual_torque(self, q, qd, qdd) -> torch.Tensor:
+        """alpha * tau_m, what the networks are trained on."""
+        inertia, coriolis, gravity, friction = self._virtual_terms(q, qd, qdd)
+        return inertia + coriolis + gravity - friction
+
+    def latents(self, q, qd, qdd) -> dict[str, torch.Tensor]:
+        """inertia (H qdd), coriolis (c), gravity (g), friction (estimate of tau_f) and
+        total (tau_m), each (B, n) in N m."""
+        terms = [t / self._alpha for t in self._virtual_terms(q, qd, qdd)]
+        total = terms[0] + terms[1] + terms[2] - terms[3]
+        return dict(zip(LATENT_NAMES, (*terms, total), strict=True))
+
+    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
+        """H(q) (kg m^2), (B, n, n), symmetric positive definite."""
+        L, _ = self._cholesky(self.mass_net(q)[:, : self.n_entries])
+        return L @ L.transpose(1, 2) / self._alpha
+
+    def gravity(self, q: torch.Tensor) -> torch.Tensor:
+        """g(q) (N m)."""
+        out = None if self.gravity_net is not None else self.mass_net(q)
+        return self._virtual_gravity(q, out) / self._alpha
+
+    def friction(self, qd: torch.Tensor) -> torch.Tensor:
+        """The friction estimate f(qd) of tau_f (N m); zero for LNN."""
+        return self._virtual_friction(qd) / self._alpha
+
+    def extra_repr(self) -> str:
+        return f"kind={self.config.kind}, dof={self.config.dof}, alpha={self.config.alpha:g}"
+
+
+def build(config: ModelConfig) -> LagrangianModel:
+    """The model a configuration describes, freshly initialised (float32)."""
+    return LagrangianModel(config)
+
+
+def LNN(dof: int, hidden=(64, 64, 64, 64), alpha: float = 1.0, **kw) -> LagrangianModel:  # noqa: N802
+    """Deep Lagrangian Network: one MLP q -> (L, g), no friction."""
+    return build(ModelConfig("lnn", dof, tuple(hidden), alpha=alpha, **kw))
+
+
+def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=(32, 32, 32), alpha: float = 1.0,  # noqa: N802
+         **kw) -> LagrangianModel:
+    """LNN with torque scaling alpha and a friction MLP f(qd), trained jointly."""
+    return build(ModelConfig("penn", dof, tuple(hidden), friction_hidden=tuple(friction_hidden),
+                             alpha=alpha, **kw))
+
+
+def TSPENN(dof: int, hidden=(64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),  # noqa: N802
+           friction_hidden=(32, 32, 32), alpha: float = 1.0, **kw) -> LagrangianModel:
+    """Three networks for L, g and f, trained in two steps (g first on static samples)."""
+    return build(ModelConfig("tspenn", dof, tuple(hidden), tuple(gravity_hidden),
+                             tuple(friction_hidden), alpha=alpha, **kw))

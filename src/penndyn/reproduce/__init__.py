@@ -1,0 +1,6 @@
+"""Reproductions of the paper's figures (``penndyn reproduce table1 | fig5``)."""
+
+from penndyn.reproduce.fig5 import reproduce_fig5
+from penndyn.reproduce.table1 import reproduce_table1
+
+__all__ = ["reproduce_fig5", "reproduce_table1"]

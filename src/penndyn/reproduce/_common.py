@@ -1,0 +1,76 @@
+"""Shared pieces of the reproductions: data sets, output files, plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from penndyn import robots, sim
+from penndyn._io import atomic_write_bytes, atomic_write_text
+from penndyn.data import Dataset
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Data and training sizes of a reproduction; ``quick`` is for tests."""
+
+    trajectories: int
+    seconds: float
+    rate: float
+    epochs: int
+    static_epochs: int
+    eval_seconds: float
+
+    @staticmethod
+    def full() -> Budget:
+        return Budget(trajectories=16, seconds=25.0, rate=100.0, epochs=300, static_epochs=200,
+                      eval_seconds=50.0)
+
+    @staticmethod
+    def quick() -> Budget:
+        return Budget(trajectories=5, seconds=6.0, rate=40.0, epochs=3, static_epochs=3,
+                      eval_seconds=5.0)
+
+
+def training_data(name: str, budget: Budget, seed: int = 0) -> Dataset:
+    """Simulated training data for a robot: mixed sinusoids and via points."""
+    robot = robots.load(name)
+    refs = sim.random_trajectories(robot, budget.trajectories, budget.seconds, "mixed", seed)
+    return sim.simulate(robot, refs, budget.seconds, budget.rate, seed=seed)
+
+
+def write_outputs(out: Path, stem: str, payload: dict[str, Any], rows: list[dict[str, Any]],
+                  markdown: str) -> None:
+    """``stem``.json, .csv (one row per entry) and .md, each written atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
+    buffer = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    atomic_write_text(out / f"{stem}.csv", buffer.getvalue())
+    atomic_write_text(out / f"{stem}.md", markdown)
+
+
+def save_figure(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
+
+
+def pyplot():
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    return plt

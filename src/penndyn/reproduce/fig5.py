@@ -1,0 +1,124 @@
+"""Fig. 5 of the paper: latent-term extraction on the friction robot.
+
+LNN (4 x 96), PENN (4 x 96 plus friction 3 x 32, trained jointly) and TS-PENN (H 4 x 64,
+g 4 x 32, f 3 x 32, g first on the static samples) learn robot-friction; each is then
+evaluated over 50 s of controlled motion it was not trained on, against the
+simulator's ground truth: mean absolute error of tau_m, H qdd, c, g and f, and the
+joint-2 waveforms of g and f.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from penndyn import robots, sim
+from penndyn.eval import evaluate, predictions
+from penndyn.models import ModelConfig
+from penndyn.reproduce._common import Budget, pyplot, save_figure, training_data, write_outputs
+from penndyn.train import TrainConfig, train
+
+ROBOT = "robot-friction"
+CONFIGS = {
+    "LNN": ModelConfig("lnn", 3, (96, 96, 96, 96)),
+    "PENN": ModelConfig("penn", 3, (96, 96, 96, 96), friction_hidden=(32, 32, 32)),
+    "TS-PENN": ModelConfig("tspenn", 3, (64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),
+                           friction_hidden=(32, 32, 32)),
+}
+TERMS = ("tau_m", "H_qdd", "c", "g", "f")
+REDUCTION_TARGET = 95.0  # % below PENN for g and f
+TAU_FACTOR = 2.0  # TS-PENN's tau_m MAE within twice PENN's
+
+
+def evaluation_data(seconds: float, rate: float = 100.0, seed: int = 777):
+    """``seconds`` of controlled motion on an unseen sinusoid reference."""
+    robot = robots.load(ROBOT)
+    ref = sim.random_trajectories(robot, 1, seconds, "sinusoid", seed=seed)
+    return sim.simulate(robot, ref, seconds, rate, seed=seed)
+
+
+def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0,
+                   progress: bool = False) -> dict[str, Any]:
+    """Run the Fig. 5 reproduction; writes fig5.{md,csv,json} and fig5.png to ``out``."""
+    budget = Budget.quick() if quick else Budget.full()
+    started = time.perf_counter()
+    data = training_data(ROBOT, budget, seed)
+    test = evaluation_data(budget.eval_seconds)
+    config = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
+                         min_static=10 if quick else 100)
+    models, results = {}, {}
+    for name, model_config in tqdm(CONFIGS.items(), desc="fig5", disable=not progress):
+        result = train(data, model_config, config, alpha="auto")
+        models[name] = result.model
+        results[name] = {**evaluate(result.model, test), "alpha": result.metrics["alpha"],
+                         "train_seconds": result.metrics["train_seconds"]}
+    penn, ts = results["PENN"]["mae"], results["TS-PENN"]["mae"]
+    reduction = {t: 100.0 * (1 - ts[t] / penn[t]) if penn[t] > 0 else 0.0 for t in ("g", "f")}
+    verdict = {
+        "g_reduction_percent": reduction["g"],
+        "f_reduction_percent": reduction["f"],
+        "tau_m_ratio_ts_over_penn": ts["tau_m"] / penn["tau_m"],
+        "meets_g_f": min(reduction.values()) >= REDUCTION_TARGET,
+        "meets_tau_m": ts["tau_m"] <= TAU_FACTOR * penn["tau_m"],
+    }
+    payload = {"quick": quick, "robot": ROBOT, "budget": budget.__dict__, "seed": seed,
+               "evaluation_seconds": budget.eval_seconds, "results": results,
+               "verdict": verdict, "wall_seconds": time.perf_counter() - started}
+    rows = [{"model": n, **{f"mae_{t}": r["mae"][t] for t in TERMS}, "alpha": r["alpha"]}
+            for n, r in results.items()]
+    write_outputs(out, "fig5", payload, rows, _markdown(results, verdict, quick))
+    _plot(out / "fig5.png", models, test)
+    return payload
+
+
+def _markdown(results, verdict, quick) -> str:
+    lines = [
+        "# Fig. 5: latent-term extraction on robot-friction" + (" (quick mode)" if quick else ""),
+        "",
+        "Mean absolute error (N m) over the evaluation motion, against the simulator's ground "
+        "truth (f: the friction estimate against tau_f).",
+        "",
+        "| model | tau_m | H qdd | c | g | f |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        lines.append(f"| {name} | " + " | ".join(f"{r['mae'][t]:.4f}" for t in TERMS) + " |")
+    ok = lambda b: "meets" if b else "MISSES"  # noqa: E731
+    lines += [
+        "",
+        f"TS-PENN vs PENN: g MAE {verdict['g_reduction_percent']:.1f} % lower, f MAE "
+        f"{verdict['f_reduction_percent']:.1f} % lower (target >= {REDUCTION_TARGET:g} %: "
+        f"{ok(verdict['meets_g_f'])}); tau_m MAE ratio "
+        f"{verdict['tau_m_ratio_ts_over_penn']:.2f} (target <= {TAU_FACTOR:g}: "
+        f"{ok(verdict['meets_tau_m'])}). The paper reports about 99 % lower.",
+        "",
+        "![Fig. 5](fig5.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _plot(path: Path, models, test) -> None:
+    plt = pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    t = test.t
+    j = 1  # joint 2
+    axes[0].plot(t, test.g[:, j], "k", lw=2, label="ground truth")
+    axes[1].plot(t, test.tau_f[:, j], "k", lw=2, label="ground truth")
+    styles = {"LNN": ":", "PENN": "--", "TS-PENN": "-"}
+    for name, model in models.items():
+        pred = predictions(model, test)
+        axes[0].plot(t, pred["g"][:, j], styles[name], lw=1.2, label=name)
+        axes[1].plot(t, pred["f"][:, j], styles[name], lw=1.2, label=name)
+    axes[0].set_ylabel("g, joint 2 (N m)")
+    axes[1].set_ylabel("friction, joint 2 (N m)")
+    axes[1].set_xlabel("t (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small", ncol=4)
+    fig.suptitle("Fig. 5b, c: estimated gravity and friction of joint 2")
+    fig.tight_layout()
+    save_figure(fig, path)

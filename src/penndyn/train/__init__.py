@@ -1,0 +1,30 @@
+"""Training and the model folder.
+
+>>> from penndyn import train
+>>> from penndyn.models import ModelConfig
+>>> result = train.train(data, ModelConfig("tspenn", dof=3), out="model/")  # doctest: +SKIP
+>>> model = train.load_model("model/")                                     # doctest: +SKIP
+"""
+
+from penndyn.train._folder import load_model, save_model
+from penndyn.train._train import (
+    ALPHA_TARGET_RMS,
+    TrainConfig,
+    TrainingDiverged,
+    TrainResult,
+    choose_alpha,
+    split_for_training,
+    train,
+)
+
+__all__ = [
+    "ALPHA_TARGET_RMS",
+    "TrainConfig",
+    "TrainResult",
+    "TrainingDiverged",
+    "choose_alpha",
+    "load_model",
+    "save_model",
+    "split_for_training",
+    "train",
+]

@@ -1,0 +1,444 @@
+"""Training of Lagrangian models: Adam, mini-batches, cosine schedule, early stopping,
+two-step TS-PENN, safetensors checkpoints with resume."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from penndyn.data import Dataset
+from penndyn.errors import DataError, PenndynError
+from penndyn.metrics import torque_error_percent
+from penndyn.models import LagrangianModel, ModelConfig, ModelConfigError, build, predict
+from penndyn.train import _folder as folder
+
+#: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
+ALPHA_TARGET_RMS = 10.0
+
+
+class TrainingDiverged(PenndynError):
+    """The loss became NaN or inf; the last good weights were kept."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train. Times in epochs; learning rates for Adam.
+
+    epochs: most epochs per phase; patience: stop a phase after this many epochs
+    without a better validation loss. The learning rate decays from ``learning_rate``
+    to ``final_learning_rate`` along a cosine over ``epochs``. TS-PENN first fits g on
+    the static samples (|qd| <= speed_tol rad/s and |qdd| <= accel_tol rad/s^2; at
+    least ``min_static`` of them) for ``static_epochs``.
+    """
+
+    epochs: int = 300
+    batch_size: int = 1024
+    learning_rate: float = 3e-3
+    final_learning_rate: float = 3e-5
+    weight_decay: float = 0.0
+    patience: int = 60
+    static_epochs: int = 300
+    speed_tol: float = 1e-3
+    accel_tol: float = 1e-2
+    min_static: int = 100
+    split: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    seed: int = 0
+    threads: int = 2
+    checkpoint_every: int = 10
+    compile: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "split", tuple(float(v) for v in self.split))
+        if self.epochs < 1 or self.batch_size < 1 or self.static_epochs < 0:
+            raise PenndynError("epochs and batch_size must be >= 1, static_epochs >= 0")
+        if not (self.learning_rate > 0 and self.final_learning_rate > 0):
+            raise PenndynError("learning rates must be > 0")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class TrainResult:
+    """A trained model (best validation weights), its metrics and folder."""
+
+    model: LagrangianModel
+    metrics: dict[str, Any]
+    folder: Path | None = None
+    log: list[dict[str, Any]] = field(default_factory=list)
+
+
+def choose_alpha(tau_m: np.ndarray) -> float:
+    """Data-chosen alpha: ALPHA_TARGET_RMS / RMS(tau_m), to 2 significant digits.
+
+    tau is linear in H and g, so this maps the robot to a virtual one whose torques
+    (and H, g) are of order one in the networks' units.
+    """
+    rms = float(np.sqrt(np.mean(np.square(tau_m))))
+    if not rms > 0:
+        raise DataError("tau_m is all zero: cannot choose alpha from the data")
+    alpha = ALPHA_TARGET_RMS / rms
+    return float(f"{alpha:.2g}")
+
+
+def _tensors(data: Dataset, dtype) -> tuple[torch.Tensor, ...]:
+    return tuple(torch.tensor(np.array(a), dtype=dtype)
+                 for a in (data.q, data.qd, data.qdd, data.tau_m))
+
+
+def split_for_training(data: Dataset, config: TrainConfig) -> tuple[Dataset, Dataset, Dataset]:
+    """Train/validation/test by trajectory; a data set of fewer than 3 trajectories is
+    first cut into 10 pieces of equal duration."""
+    if data.trajectory_ids.size < 3:
+        span = float(np.ptp(data.t))
+        if span <= 0:
+            raise DataError("data set too short to split")
+        data = data.segment(span / 10 * 1.0000001)
+    return data.split(config.split, seed=config.seed)
+
+
+def train(
+    data: Dataset,
+    model_config: ModelConfig,
+    config: TrainConfig = TrainConfig(),
+    out: str | os.PathLike[str] | None = None,
+    alpha: float | str | None = "auto",
+    resume: bool = False,
+    progress: bool = False,
+) -> TrainResult:
+    """Train a model on ``data`` and write the model folder to ``out`` (if given).
+
+    alpha: ``"auto"`` (choose from the training split's tau_m, see ``choose_alpha``),
+    a number, or ``None`` to keep ``model_config.alpha``. ``resume`` continues from the
+    checkpoint in ``out``.
+    """
+    if data.dof != model_config.dof:
+        raise DataError(
+            f"the data set has {data.dof} joints but the model is configured for "
+            f"{model_config.dof}"
+        )
+    out_dir = None if out is None else Path(out)
+    train_set, val_set, test_set = split_for_training(data, config)
+    alpha_source = "config"
+    if alpha == "auto":
+        model_config = model_config.with_alpha(choose_alpha(train_set.tau_m))
+        alpha_source = f"auto: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
+    elif alpha is not None:
+        model_config = model_config.with_alpha(float(alpha))
+        alpha_source = "given"
+    state = None
+    if resume:
+        if out_dir is None:
+            raise PenndynError("resume needs the model folder (out)")
+        state = _read_checkpoint(out_dir)
+        saved = ModelConfig.from_dict(state["model"])
+        if saved != model_config:
+            raise ModelConfigError(
+                f"{out_dir} was started with another model configuration ({saved}); "
+                "resume with the same settings or use a new folder"
+            )
+        config = TrainConfig.from_dict(state["train"])
+    elif out_dir is not None and (out_dir / folder.STATE).exists():
+        raise PenndynError(
+            f"{out_dir} holds an unfinished run; pass resume=True (--resume) or use a new folder"
+        )
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _run(data, train_set, val_set, test_set, model_config, config, out_dir, state,
+                    progress, alpha_source)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str, Any]]:
+    c = model.config
+    if c.kind != "tspenn":
+        return [{"name": "joint", "params": list(model.parameters()), "train": train_set,
+                 "val": val_set, "epochs": config.epochs, "target": "torque"}]
+    static = train_set.static_mask(config.speed_tol, config.accel_tol)
+    found = int(static.sum())
+    if found < config.min_static:
+        raise DataError(
+            f"TS-PENN needs >= {config.min_static} static samples (|qd| <= {config.speed_tol} "
+            f"rad/s, |qdd| <= {config.accel_tol} rad/s^2) in the training split; found "
+            f"{found}. Loosen speed_tol/accel_tol (--speed-tol/--accel-tol), or record holds "
+            "at rest"
+        )
+    val_static = val_set.static_mask(config.speed_tol, config.accel_tol)
+    gravity_val = val_set.select(val_static) if val_static.sum() >= 10 else None
+    return [
+        {"name": "gravity", "params": list(model.gravity_net.parameters()),
+         "train": train_set.select(static), "val": gravity_val, "epochs": config.static_epochs,
+         "target": "gravity"},
+        {"name": "dynamics",
+         "params": [*model.mass_net.parameters(), *model.friction_net.parameters()],
+         "train": train_set, "val": val_set, "epochs": config.epochs, "target": "torque"},
+    ]
+
+
+def _run(data, train_set, val_set, test_set, model_config, config, out_dir, state, progress,
+         alpha_source):
+    torch.manual_seed(config.seed)
+    model = build(model_config)
+    phases = _phases(model, train_set, val_set, config)
+    log: list[dict[str, Any]] = []
+    start_phase, start_epoch = 0, 0
+    resumed = state is not None
+    if state is not None:
+        folder.load_weights(model, folder.read_tensors(out_dir / folder.CHECKPOINT),
+                            out_dir / folder.CHECKPOINT)
+        start_phase, start_epoch = state["phase"], state["epoch"]
+        log = _read_log(out_dir, start_phase, start_epoch)
+    started = time.perf_counter()
+    compile_seconds = 0.0
+    alpha = model_config.alpha
+    for p_index in range(start_phase, len(phases)):
+        phase = phases[p_index]
+        if phase["epochs"] == 0:
+            continue
+        first_epoch = start_epoch if p_index == start_phase else 0
+        ph_state = state if (state is not None and p_index == start_phase) else None
+        compile_seconds += _run_phase(model, phase, p_index, first_epoch, ph_state, config,
+                                      alpha, out_dir, log, progress, model_config)
+        state = None
+    train_seconds = time.perf_counter() - started
+    model.eval()
+    metrics = {
+        "kind": model_config.kind,
+        "alpha": alpha,
+        "alpha_source": alpha_source,
+        "samples": {"train": len(train_set), "validation": len(val_set), "test": len(test_set)},
+        "validation_error_percent": _error(model, val_set),
+        "test_error_percent": _error(model, test_set),
+        "train_seconds": train_seconds,
+        "compile_seconds": compile_seconds,
+        "epochs_run": {ph["name"]: sum(1 for r in log if r["phase"] == ph["name"])
+                       for ph in phases},
+        "resumed": resumed,
+    }
+    if out_dir is not None:
+        folder.save_model(model, out_dir, {
+            "train": _train_dict(config),
+            "data": {"samples": len(data), "dof": data.dof,
+                     "robot": data.metadata.get("robot"), "split_seed": config.seed},
+        })
+        folder.write_json(out_dir / folder.METRICS, metrics)
+        for name in folder.RUN_FILES:
+            (out_dir / name).unlink(missing_ok=True)
+    return TrainResult(model, metrics, out_dir, log)
+
+
+def _error(model: LagrangianModel, data: Dataset) -> float:
+    pred = predict(model, data.q, data.qd, data.qdd)["total"]
+    return torque_error_percent(pred, data.tau_m)
+
+
+def _train_dict(config: TrainConfig) -> dict[str, Any]:
+    d = asdict(config)
+    d["split"] = list(config.split)
+    return d
+
+
+def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
+    if target == "gravity":
+        def gravity_loss(q, qd, qdd, tau):
+            return torch.mean(torch.square(model.gravity_net(q) - tau))
+        return gravity_loss
+    torque = model.virtual_torque
+    if compiled:
+        torque = torch.compile(torque, dynamic=False)
+
+    def torque_loss(q, qd, qdd, tau):
+        return torch.mean(torch.square(torque(q, qd, qdd) - tau))
+    return torque_loss
+
+
+def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir, log,
+               progress, model_config) -> float:
+    dtype = next(model.parameters()).dtype
+    if phase["name"] == "dynamics":  # TS-PENN step 2: g stays as step 1 left it
+        for p in model.gravity_net.parameters():
+            p.requires_grad_(False)
+    q, qd, qdd, tau = _tensors(phase["train"], dtype)
+    tau = tau * alpha
+    val = None
+    if phase["val"] is not None:
+        vq, vqd, vqdd, vtau = _tensors(phase["val"], dtype)
+        val = (vq, vqd, vqdd, vtau * alpha)
+    params = phase["params"]
+    optimizer = torch.optim.Adam(params, lr=config.learning_rate,
+                                 weight_decay=config.weight_decay, fused=True)
+    epochs = phase["epochs"]
+    best_loss, best_epoch, bad = math.inf, -1, 0
+    best_weights = None
+    if state is not None:
+        _load_optimizer(optimizer, out_dir)
+        best_loss, best_epoch, bad = state["best_loss"], state["best_epoch"], state["bad"]
+        best = folder.read_tensors(out_dir / folder.CHECKPOINT_BEST)
+        best_weights = {k: v.clone() for k, v in best.items()}
+    loss_fn = _loss_fn(model, phase["target"], config.compile)
+    compile_seconds = 0.0
+    if config.compile and phase["target"] == "torque":
+        t0 = time.perf_counter()
+        n_warm = min(config.batch_size, q.shape[0])
+        loss_fn(q[:n_warm], qd[:n_warm], qdd[:n_warm], tau[:n_warm]).backward()
+        optimizer.zero_grad(set_to_none=True)
+        compile_seconds = time.perf_counter() - t0
+    n = q.shape[0]
+    bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase['name']})",
+               disable=not progress, leave=False, unit="epoch")
+    for epoch in bar:
+        lr = config.final_learning_rate + 0.5 * (
+            config.learning_rate - config.final_learning_rate
+        ) * (1 + math.cos(math.pi * epoch / epochs))
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
+        perm = torch.randperm(n, generator=gen)
+        sq, sqd, sqdd, stau = q[perm], qd[perm], qdd[perm], tau[perm]
+        total, count = 0.0, 0
+        model.train()
+        for i in range(0, n, config.batch_size):
+            sl = slice(i, i + config.batch_size)
+            optimizer.zero_grad(set_to_none=True)
+            loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
+            loss.backward()
+            optimizer.step()
+            size = min(config.batch_size, n - i)
+            total += float(loss.detach()) * size
+            count += size
+        train_loss = total / count
+        if val is not None:
+            with torch.no_grad():
+                val_loss = float(_loss_fn(model, phase["target"], False)(*val))
+        else:
+            val_loss = train_loss
+        if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+            _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir)
+        improved = val_loss < best_loss
+        if improved:
+            best_loss, best_epoch, bad = val_loss, epoch, 0
+            best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            bad += 1
+        record = {"phase": phase["name"], "phase_index": p_index, "epoch": epoch,
+                  "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "best": improved}
+        log.append(record)
+        if out_dir is not None:
+            _append_log(out_dir, record)
+        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}")
+        stop = bad >= config.patience
+        if out_dir is not None and ((epoch + 1) % config.checkpoint_every == 0):
+            _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config,
+                              p_index, epoch + 1, best_loss, best_epoch, bad)
+        if stop:
+            break
+    bar.close()
+    if best_weights is not None:
+        model.load_state_dict(best_weights)
+    if out_dir is not None:  # phase done: the next one starts from here
+        _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config,
+                          p_index + 1, 0, math.inf, -1, 0, fresh_optimizer=True)
+    return compile_seconds
+
+
+def _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir):
+    where = ""
+    if best_weights is not None:
+        model.load_state_dict(best_weights)
+        if out_dir is not None:
+            folder.save_model(model, out_dir, {"train": _train_dict(config),
+                                               "diverged_at_epoch": epoch})
+            where = f"; kept the last good weights (epoch {best_epoch}) in {out_dir}"
+    raise TrainingDiverged(
+        f"training diverged in phase {phase['name']!r} at epoch {epoch} (loss is NaN or inf)"
+        f"{where}; lower the learning rate (now {config.learning_rate:g}) or check the data"
+    )
+
+
+# -- checkpoints and log -------------------------------------------------------------------
+OPTIMIZER = folder.OPTIMIZER
+
+
+def _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config, phase,
+                      epoch, best_loss, best_epoch, bad, fresh_optimizer=False):
+    out_dir.mkdir(parents=True, exist_ok=True)
+    folder.atomic_write_bytes(out_dir / folder.CHECKPOINT,
+                              folder.tensors_to_bytes(model.state_dict()))
+    best = best_weights if best_weights is not None else model.state_dict()
+    folder.atomic_write_bytes(out_dir / folder.CHECKPOINT_BEST, folder.tensors_to_bytes(best))
+    opt_tensors, groups = {}, []
+    if not fresh_optimizer:
+        sd = optimizer.state_dict()
+        for idx, st in sd["state"].items():
+            for key, value in st.items():
+                opt_tensors[f"{idx}.{key}"] = torch.as_tensor(value)
+        groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]}
+                  for g in sd["param_groups"]]
+    folder.atomic_write_bytes(out_dir / OPTIMIZER, folder.tensors_to_bytes(opt_tensors)
+                              if opt_tensors else folder.tensors_to_bytes({}))
+    folder.write_json(out_dir / folder.STATE, {
+        "model": model_config.to_dict(), "train": _train_dict(config), "phase": phase,
+        "epoch": epoch, "best_loss": best_loss if math.isfinite(best_loss) else None,
+        "best_epoch": best_epoch, "bad": bad, "optimizer_groups": groups,
+    })
+
+
+def _read_checkpoint(out_dir: Path) -> dict[str, Any]:
+    if not (out_dir / folder.STATE).is_file():
+        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.STATE}")
+    state = folder.read_json(out_dir / folder.STATE, "checkpoint")
+    if state.get("best_loss") is None:
+        state["best_loss"] = math.inf
+    return state
+
+
+def _load_optimizer(optimizer, out_dir: Path) -> None:
+    state = folder.read_json(out_dir / folder.STATE, "checkpoint")
+    groups = state.get("optimizer_groups") or []
+    if not groups:
+        return
+    tensors = folder.read_tensors(out_dir / OPTIMIZER)
+    per_param: dict[int, dict[str, torch.Tensor]] = {}
+    for name, value in tensors.items():
+        idx, key = name.split(".", 1)
+        per_param.setdefault(int(idx), {})[key] = value
+    optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+
+
+def _append_log(out_dir: Path, record: dict[str, Any]) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / folder.LOG, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+        fh.flush()
+
+
+def _read_log(out_dir: Path, phase_index: int, epoch: int) -> list[dict[str, Any]]:
+    """Log lines before the checkpoint (later ones are rewritten on resume)."""
+    path = out_dir / folder.LOG
+    if not path.is_file():
+        return []
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            break  # a line cut by the kill
+        p = rec["phase_index"]
+        if p < phase_index or (p == phase_index and rec["epoch"] < epoch):
+            kept.append(rec)
+    folder.atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
+    return kept

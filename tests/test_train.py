@@ -1,0 +1,131 @@
+"""Training: model folder, repeatability, resume after a kill, divergence, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from penndyn import sim, train
+from penndyn.errors import DataError, PenndynError
+from penndyn.models import ModelConfig, ModelConfigError, predict
+from penndyn.train import _train as train_impl
+
+SMALL = dict(hidden=(16, 16))
+FAST = train.TrainConfig(epochs=6, static_epochs=4, batch_size=256, checkpoint_every=2)
+
+
+@pytest.fixture(scope="module")
+def small_data(friction_robot):
+    refs = sim.random_trajectories(friction_robot, 6, 6.0, "mixed", seed=11)
+    return sim.simulate(friction_robot, refs, 6.0, rate=50.0)
+
+
+def weights(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
+    out = tmp_path / "m"
+    result = train.train(small_data, ModelConfig("tspenn", 3, **SMALL), FAST, out=out)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.json", "metrics.json", "train_log.jsonl", "weights.safetensors"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    train_split = train.split_for_training(small_data, FAST)[0]
+    assert metrics["alpha"] == train.choose_alpha(train_split.tau_m)
+    assert metrics["alpha_source"].startswith("auto")
+    assert metrics["epochs_run"] == {"gravity": 4, "dynamics": 6}
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["phase"] for r in log] == ["gravity"] * 4 + ["dynamics"] * 6
+    loaded = train.load_model(out)
+    x = (small_data.q[:20], small_data.qd[:20], small_data.qdd[:20])
+    assert np.array_equal(predict(loaded, *x)["total"], predict(result.model, *x)["total"])
+    assert json.loads((out / "config.json").read_text())["model"]["alpha"] == metrics["alpha"]
+
+
+def test_two_step_training_freezes_gravity(small_data):
+    cfg = ModelConfig("tspenn", 3, **SMALL)
+    only_static = train.train(small_data, cfg, train.TrainConfig(
+        epochs=1, static_epochs=4, batch_size=256))
+    both = train.train(small_data, cfg, train.TrainConfig(
+        epochs=6, static_epochs=4, batch_size=256))
+    for (name, a), b in zip(only_static.model.gravity_net.state_dict().items(),
+                            both.model.gravity_net.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_seeded_training_repeats(small_data):
+    cfg = ModelConfig("penn", 3, **SMALL)
+    a = train.train(small_data, cfg, FAST)
+    b = train.train(small_data, cfg, FAST)
+    assert all(torch.equal(x, y) for x, y in zip(weights(a.model).values(),
+                                                  weights(b.model).values(), strict=True))
+
+
+def test_resume_after_a_kill_gives_the_same_model(small_data, tmp_path, monkeypatch):
+    cfg = ModelConfig("tspenn", 3, **SMALL)
+    whole = train.train(small_data, cfg, FAST, out=tmp_path / "whole")
+    real_append = train_impl._append_log
+
+    def killed(out_dir, record):
+        real_append(out_dir, record)
+        if record["phase"] == "dynamics" and record["epoch"] == 2:
+            raise KeyboardInterrupt  # after the checkpoint at epoch 2, mid-phase
+
+    monkeypatch.setattr(train_impl, "_append_log", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(small_data, cfg, FAST, out=tmp_path / "cut")
+    monkeypatch.setattr(train_impl, "_append_log", real_append)
+    with pytest.raises(PenndynError, match="unfinished run"):
+        train.train(small_data, cfg, FAST, out=tmp_path / "cut")
+    resumed = train.train(small_data, cfg, FAST, out=tmp_path / "cut", resume=True)
+    assert resumed.metrics["resumed"]
+    for x, y in zip(weights(whole.model).values(), weights(resumed.model).values(), strict=True):
+        assert torch.equal(x, y)
+    log = (tmp_path / "cut" / "train_log.jsonl").read_text().splitlines()
+    assert len(log) == 10  # no epoch logged twice
+
+
+def test_divergence_stops_with_a_clear_message(small_data, tmp_path, monkeypatch):
+    real = train_impl._loss_fn
+    calls = {"n": 0}
+
+    def poisoned(model, target, compiled):
+        fn = real(model, target, compiled)
+
+        def loss(*a):
+            calls["n"] += 1
+            value = fn(*a)
+            return value * float("nan") if calls["n"] > 12 else value
+        return loss
+
+    monkeypatch.setattr(train_impl, "_loss_fn", poisoned)
+    with pytest.raises(train.TrainingDiverged, match="diverged.*kept the last good weights"):
+        train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, out=tmp_path / "d")
+    kept = train.load_model(tmp_path / "d")
+    assert all(torch.all(torch.isfinite(p)) for p in kept.parameters())
+
+
+def test_bad_input(small_data, tmp_path):
+    with pytest.raises(DataError, match="has 3 joints but the model is configured for 5"):
+        train.train(small_data, ModelConfig("lnn", 5), FAST)
+    moving = small_data.select(~small_data.static_mask())
+    with pytest.raises(DataError, match=r"found 0.*Loosen"):
+        train.train(moving, ModelConfig("tspenn", 3, **SMALL), FAST)
+    out = tmp_path / "m"
+    train.train(small_data, ModelConfig("lnn", 3, **SMALL), train.TrainConfig(epochs=1), out=out)
+    (out / "weights.safetensors").write_bytes(b"garbage")
+    with pytest.raises(ModelConfigError, match="corrupt"):
+        train.load_model(out)
+    config = json.loads((out / "config.json").read_text())
+    config["model"]["hidden"] = [8, 8]
+    (out / "config.json").write_text(json.dumps(config))
+    train.train(small_data, ModelConfig("lnn", 3, **SMALL), train.TrainConfig(epochs=1),
+                out=tmp_path / "m2")
+    (tmp_path / "m2" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ModelConfigError, match="has shape"):
+        train.load_model(tmp_path / "m2")
+    with pytest.raises(ModelConfigError, match="not found"):
+        train.load_model(tmp_path / "nothing")
