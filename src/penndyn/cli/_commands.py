@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the main job: simulate, train TS-PENN, evaluate, report")
     p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
-    p.add_argument("--trajectories", type=int, default=12)
+    p.add_argument("--trajectories", type=int, default=16)
     p.add_argument("--rate", type=float, default=100.0, help="sample rate (Hz)")
     p.add_argument("--epochs", type=int, default=150, help="training epochs per step")
     p.add_argument("--eval-seconds", type=float, default=20.0, help="unseen motion (s)")

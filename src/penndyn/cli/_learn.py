@@ -65,6 +65,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)
@@ -171,9 +172,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         for name in names or []:
             if name not in robots.TABLE1_MAGNITUDES:
                 raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
-        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=_progress())
+        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=_progress(),
+                                   threads=args.threads)
     else:
-        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=_progress())
+        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=_progress(),
+                                 threads=args.threads)
     print((out / f"{args.what}.md").read_text())
     print(f"written to {out}")
     _write_json(args.json, payload)
@@ -193,7 +196,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     say = lambda text: print(f"penndyn run: {text}", flush=True)  # noqa: E731
     say(f"simulating {args.trajectories} x {args.seconds:g} s of {robot.name} at "
         f"{args.rate:g} Hz")
-    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed)
+    # Random-walk via points with short holds: many static poses for TS-PENN's step 1.
+    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed,
+                                   hold=0.4, move=0.5, step=0.5)
     data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
                         progress=_progress())
     data.save(out / "data.npz")

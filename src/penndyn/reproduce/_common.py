@@ -24,11 +24,14 @@ class Budget:
     epochs: int
     static_epochs: int
     eval_seconds: float
+    #: Via points as a random walk with short holds (many static poses), or None for
+    #: the default via points (uniform poses, 1 s holds, 1.5 s moves).
+    static_poses: bool = False
 
     @staticmethod
-    def full() -> Budget:
-        return Budget(trajectories=16, seconds=25.0, rate=100.0, epochs=300, static_epochs=200,
-                      eval_seconds=50.0)
+    def full(trajectories: int = 16, static_poses: bool = False) -> Budget:
+        return Budget(trajectories=trajectories, seconds=25.0, rate=100.0, epochs=300,
+                      static_epochs=300, eval_seconds=50.0, static_poses=static_poses)
 
     @staticmethod
     def quick() -> Budget:
@@ -36,10 +39,17 @@ class Budget:
                       eval_seconds=5.0)
 
 
+#: Random-walk via points: 0.4 s holds, 0.5 s moves, steps of at most 0.5 rad: about
+#: 28 static poses per 25 s trajectory.
+STATIC_POSE_VIA = {"hold": 0.4, "move": 0.5, "step": 0.5}
+
+
 def training_data(name: str, budget: Budget, seed: int = 0) -> Dataset:
-    """Simulated training data for a robot: mixed sinusoids and via points."""
+    """Simulated training data for a robot: alternating via points and sinusoids."""
     robot = robots.load(name)
-    refs = sim.random_trajectories(robot, budget.trajectories, budget.seconds, "mixed", seed)
+    via = STATIC_POSE_VIA if budget.static_poses else {}
+    refs = sim.random_trajectories(robot, budget.trajectories, budget.seconds, "mixed", seed,
+                                   **via)
     return sim.simulate(robot, refs, budget.seconds, budget.rate, seed=seed)
 
 

@@ -10,6 +10,7 @@ joint-2 waveforms of g and f.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,15 @@ CONFIGS = {
     "TS-PENN": ModelConfig("tspenn", 3, (64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),
                            friction_hidden=(32, 32, 32)),
 }
+#: TS-PENN as penndyn trains it: the paper's two steps, then a joint refinement.
+REFINE_EPOCHS = 100
+#: The entries: name -> (configuration, refinement epochs).
+ENTRIES = {
+    "LNN": ("LNN", 0),
+    "PENN": ("PENN", 0),
+    "TS-PENN (two steps)": ("TS-PENN", 0),
+    "TS-PENN": ("TS-PENN", REFINE_EPOCHS),
+}
 TERMS = ("tau_m", "H_qdd", "c", "g", "f")
 REDUCTION_TARGET = 95.0  # % below PENN for g and f
 TAU_FACTOR = 2.0  # TS-PENN's tau_m MAE within twice PENN's
@@ -40,30 +50,28 @@ def evaluation_data(seconds: float, rate: float = 100.0, seed: int = 777):
     return sim.simulate(robot, ref, seconds, rate, seed=seed)
 
 
-def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0,
-                   progress: bool = False) -> dict[str, Any]:
+def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
+                   threads: int = 2) -> dict[str, Any]:
     """Run the Fig. 5 reproduction; writes fig5.{md,csv,json} and fig5.png to ``out``."""
-    budget = Budget.quick() if quick else Budget.full()
+    # g is learnt from static samples alone, so it needs many distinct poses at rest:
+    # 20 random-walk via-point trajectories give about 560.
+    budget = Budget.quick() if quick else Budget.full(trajectories=40, static_poses=True)
     started = time.perf_counter()
     data = training_data(ROBOT, budget, seed)
     test = evaluation_data(budget.eval_seconds)
     config = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
-                         min_static=10 if quick else 100)
+                         min_static=10 if quick else 100, threads=threads)
     models, results = {}, {}
-    for name, model_config in tqdm(CONFIGS.items(), desc="fig5", disable=not progress):
-        result = train(data, model_config, config, alpha="auto")
+    for name, (config_name, refine) in tqdm(ENTRIES.items(), desc="fig5", disable=not progress):
+        refine = min(refine, budget.epochs)
+        result = train(data, CONFIGS[config_name], replace(config, refine_epochs=refine),
+                       alpha="auto")
         models[name] = result.model
         results[name] = {**evaluate(result.model, test), "alpha": result.metrics["alpha"],
-                         "train_seconds": result.metrics["train_seconds"]}
-    penn, ts = results["PENN"]["mae"], results["TS-PENN"]["mae"]
-    reduction = {t: 100.0 * (1 - ts[t] / penn[t]) if penn[t] > 0 else 0.0 for t in ("g", "f")}
-    verdict = {
-        "g_reduction_percent": reduction["g"],
-        "f_reduction_percent": reduction["f"],
-        "tau_m_ratio_ts_over_penn": ts["tau_m"] / penn["tau_m"],
-        "meets_g_f": min(reduction.values()) >= REDUCTION_TARGET,
-        "meets_tau_m": ts["tau_m"] <= TAU_FACTOR * penn["tau_m"],
-    }
+                         "train_seconds": result.metrics["train_seconds"],
+                         "epochs_run": result.metrics["epochs_run"]}
+    verdict = {name: _verdict(results["PENN"]["mae"], results[name]["mae"])
+               for name in ("TS-PENN", "TS-PENN (two steps)")}
     payload = {"quick": quick, "robot": ROBOT, "budget": budget.__dict__, "seed": seed,
                "evaluation_seconds": budget.eval_seconds, "results": results,
                "verdict": verdict, "wall_seconds": time.perf_counter() - started}
@@ -72,6 +80,17 @@ def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0,
     write_outputs(out, "fig5", payload, rows, _markdown(results, verdict, quick))
     _plot(out / "fig5.png", models, test)
     return payload
+
+
+def _verdict(penn: dict[str, float], ts: dict[str, float]) -> dict[str, Any]:
+    reduction = {t: 100.0 * (1 - ts[t] / penn[t]) if penn[t] > 0 else 0.0 for t in ("g", "f")}
+    return {
+        "g_reduction_percent": reduction["g"],
+        "f_reduction_percent": reduction["f"],
+        "tau_m_ratio_ts_over_penn": ts["tau_m"] / penn["tau_m"],
+        "meets_g_f": min(reduction.values()) >= REDUCTION_TARGET,
+        "meets_tau_m": ts["tau_m"] <= TAU_FACTOR * penn["tau_m"],
+    }
 
 
 def _markdown(results, verdict, quick) -> str:
@@ -87,13 +106,20 @@ def _markdown(results, verdict, quick) -> str:
     for name, r in results.items():
         lines.append(f"| {name} | " + " | ".join(f"{r['mae'][t]:.4f}" for t in TERMS) + " |")
     ok = lambda b: "meets" if b else "MISSES"  # noqa: E731
+    lines.append("")
+    for name, v in verdict.items():
+        lines.append(
+            f"{name} vs PENN: g MAE {v['g_reduction_percent']:.1f} % lower, f MAE "
+            f"{v['f_reduction_percent']:.1f} % lower (target >= {REDUCTION_TARGET:g} %: "
+            f"{ok(v['meets_g_f'])}); tau_m MAE ratio {v['tau_m_ratio_ts_over_penn']:.2f} "
+            f"(target <= {TAU_FACTOR:g}: {ok(v['meets_tau_m'])})."
+        )
     lines += [
         "",
-        f"TS-PENN vs PENN: g MAE {verdict['g_reduction_percent']:.1f} % lower, f MAE "
-        f"{verdict['f_reduction_percent']:.1f} % lower (target >= {REDUCTION_TARGET:g} %: "
-        f"{ok(verdict['meets_g_f'])}); tau_m MAE ratio "
-        f"{verdict['tau_m_ratio_ts_over_penn']:.2f} (target <= {TAU_FACTOR:g}: "
-        f"{ok(verdict['meets_tau_m'])}). The paper reports about 99 % lower.",
+        "TS-PENN (two steps) is the paper's procedure: g from the static samples, then H and f "
+        f"with g frozen. TS-PENN adds {REFINE_EPOCHS} epochs in which all three networks are "
+        "refined together at a lower learning rate. The paper reports about 99 % lower g and f "
+        "errors.",
         "",
         "![Fig. 5](fig5.png)",
         "",
@@ -108,7 +134,7 @@ def _plot(path: Path, models, test) -> None:
     j = 1  # joint 2
     axes[0].plot(t, test.g[:, j], "k", lw=2, label="ground truth")
     axes[1].plot(t, test.tau_f[:, j], "k", lw=2, label="ground truth")
-    styles = {"LNN": ":", "PENN": "--", "TS-PENN": "-"}
+    styles = {"LNN": ":", "PENN": "--", "TS-PENN (two steps)": "-.", "TS-PENN": "-"}
     for name, model in models.items():
         pred = predictions(model, test)
         axes[0].plot(t, pred["g"][:, j], styles[name], lw=1.2, label=name)

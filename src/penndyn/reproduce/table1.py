@@ -32,11 +32,12 @@ FIG3_ALPHAS = (1.0, 10.0, 1000.0)
 def reproduce_table1(
     out: Path, quick: bool = False, robot_names: list[str] | None = None,
     alphas: tuple[float, ...] = ALPHA_CANDIDATES, seed: int = 0, progress: bool = False,
+    threads: int = 2,
 ) -> dict[str, Any]:
     """Run the Table I reproduction, write table1.{md,csv,json} and fig3.png to ``out``."""
     budget = Budget.quick() if quick else Budget.full()
     names = robot_names or list(robots.TABLE1_MAGNITUDES)
-    config = TrainConfig(epochs=budget.epochs, seed=seed)
+    config = TrainConfig(epochs=budget.epochs, seed=seed, threads=threads)
     rows, fig3_models, started = [], {}, time.perf_counter()
     jobs = len(names) * (2 + len(alphas))
     bar = tqdm(total=jobs, desc="table1", unit="model", disable=not progress)
@@ -51,7 +52,7 @@ def reproduce_table1(
         for alpha in alphas:
             result = train(data, ModelConfig("penn", 3), config, alpha=alpha)
             sweep[alpha] = result.metrics["test_error_percent"]
-            if name == "robot-a" and alpha in FIG3_ALPHAS:
+            if name == "robot-a" and alpha in FIG3_ALPHAS:  # Fig. 3 uses these
                 fig3_models[alpha] = result.model
             bar.update()
         best_alpha = min(sweep, key=sweep.get)
@@ -66,12 +67,24 @@ def reproduce_table1(
             "error_alpha_best_percent": sweep[best_alpha],
             "sweep": {str(a): e for a, e in sweep.items()},
         })
-        if name == "robot-a":
-            test = split_for_training(data, config)[2]
+        if fig3_models and name == "robot-a":
+            _fig3(out / "fig3.png", fig3_models, split_for_training(data, config)[2])
+        payload = _payload(rows, budget, seed, quick, alphas, started, len(names))
+        # Written after every robot, so that a long run shows its progress and a kill
+        # loses at most the robot in hand.
+        flat = [{k: v for k, v in r.items() if k != "sweep"} for r in rows]
+        write_outputs(out, "table1", payload, flat,
+                      _markdown(rows, payload["verdict"], quick, alphas))
     bar.close()
+    return payload
+
+
+def _payload(rows, budget, seed, quick, alphas, started, total) -> dict[str, Any]:
     worst_auto = max(r["error_alpha_auto_percent"] for r in rows)
     worst_best = max(r["error_alpha_best_percent"] for r in rows)
     verdict = {
+        "robots_done": len(rows),
+        "robots_total": total,
         "target_percent": TARGET,
         "aim_percent": AIM,
         "auto_meets_target": worst_auto <= TARGET,
@@ -80,16 +93,10 @@ def reproduce_table1(
         "worst_error_alpha_auto_percent": worst_auto,
         "worst_error_alpha_best_percent": worst_best,
     }
-    payload = {"quick": quick, "budget": budget.__dict__, "seed": seed, "rows": rows,
-               "verdict": verdict, "paper": {"error_percent": PAPER_ERROR,
-                                             "error_alpha_range_percent": PAPER_ERROR_ALPHA},
-               "wall_seconds": time.perf_counter() - started}
-    flat = [{k: v for k, v in r.items() if k != "sweep"} for r in rows]
-    write_outputs(out, "table1", payload, flat, _markdown(rows, verdict, quick, alphas))
-    if fig3_models:
-        _fig3(out / "fig3.png", fig3_models, test)
-        payload["fig3"] = str(out / "fig3.png")
-    return payload
+    return {"quick": quick, "budget": budget.__dict__, "seed": seed, "alphas": list(alphas),
+            "rows": rows, "verdict": verdict,
+            "paper": {"error_percent": PAPER_ERROR, "error_alpha_range_percent": PAPER_ERROR_ALPHA},
+            "wall_seconds": time.perf_counter() - started}
 
 
 def _markdown(rows, verdict, quick, alphas) -> str:
@@ -113,6 +120,7 @@ def _markdown(rows, verdict, quick, alphas) -> str:
     status = lambda ok: "meets" if ok else "MISSES"  # noqa: E731
     lines += [
         "",
+        f"Robots done: {verdict['robots_done']} of {verdict['robots_total']}. "
         f"Target Error_alpha <= {TARGET} % on every robot: auto alpha "
         f"{status(verdict['auto_meets_target'])} (worst "
         f"{verdict['worst_error_alpha_auto_percent']:.3f} %), best alpha "

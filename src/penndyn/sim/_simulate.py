@@ -69,10 +69,21 @@ def rigid_body_model(robot: Robot) -> InverseDynamics:
 
 
 def random_trajectories(
-    robot: Robot, count: int, seconds: float, kind: str = "mixed", seed: int = 0
+    robot: Robot,
+    count: int,
+    seconds: float,
+    kind: str = "mixed",
+    seed: int = 0,
+    hold: float = 1.0,
+    move: float = 1.5,
+    step: float | None = None,
 ) -> list[Trajectory]:
     """``count`` random references: ``sinusoid``, ``via`` (via points with holds), or
-    ``mixed`` (alternating, starting with via points so that static samples exist)."""
+    ``mixed`` (alternating, starting with via points so that static samples exist).
+
+    ``hold``, ``move`` (s) and ``step`` (rad) shape the via points (see
+    ``ViaPointTrajectory.random``).
+    """
     if kind not in ("sinusoid", "via", "mixed"):
         raise SimulationError(f"unknown trajectory kind {kind!r}; use sinusoid, via or mixed")
     if count < 1:
@@ -82,7 +93,7 @@ def random_trajectories(
     for i in range(count):
         use_via = kind == "via" or (kind == "mixed" and i % 2 == 0)
         if use_via:
-            out.append(ViaPointTrajectory.random(robot, rng, seconds))
+            out.append(ViaPointTrajectory.random(robot, rng, seconds, hold, move, step=step))
         else:
             out.append(SinusoidTrajectory.random(robot, rng))
     return out

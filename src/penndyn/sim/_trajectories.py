@@ -109,10 +109,28 @@ class ViaPointTrajectory:
         hold: float = 1.0,
         move: float = 1.5,
         fill: float = 0.8,
+        step: float | None = None,
     ) -> ViaPointTrajectory:
-        """Random poses within ``fill`` of the joint ranges, enough to cover ``seconds``."""
+        """Random poses within ``fill`` of the joint ranges, enough to cover ``seconds``.
+
+        With ``step`` (rad) the poses are a random walk: each joint moves by at most
+        ``step`` from one pose to the next (reflected at the bounds), which allows short
+        moves and so many static poses per second; otherwise every pose is drawn
+        uniformly.
+        """
         lo, hi = robot.lower_limits, robot.upper_limits
         mid, half = (lo + hi) / 2, (hi - lo) / 2
+        low, high = mid - fill * half, mid + fill * half
         count = int(np.ceil(seconds / (hold + move))) + 1
-        poses = mid + fill * half * rng.uniform(-1, 1, (count, robot.dof))
+        if step is None:
+            poses = rng.uniform(low, high, (count, robot.dof))
+        else:
+            if step <= 0:
+                raise SimulationError(f"step must be > 0 rad, got {step}")
+            poses = np.empty((count, robot.dof))
+            poses[0] = rng.uniform(low, high)
+            for k in range(1, count):
+                nxt = poses[k - 1] + rng.uniform(-step, step, robot.dof)
+                nxt = np.where(nxt > high, 2 * high - nxt, nxt)
+                poses[k] = np.clip(np.where(nxt < low, 2 * low - nxt, nxt), low, high)
         return ViaPointTrajectory(poses, hold, move)

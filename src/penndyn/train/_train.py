@@ -37,7 +37,11 @@ class TrainConfig:
     without a better validation loss. The learning rate decays from ``learning_rate``
     to ``final_learning_rate`` along a cosine over ``epochs``. TS-PENN first fits g on
     the static samples (|qd| <= speed_tol rad/s and |qdd| <= accel_tol rad/s^2; at
-    least ``min_static`` of them) for ``static_epochs``.
+    least ``min_static`` of them) for ``static_epochs``, then L and f with g frozen for
+    ``epochs``; ``refine_epochs`` > 0 adds a third step that trains all three networks
+    together on all samples, from ``refine_learning_rate`` down, to remove the error g
+    keeps from the static poses alone (the g/f offset is not identifiable from motion, so
+    a gentle joint step keeps the separation of step 1). 0 is the paper's two steps.
     """
 
     epochs: int = 300
@@ -47,6 +51,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     patience: int = 60
     static_epochs: int = 300
+    refine_epochs: int = 0
+    refine_learning_rate: float = 3e-4
     speed_tol: float = 1e-3
     accel_tol: float = 1e-2
     min_static: int = 100
@@ -58,8 +64,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", tuple(float(v) for v in self.split))
-        if self.epochs < 1 or self.batch_size < 1 or self.static_epochs < 0:
-            raise PenndynError("epochs and batch_size must be >= 1, static_epochs >= 0")
+        if (self.epochs < 1 or self.batch_size < 1 or self.static_epochs < 0
+                or self.refine_epochs < 0):
+            raise PenndynError(
+                "epochs and batch_size must be >= 1, static_epochs and refine_epochs >= 0"
+            )
         if not (self.learning_rate > 0 and self.final_learning_rate > 0):
             raise PenndynError("learning rates must be > 0")
 
@@ -186,6 +195,9 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str
         {"name": "dynamics",
          "params": [*model.mass_net.parameters(), *model.friction_net.parameters()],
          "train": train_set, "val": val_set, "epochs": config.epochs, "target": "torque"},
+        {"name": "refine", "params": list(model.parameters()), "train": train_set,
+         "val": val_set, "epochs": config.refine_epochs, "target": "torque",
+         "learning_rate": config.refine_learning_rate},
     ]
 
 
@@ -226,7 +238,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         "train_seconds": train_seconds,
         "compile_seconds": compile_seconds,
         "epochs_run": {ph["name"]: sum(1 for r in log if r["phase"] == ph["name"])
-                       for ph in phases},
+                       for ph in phases if ph["epochs"] > 0},
         "resumed": resumed,
     }
     if out_dir is not None:
@@ -269,9 +281,9 @@ def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
 def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir, log,
                progress, model_config) -> float:
     dtype = next(model.parameters()).dtype
-    if phase["name"] == "dynamics":  # TS-PENN step 2: g stays as step 1 left it
+    if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
         for p in model.gravity_net.parameters():
-            p.requires_grad_(False)
+            p.requires_grad_(phase["name"] != "dynamics")
     q, qd, qdd, tau = _tensors(phase["train"], dtype)
     tau = tau * alpha
     val = None
@@ -279,8 +291,10 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
         vq, vqd, vqdd, vtau = _tensors(phase["val"], dtype)
         val = (vq, vqd, vqdd, vtau * alpha)
     params = phase["params"]
-    optimizer = torch.optim.Adam(params, lr=config.learning_rate,
-                                 weight_decay=config.weight_decay, fused=True)
+    lr_start = phase.get("learning_rate", config.learning_rate)
+    lr_end = min(config.final_learning_rate, lr_start)
+    optimizer = torch.optim.Adam(params, lr=lr_start, weight_decay=config.weight_decay,
+                                 fused=True)
     epochs = phase["epochs"]
     best_loss, best_epoch, bad = math.inf, -1, 0
     best_weights = None
@@ -301,9 +315,7 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
     bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase['name']})",
                disable=not progress, leave=False, unit="epoch")
     for epoch in bar:
-        lr = config.final_learning_rate + 0.5 * (
-            config.learning_rate - config.final_learning_rate
-        ) * (1 + math.cos(math.pi * epoch / epochs))
+        lr = lr_end + 0.5 * (lr_start - lr_end) * (1 + math.cos(math.pi * epoch / epochs))
         for group in optimizer.param_groups:
             group["lr"] = lr
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
