@@ -129,3 +129,16 @@ def test_bad_input(small_data, tmp_path):
         train.load_model(tmp_path / "m2")
     with pytest.raises(ModelConfigError, match="not found"):
         train.load_model(tmp_path / "nothing")
+
+
+def test_refinement_trains_all_networks_after_the_two_steps(small_data, tmp_path):
+    cfg = ModelConfig("tspenn", 3, **SMALL)
+    two = train.train(small_data, cfg, FAST)
+    three = train.train(small_data, cfg, train.TrainConfig(
+        epochs=6, static_epochs=4, batch_size=256, refine_epochs=3), out=tmp_path / "r")
+    assert three.metrics["epochs_run"] == {"gravity": 4, "dynamics": 6, "refine": 3}
+    assert [r["phase"] for r in three.log][-3:] == ["refine"] * 3
+    changed = [not torch.equal(a, b) for a, b in zip(
+        two.model.gravity_net.state_dict().values(),
+        three.model.gravity_net.state_dict().values(), strict=True)]
+    assert any(changed)  # g is no longer frozen in the third step
