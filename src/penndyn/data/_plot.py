@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
 import numpy as np
 
-from penndyn._io import atomic_write_bytes
+from penndyn._plotting import pyplot, save_png
 from penndyn.data._dataset import Dataset
 
 
@@ -17,10 +16,7 @@ def plot_dataset(
 ) -> Path:
     """Save a PNG of one trajectory (the first by default): q, tau_m and, when known,
     g and tau_f per joint against time."""
-    import matplotlib  # noqa: PLC0415 (heavy; only needed here)
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    plt = pyplot()
 
     tid = int(data.trajectory_ids[0] if trajectory is None else trajectory)
     mask = data.trajectory == tid
@@ -43,9 +39,4 @@ def plot_dataset(
     robot = data.metadata.get("robot", "data set")
     fig.suptitle(f"{robot}: trajectory {tid}")
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    target = Path(path)
-    atomic_write_bytes(target, buffer.getvalue())
-    return target
+    return save_png(fig, path, dpi=110)

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 
-from penndyn._io import atomic_write_bytes
+from penndyn._plotting import pyplot, save_png
 from penndyn.data import Dataset
 from penndyn.models import LagrangianModel
 
@@ -16,10 +15,7 @@ def plot_latents(
 ) -> Path:
     """PNG of tau_m, g and f per joint (model dashed, truth solid) over the first
     ``seconds`` of the first trajectory of ``data``."""
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    plt = pyplot()
 
     from penndyn.eval import predictions  # noqa: PLC0415
 
@@ -48,12 +44,7 @@ def plot_latents(
     axes[0, 0].legend(fontsize="small")
     fig.suptitle(f"{model.config.kind} (alpha {model.config.alpha:g}) against ground truth")
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
-    target = Path(path)
-    atomic_write_bytes(target, buffer.getvalue())
-    return target
+    return save_png(fig, path, dpi=100)
 
 
 __all__ = ["plot_latents"]

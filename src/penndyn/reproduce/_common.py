@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from penndyn import robots, sim
-from penndyn._io import atomic_write_bytes, atomic_write_text
+from penndyn._io import atomic_write_text
 from penndyn.data import Dataset
 
 
@@ -65,22 +65,3 @@ def write_outputs(out: Path, stem: str, payload: dict[str, Any], rows: list[dict
         writer.writerows(rows)
     atomic_write_text(out / f"{stem}.csv", buffer.getvalue())
     atomic_write_text(out / f"{stem}.md", markdown)
-
-
-def save_figure(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
-    return path
-
-
-def pyplot():
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    return plt

@@ -17,9 +17,10 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from penndyn import robots, sim
+from penndyn._plotting import pyplot, save_png
 from penndyn.eval import evaluate, predictions
 from penndyn.models import ModelConfig
-from penndyn.reproduce._common import Budget, pyplot, save_figure, training_data, write_outputs
+from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, train
 
 ROBOT = "robot-friction"
@@ -147,4 +148,4 @@ def _plot(path: Path, models, test) -> None:
         ax.legend(fontsize="small", ncol=4)
     fig.suptitle("Fig. 5b, c: estimated gravity and friction of joint 2")
     fig.tight_layout()
-    save_figure(fig, path)
+    save_png(fig, path)

@@ -16,9 +16,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from penndyn import robots
+from penndyn._plotting import pyplot, save_png
 from penndyn.eval import predictions
 from penndyn.models import ModelConfig
-from penndyn.reproduce._common import Budget, pyplot, save_figure, training_data, write_outputs
+from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, split_for_training, train
 
 ALPHA_CANDIDATES = (0.1, 1.0, 10.0, 100.0, 400.0, 1000.0, 10000.0)
@@ -158,4 +159,4 @@ def _fig3(path: Path, models: dict[float, Any], test) -> None:
     axes[0, 0].legend(fontsize="small")
     fig.suptitle("Fig. 3: robot-a, estimated vs true torque on a test trajectory")
     fig.tight_layout()
-    save_figure(fig, path)
+    save_png(fig, path)
