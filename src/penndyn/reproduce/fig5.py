@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 
 from penndyn import robots, sim
 from penndyn._plotting import pyplot, save_png
+from penndyn.control import compare_tracking
 from penndyn.eval import evaluate, predictions
 from penndyn.models import ModelConfig
 from penndyn.reproduce._common import Budget, training_data, write_outputs
@@ -65,20 +66,24 @@ def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool
     models, results = {}, {}
     for name, (config_name, refine) in tqdm(ENTRIES.items(), desc="fig5", disable=not progress):
         refine = min(refine, budget.epochs)
+        slug = name.lower().replace(" ", "-").replace("(", "").replace(")", "")
         result = train(data, CONFIGS[config_name], replace(config, refine_epochs=refine),
-                       alpha="auto")
+                       out=out / "models" / slug, alpha="auto")
         models[name] = result.model
         results[name] = {**evaluate(result.model, test), "alpha": result.metrics["alpha"],
                          "train_seconds": result.metrics["train_seconds"],
                          "epochs_run": result.metrics["epochs_run"]}
     verdict = {name: _verdict(results["PENN"]["mae"], results[name]["mae"])
                for name in ("TS-PENN", "TS-PENN (two steps)")}
+    # Fig. 1: each model as the controller's dynamics on an unseen reference.
+    tracking = compare_tracking(robots.load(ROBOT), models, seconds=budget.eval_seconds)
     payload = {"quick": quick, "robot": ROBOT, "budget": budget.__dict__, "seed": seed,
                "evaluation_seconds": budget.eval_seconds, "results": results,
-               "verdict": verdict, "wall_seconds": time.perf_counter() - started}
+               "verdict": verdict, "tracking": tracking,
+               "wall_seconds": time.perf_counter() - started}
     rows = [{"model": n, **{f"mae_{t}": r["mae"][t] for t in TERMS}, "alpha": r["alpha"]}
             for n, r in results.items()]
-    write_outputs(out, "fig5", payload, rows, _markdown(results, verdict, quick))
+    write_outputs(out, "fig5", payload, rows, _markdown(results, verdict, tracking, quick))
     _plot(out / "fig5.png", models, test)
     return payload
 
@@ -94,7 +99,7 @@ def _verdict(penn: dict[str, float], ts: dict[str, float]) -> dict[str, Any]:
     }
 
 
-def _markdown(results, verdict, quick) -> str:
+def _markdown(results, verdict, tracking, quick) -> str:
     lines = [
         "# Fig. 5: latent-term extraction on robot-friction" + (" (quick mode)" if quick else ""),
         "",
@@ -123,6 +128,16 @@ def _markdown(results, verdict, quick) -> str:
         "errors.",
         "",
         "![Fig. 5](fig5.png)",
+        "",
+        f"## Closed-loop tracking (Fig. 1), {tracking['seconds']:g} s of an unseen reference",
+        "",
+        "| controller dynamics | tracking RMS error (rad) | one controller step (us) |",
+        "|---|---|---|",
+        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} |"
+          for k, v in tracking["results"].items()],
+        "",
+        "The trained models are in models/ (`penndyn control models/ts-penn --robot "
+        f"{ROBOT}`).",
         "",
     ]
     return "\n".join(lines)
