@@ -39,9 +39,11 @@ class TrainConfig:
     the static samples (|qd| <= speed_tol rad/s and |qdd| <= accel_tol rad/s^2; at
     least ``min_static`` of them) for ``static_epochs``, then L and f with g frozen for
     ``epochs``; ``refine_epochs`` > 0 adds a third step that trains all three networks
-    together on all samples, from ``refine_learning_rate`` down, to remove the error g
-    keeps from the static poses alone (the g/f offset is not identifiable from motion, so
-    a gentle joint step keeps the separation of step 1). 0 is the paper's two steps.
+    together on all samples, from ``refine_learning_rate`` down, with step 1's loss on
+    the static samples kept beside the torque loss: motion data alone cannot tell a
+    constant offset between g and f, the static samples pin it, and the dynamic data
+    remove the error g keeps from a limited set of static poses. 0 is the paper's two
+    steps.
     """
 
     epochs: int = 300
@@ -197,7 +199,7 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str
          "train": train_set, "val": val_set, "epochs": config.epochs, "target": "torque"},
         {"name": "refine", "params": list(model.parameters()), "train": train_set,
          "val": val_set, "epochs": config.refine_epochs, "target": "torque",
-         "learning_rate": config.refine_learning_rate},
+         "learning_rate": config.refine_learning_rate, "anchor": train_set.select(static)},
     ]
 
 
@@ -311,6 +313,10 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
         loss_fn(q[:n_warm], qd[:n_warm], qdd[:n_warm], tau[:n_warm]).backward()
         optimizer.zero_grad(set_to_none=True)
         compile_seconds = time.perf_counter() - t0
+    anchor = None
+    if phase.get("anchor") is not None:  # step 1's loss on the static samples stays on
+        aq, _, _, atau = _tensors(phase["anchor"], dtype)
+        anchor = (aq, atau * alpha, _loss_fn(model, "gravity", False))
     n = q.shape[0]
     bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase['name']})",
                disable=not progress, leave=False, unit="epoch")
@@ -327,6 +333,9 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
             sl = slice(i, i + config.batch_size)
             optimizer.zero_grad(set_to_none=True)
             loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
+            if anchor is not None:
+                pick = torch.randint(0, anchor[0].shape[0], (config.batch_size,), generator=gen)
+                loss = loss + anchor[2](anchor[0][pick], None, None, anchor[1][pick])
             loss.backward()
             optimizer.step()
             size = min(config.batch_size, n - i)
