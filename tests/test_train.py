@@ -14,7 +14,8 @@ from penndyn.models import ModelConfig, ModelConfigError, predict
 from penndyn.train import _train as train_impl
 
 SMALL = dict(hidden=(16, 16))
-FAST = train.TrainConfig(epochs=6, static_epochs=4, batch_size=256, checkpoint_every=2)
+FAST = train.TrainConfig(epochs=6, static_epochs=4, refine_epochs=0, batch_size=256,
+                         checkpoint_every=2)
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +49,9 @@ def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
 def test_two_step_training_freezes_gravity(small_data):
     cfg = ModelConfig("tspenn", 3, **SMALL)
     only_static = train.train(small_data, cfg, train.TrainConfig(
-        epochs=1, static_epochs=4, batch_size=256))
+        epochs=1, static_epochs=4, refine_epochs=0, batch_size=256))
     both = train.train(small_data, cfg, train.TrainConfig(
-        epochs=6, static_epochs=4, batch_size=256))
+        epochs=6, static_epochs=4, refine_epochs=0, batch_size=256))
     for (name, a), b in zip(only_static.model.gravity_net.state_dict().items(),
                             both.model.gravity_net.state_dict().values(), strict=True):
         assert torch.equal(a, b), name

@@ -29,6 +29,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
     p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
     p.add_argument("--static-epochs", type=int, default=train.TrainConfig.static_epochs)
+    p.add_argument("--refine-epochs", type=int, default=train.TrainConfig.refine_epochs,
+                   help="tspenn: epochs of joint refinement after the two steps (0: the "
+                   "paper's two steps only)")
     p.add_argument("--batch-size", type=int, default=train.TrainConfig.batch_size)
     p.add_argument("--lr", type=float, default=train.TrainConfig.learning_rate)
     p.add_argument("--patience", type=int, default=train.TrainConfig.patience)
@@ -111,7 +114,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         friction_hidden=_widths(args.friction_hidden), activation=args.activation,
     )
     tc = train.TrainConfig(
-        epochs=args.epochs, static_epochs=args.static_epochs, batch_size=args.batch_size,
+        epochs=args.epochs, static_epochs=args.static_epochs,
+        refine_epochs=args.refine_epochs, batch_size=args.batch_size,
         learning_rate=args.lr, patience=args.patience, speed_tol=args.speed_tol,
         accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
     )
@@ -206,7 +210,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = data.summary()
     say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
         f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({args.epochs} epochs)")
-    tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs, seed=args.seed)
+    tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs,
+                           refine_epochs=max(1, args.epochs // 2), seed=args.seed)
     model_dir = out / "model"
     if model_dir.exists():
         shutil.rmtree(model_dir)

@@ -123,9 +123,10 @@ def _markdown(results, verdict, tracking, quick) -> str:
     lines += [
         "",
         "TS-PENN (two steps) is the paper's procedure: g from the static samples, then H and f "
-        f"with g frozen. TS-PENN adds {REFINE_EPOCHS} epochs in which all three networks are "
-        "refined together at a lower learning rate. The paper reports about 99 % lower g and f "
-        "errors.",
+        f"with g frozen. TS-PENN (penndyn's default) adds {REFINE_EPOCHS} epochs in which all "
+        "three networks are refined together at a lower learning rate, with step 1's loss on "
+        "the static samples kept beside the torque loss. The paper reports about 99 % lower g "
+        "and f errors.",
         "",
         "![Fig. 5](fig5.png)",
         "",
@@ -144,23 +145,28 @@ def _markdown(results, verdict, tracking, quick) -> str:
 
 
 def _plot(path: Path, models, test) -> None:
+    """Joint 2's g and f against the ground truth, and each model's error in them."""
     plt = pyplot()
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    fig, axes = plt.subplots(2, 2, figsize=(14, 6.5), sharex=True)
     t = test.t
     j = 1  # joint 2
-    axes[0].plot(t, test.g[:, j], "k", lw=2, label="ground truth")
-    axes[1].plot(t, test.tau_f[:, j], "k", lw=2, label="ground truth")
+    truth = {"g": test.g[:, j], "f": test.tau_f[:, j]}
+    labels = {"g": "gravity g", "f": "friction"}
     styles = {"LNN": ":", "PENN": "--", "TS-PENN (two steps)": "-.", "TS-PENN": "-"}
-    for name, model in models.items():
-        pred = predictions(model, test)
-        axes[0].plot(t, pred["g"][:, j], styles[name], lw=1.2, label=name)
-        axes[1].plot(t, pred["f"][:, j], styles[name], lw=1.2, label=name)
-    axes[0].set_ylabel("g, joint 2 (N m)")
-    axes[1].set_ylabel("friction, joint 2 (N m)")
-    axes[1].set_xlabel("t (s)")
-    for ax in axes:
+    for row, term in enumerate(("g", "f")):
+        axes[row, 0].plot(t, truth[term], "k", lw=2, label="ground truth")
+        for name, model in models.items():
+            pred = predictions(model, test)[term][:, j]
+            axes[row, 0].plot(t, pred, styles[name], lw=1.2, label=name)
+            if name != "LNN":  # LNN has no friction model: its error is the whole of f
+                axes[row, 1].plot(t, pred - truth[term], styles[name], lw=1.2, label=name)
+        axes[row, 0].set_ylabel(f"{labels[term]}, joint 2 (N m)")
+        axes[row, 1].set_ylabel(f"error in {term}, joint 2 (N m)")
+    for ax in axes.ravel():
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small", ncol=4)
-    fig.suptitle("Fig. 5b, c: estimated gravity and friction of joint 2")
+        ax.legend(fontsize="small", ncol=3)
+    for ax in axes[1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle("Fig. 5b, c: estimated gravity and friction of joint 2, and their errors")
     fig.tight_layout()
     save_png(fig, path)
