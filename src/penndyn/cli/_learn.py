@@ -211,7 +211,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
         f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({args.epochs} epochs)")
     tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs,
-                           refine_epochs=max(1, args.epochs // 2), seed=args.seed)
+                           refine_epochs=args.epochs, seed=args.seed)
     model_dir = out / "model"
     if model_dir.exists():
         shutil.rmtree(model_dir)
