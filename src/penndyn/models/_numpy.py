@@ -13,8 +13,10 @@ from penndyn.models._lagrangian import LagrangianModel
 
 
 def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(W^T, b) per layer, W^T stored contiguous so that ``x @ W^T`` is one BLAS call."""
     return [
-        (layer.weight.detach().double().numpy().copy(), layer.bias.detach().double().numpy().copy())
+        (np.ascontiguousarray(layer.weight.detach().double().numpy().T),
+         layer.bias.detach().double().numpy().copy())
         for layer in net.layers
     ]
 
@@ -41,8 +43,9 @@ class NumpyTorque:
         self.friction = None if model.friction_net is None else _layers(model.friction_net)
         self.m = model.n_entries
         n = c.dof
-        self._rows, self._cols = np.tril_indices(n, -1)
-        self._diag = np.arange(n)
+        rows, cols = np.tril_indices(n, -1)
+        self._diag_flat = np.arange(n) * (n + 1)  # the model's entry order: diag, then lower
+        self._lower_flat = rows * n + cols
 
     def _act(self, a):
         if self.tanh:
@@ -51,46 +54,44 @@ class NumpyTorque:
         return _softplus(a), 0.5 * (1.0 + np.tanh(0.5 * a))  # sigmoid, overflow-free
 
     def _mlp(self, layers, x):
-        for w, b in layers[:-1]:
-            x = self._act(x @ w.T + b)[0]
-        w, b = layers[-1]
-        return x @ w.T + b
+        for wt, b in layers[:-1]:
+            x = self._act(x @ wt + b)[0]
+        wt, b = layers[-1]
+        return x @ wt + b
 
     def __call__(self, q, qd, qdd) -> np.ndarray:
+        # One path for (n,) and (B, n): a single state stays 1-D, so the products below
+        # are plain matrix-vector products (the controller's case, where overhead rules).
         q, qd, qdd = (np.asarray(v, dtype=np.float64) for v in (q, qd, qdd))
-        single = q.ndim == 1
-        if single:
-            q, qd, qdd = q[None], qd[None], qdd[None]
-        n, m, batch = self.dof, self.m, q.shape[0]
+        n, m = self.dof, self.m
         x, dx, slopes = q, qd, []
-        for w, b in self.mass[:-1]:
-            x, s = self._act(x @ w.T + b)
-            dx = s * (dx @ w.T)
+        for wt, b in self.mass[:-1]:
+            x, s = self._act(x @ wt + b)
+            dx = s * (dx @ wt)
             slopes.append(s)
-        w, b = self.mass[-1]
-        out, dout = x @ w.T + b, dx @ w.T
-        raw = out[:, :n] + self.shift
+        wt, b = self.mass[-1]
+        out, dout = x @ wt + b, dx @ wt
+        raw = out[..., :n] + self.shift
         sd = 0.5 * (1.0 + np.tanh(0.5 * raw))
-        L = np.zeros((batch, n, n))
-        Ld = np.zeros((batch, n, n))
-        L[:, self._diag, self._diag] = _softplus(raw) + self.epsilon
-        L[:, self._rows, self._cols] = out[:, n:m]
-        Ld[:, self._diag, self._diag] = sd * dout[:, :n]
-        Ld[:, self._rows, self._cols] = dout[:, n:m]
-        Lt, Ldt = L.transpose(0, 2, 1), Ld.transpose(0, 2, 1)
-        v = (Lt @ qd[:, :, None])[:, :, 0]  # L^T qd
-        inertia = (L @ (Lt @ qdd[:, :, None]))[:, :, 0]
-        h_dot_qd = (Ld @ v[:, :, None] + L @ (Ldt @ qd[:, :, None]))[:, :, 0]
-        outer = qd[:, :, None] * v[:, None, :]
-        bar = np.empty((batch, m))
-        bar[:, :n] = outer[:, self._diag, self._diag] * sd
-        bar[:, n:] = outer[:, self._rows, self._cols]
-        z = bar @ w[:m]
-        for (w, _), s in zip(reversed(self.mass[:-1]), reversed(slopes), strict=True):
-            z = (z * s) @ w
-        g = out[:, m:] if self.gravity is None else self._mlp(self.gravity, q)
+        flat = q.shape[:-1] + (n * n,)
+        L, Ld = np.zeros(flat), np.zeros(flat)
+        L[..., self._diag_flat] = _softplus(raw) + self.epsilon
+        L[..., self._lower_flat] = out[..., n:m]
+        Ld[..., self._diag_flat] = sd * dout[..., :n]
+        Ld[..., self._lower_flat] = dout[..., n:m]
+        L, Ld = L.reshape(q.shape[:-1] + (n, n)), Ld.reshape(q.shape[:-1] + (n, n))
+        v = (qd[..., None, :] @ L)[..., 0, :]  # L^T qd
+        inertia = (L @ (qdd[..., None, :] @ L)[..., 0, :, None])[..., 0]  # L L^T qdd
+        u = (qd[..., None, :] @ Ld)[..., 0, :]  # Ldot^T qd
+        h_dot_qd = (Ld @ v[..., None] + L @ u[..., None])[..., 0]
+        outer = (qd[..., :, None] * v[..., None, :]).reshape(flat)
+        bar = np.concatenate([outer[..., self._diag_flat] * sd, outer[..., self._lower_flat]],
+                             axis=-1)
+        z = bar @ wt[:, :m].T
+        for (wt, _), s in zip(reversed(self.mass[:-1]), reversed(slopes), strict=True):
+            z = (z * s) @ wt.T
+        g = out[..., m:] if self.gravity is None else self._mlp(self.gravity, q)
         tau = inertia + h_dot_qd - z + g
         if self.friction is not None:
             tau -= self._mlp(self.friction, qd)
-        tau /= self.alpha
-        return tau[0] if single else tau
+        return tau / self.alpha
