@@ -163,3 +163,14 @@ def test_corrupt_and_pickled_files_are_refused(tmp_path):
         pass
     with pytest.raises(DataError, match="lacks the arrays"):
         Dataset.load(tmp_path / "empty.npz")
+
+
+def test_saved_files_get_ordinary_permissions(friction_data, tmp_path):
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        path = friction_data.save(tmp_path / "d.npz")
+    finally:
+        os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o644
