@@ -152,14 +152,16 @@ def _plot(path: Path, models, test) -> None:
     j = 1  # joint 2
     truth = {"g": test.g[:, j], "f": test.tau_f[:, j]}
     labels = {"g": "gravity g", "f": "friction"}
-    styles = {"LNN": ":", "PENN": "--", "TS-PENN (two steps)": "-.", "TS-PENN": "-"}
+    styles = {"LNN": (":", "C0"), "PENN": ("--", "C1"), "TS-PENN (two steps)": ("-.", "C2"),
+              "TS-PENN": ("-", "C3")}
     for row, term in enumerate(("g", "f")):
         axes[row, 0].plot(t, truth[term], "k", lw=2, label="ground truth")
         for name, model in models.items():
             pred = predictions(model, test)[term][:, j]
-            axes[row, 0].plot(t, pred, styles[name], lw=1.2, label=name)
+            line, color = styles[name]
+            axes[row, 0].plot(t, pred, line, color=color, lw=1.2, label=name)
             if name != "LNN":  # LNN has no friction model: its error is the whole of f
-                axes[row, 1].plot(t, pred - truth[term], styles[name], lw=1.2, label=name)
+                axes[row, 1].plot(t, pred - truth[term], line, color=color, lw=1.2, label=name)
         axes[row, 0].set_ylabel(f"{labels[term]}, joint 2 (N m)")
         axes[row, 1].set_ylabel(f"error in {term}, joint 2 (N m)")
     for ax in axes.ravel():
