@@ -219,7 +219,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                          progress=_progress())
     say(f"alpha {result.metrics['alpha']:g}, test torque error "
         f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
-    ref = sim.random_trajectories(robot, 1, args.eval_seconds, "mixed", seed=args.seed + 999)
+    ref = sim.random_trajectories(robot, 1, args.eval_seconds, "sinusoid", seed=args.seed + 999)
     unseen = sim.simulate(robot, ref, args.eval_seconds, args.rate, seed=args.seed + 999)
     scores = evaluate(result.model, unseen)
     plot_latents(result.model, unseen, out / "latents.png")
