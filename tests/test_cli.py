@@ -71,7 +71,11 @@ def test_run_writes_a_report(capsys, tmp_path):
 def test_train_evaluate_control(capsys, tmp_path):
     data = tmp_path / "d.npz"
     assert main(["simulate", "--robot", "robot-friction", "--seconds", "4", "--rate", "50",
-                 "--trajectories", "4", "--out", str(data)]) == 0
+                 "--trajectories", "4", "--hold", "0.4", "--move", "0.5", "--via-step", "0.5",
+                 "--out", str(data)]) == 0
+    gen = Dataset.load(data).metadata["generator"]
+    assert gen["trajectory_kinds"] == ["ViaPointTrajectory", "SinusoidTrajectory"] * 2
+    assert gen["via_hold_move_s"] == [[0.4, 0.5], [0.4, 0.5]]
     model = tmp_path / "m"
     metrics = tmp_path / "metrics.json"
     status, out, _ = run(capsys, "train", str(data), "--model", "penn", "--hidden", "16,16",

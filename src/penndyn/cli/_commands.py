@@ -77,6 +77,10 @@ def _simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
     p.add_argument("--trajectories", type=int, default=1)
     p.add_argument("--kind", default="mixed", choices=["mixed", "sinusoid", "via"])
+    p.add_argument("--hold", type=float, default=1.0, help="via points: seconds at rest")
+    p.add_argument("--move", type=float, default=1.5, help="via points: seconds per move")
+    p.add_argument("--via-step", type=float, help="via points as a random walk with steps "
+                   "of at most this (rad): short moves, many static poses")
     p.add_argument("--friction", help="viscous friction beta (N m s/rad): one value or per joint")
     p.add_argument(
         "--noise", default="", metavar="KEY=STD,...",
@@ -116,7 +120,8 @@ def _noise(text: str) -> sim.Noise:
 def _simulate_from_args(args: argparse.Namespace, progress: bool) -> Dataset:
     friction = None if args.friction is None else _floats(args.friction, "--friction")
     robot = robots.load(args.robot, friction)
-    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, args.kind, args.seed)
+    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, args.kind, args.seed,
+                                   hold=args.hold, move=args.move, step=args.via_step)
     return sim.simulate(
         robot, refs, args.seconds, args.rate, gains=sim.Gains(args.kp, args.kd),
         noise=_noise(args.noise), rtol=args.rtol, atol=args.atol, seed=args.seed,

@@ -178,6 +178,8 @@ def simulate(
             "noise": asdict(noise),
             "seed": seed,
             "trajectory_kinds": [type(tr).__name__ for tr in trajectories],
+            "via_hold_move_s": [[tr.hold, tr.move] for tr in trajectories
+                                if isinstance(tr, ViaPointTrajectory)],
         },
         "tracking_rms_rad": float(np.sqrt(np.mean(tracking**2))),
         "tracking_rms_per_joint_rad": np.sqrt(np.mean(tracking**2, axis=0)).tolist(),
