@@ -96,7 +96,7 @@ def test_seeded_runs_repeat(robot_a):
     assert np.array_equal(a.q, b.q) and np.array_equal(a.tau_m, b.tau_m)
 
 
-def test_more_joints(robot_a):
+def test_more_joints():
     robot = robots.load("robot-7dof")
     d = sim.simulate(robot, sim.random_trajectories(robot, 1, 3.0, "sinusoid"), 3.0, rate=100.0)
     assert d.q.shape == (300, 7)

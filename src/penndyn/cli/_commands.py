@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from penndyn import robots, sim
-from penndyn._io import atomic_write_text
 from penndyn.cli import _learn
 from penndyn.data import Dataset, read_csv
 from penndyn.errors import DataError
@@ -129,15 +127,6 @@ def _simulate_from_args(args: argparse.Namespace, progress: bool) -> Dataset:
     )
 
 
-def _write_json(path: Path | None, payload: dict[str, Any]) -> None:
-    if path is not None:
-        atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
-
-
-def _progress() -> bool:
-    return sys.stderr.isatty()
-
-
 # -- handlers ---------------------------------------------------------------------------
 def cmd_robots(args: argparse.Namespace) -> int:
     names = list(robots.PRESETS)
@@ -173,11 +162,11 @@ def cmd_robots(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    data = _simulate_from_args(args, _progress())
+    data = _simulate_from_args(args, _learn.progress())
     data.save(args.out)
     summary = data.summary()
     _print_summary(summary, args.out)
-    _write_json(args.json, summary)
+    _learn.write_json(args.json, summary)
     return 0
 
 

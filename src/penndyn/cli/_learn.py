@@ -84,12 +84,14 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
     return widths
 
 
-def _write_json(path: Path | None, payload: Any) -> None:
+def write_json(path: Path | None, payload: Any) -> None:
+    """Write ``payload`` to ``path`` as JSON (atomically) when a path is given."""
     if path is not None:
         atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
 
 
-def _progress() -> bool:
+def progress() -> bool:
+    """Progress bars only on a terminal."""
     return sys.stderr.isatty()
 
 
@@ -120,12 +122,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
     )
     result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
-                         progress=_progress())
+                         progress=progress())
     m = result.metrics
     print(f"{args.out}: {m['kind']} alpha {m['alpha']:g} ({m['alpha_source']}), "
           f"validation error {m['validation_error_percent']:.3f} %, test error "
           f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
-    _write_json(args.json, m)
+    write_json(args.json, m)
     return 0
 
 
@@ -139,7 +141,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
           f"{result['torque_error_percent']:.3f} % (per joint "
           + ", ".join(f"{e:.3f}" for e in result["torque_error_percent_per_joint"]) + ")")
     print("  MAE (N m): " + "  ".join(f"{k} {v:.4g}" for k, v in result["mae"].items()))
-    _write_json(args.json, result)
+    write_json(args.json, result)
     return 0
 
 
@@ -156,7 +158,7 @@ def cmd_control(args: argparse.Namespace) -> int:
         models[f"{model.config.kind} ({folder.name})"] = model
     result = compare_tracking(robot, models, seconds=args.seconds, seed=args.seed)
     _print_tracking(result)
-    _write_json(args.json, result)
+    write_json(args.json, result)
     return 0
 
 
@@ -176,14 +178,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         for name in names or []:
             if name not in robots.TABLE1_MAGNITUDES:
                 raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
-        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=_progress(),
+        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=progress(),
                                    threads=args.threads)
     else:
-        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=_progress(),
+        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=progress(),
                                  threads=args.threads)
     print((out / f"{args.what}.md").read_text())
     print(f"written to {out}")
-    _write_json(args.json, payload)
+    write_json(args.json, payload)
     return 0
 
 
@@ -204,7 +206,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed,
                                    hold=0.4, move=0.5, step=0.5)
     data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
-                        progress=_progress())
+                        progress=progress())
     data.save(out / "data.npz")
     plot_dataset(data, out / "data.png")
     summary = data.summary()
@@ -216,7 +218,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if model_dir.exists():
         shutil.rmtree(model_dir)
     result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=model_dir,
-                         progress=_progress())
+                         progress=progress())
     say(f"alpha {result.metrics['alpha']:g}, test torque error "
         f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
     ref = sim.random_trajectories(robot, 1, args.eval_seconds, "sinusoid", seed=args.seed + 999)
@@ -233,7 +235,7 @@ def cmd_run(args: argparse.Namespace) -> int:
           + "  ".join(f"{k} {v:.4g}" for k, v in scores["mae"].items()))
     _print_tracking(tracking)
     say(f"report: {out / 'report.md'}")
-    _write_json(args.json, report)
+    write_json(args.json, report)
     return 0
 
 

@@ -408,10 +408,8 @@ def _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, con
         for idx, st in sd["state"].items():
             for key, value in st.items():
                 opt_tensors[f"{idx}.{key}"] = torch.as_tensor(value)
-        groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]}
-                  for g in sd["param_groups"]]
-    folder.atomic_write_bytes(out_dir / OPTIMIZER, folder.tensors_to_bytes(opt_tensors)
-                              if opt_tensors else folder.tensors_to_bytes({}))
+        groups = sd["param_groups"]
+    folder.atomic_write_bytes(out_dir / OPTIMIZER, folder.tensors_to_bytes(opt_tensors))
     folder.write_json(out_dir / folder.STATE, {
         "model": model_config.to_dict(), "train": _train_dict(config), "phase": phase,
         "epoch": epoch, "best_loss": best_loss if math.isfinite(best_loss) else None,
