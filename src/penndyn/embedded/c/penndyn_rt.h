@@ -1,0 +1,314 @@
+/* penndyn runtime: the kernels of a generated Lagrangian torque.
+ *
+ * C99 plus two GNU extensions where the target has them (AVR's __flash named address
+ * space, the aligned attribute). No libc call, no malloc: every buffer is static, every
+ * weight is const data that the linker places in flash. Build with -ffp-contract=off so
+ * that float results equal penndyn's numpy reference (penndyn/quant/_f32math.py), and
+ * with -fno-tree-loop-distribute-patterns so that gcc turns no loop into a memset call.
+ */
+#ifndef PENNDYN_RT_H
+#define PENNDYN_RT_H
+
+#include <stdint.h>
+
+#if defined(__AVR__)
+#  if defined(PD_ROM_MEMX)
+#    define PD_ROM const __memx      /* more than 64 KB of constants: 24-bit flash pointers */
+#  else
+#    define PD_ROM const __flash     /* read with LPM, never copied to SRAM */
+#  endif
+#else
+#  define PD_ROM const
+#endif
+#define PD_ALIGN __attribute__((aligned(4)))
+
+#if defined(__ARM_FEATURE_SIMD32) && defined(__ARM_FEATURE_DSP)
+#  include <arm_acle.h>              /* compiler intrinsics (SXTB16, SMLAD), not libc */
+#  define PD_SIMD32 1
+#endif
+
+/* ---- float32 math (no libm) ------------------------------------------------------- */
+typedef union { float f; int32_t i; } pd_bits;
+
+static inline int32_t pd_round(float y) { return (int32_t)(y >= 0.0f ? y + 0.5f : y - 0.5f); }
+
+/* real -> int8 code: round(clamp(x * inv, -127, 127)) */
+static inline int8_t pd_quant(float x, float inv) {
+    float y = x * inv;
+    if (y > 127.0f) y = 127.0f;
+    if (y < -127.0f) y = -127.0f;
+    return (int8_t)pd_round(y);
+}
+
+/* x = k ln2 + r: returns expm1(r) and sets *two_k = 2^k; x clamped to [-87, 88] */
+static float pd_expm1_parts(float x, float *two_k) {
+    if (x < -87.0f) x = -87.0f;
+    if (x > 88.0f) x = 88.0f;
+    float kf = x * 1.44269502f;
+    int32_t k = pd_round(kf);
+    float k32 = (float)k;
+    float r = (x - k32 * 0.693145752f) - k32 * 1.42860677e-06f;
+    float p = 0.000198412701f;
+    p = p * r + 0.00138888892f;
+    p = p * r + 0.00833333377f;
+    p = p * r + 0.0416666679f;
+    p = p * r + 0.166666672f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    pd_bits b;
+    b.i = (int32_t)(k + 127) << 23;
+    *two_k = b.f;
+    return p * r;
+}
+
+static float pd_exp(float x) { float s; float e = pd_expm1_parts(x, &s); return s * (1.0f + e); }
+
+static float pd_log1p_small(float t) {  /* log(1 + t), 0 <= t <= 1 */
+    float s = t / (2.0f + t);
+    float s2 = s * s;
+    float p = 0.0769230798f;
+    p = p * s2 + 0.0909090936f;
+    p = p * s2 + 0.111111112f;
+    p = p * s2 + 0.142857149f;
+    p = p * s2 + 0.200000003f;
+    p = p * s2 + 0.333333343f;
+    p = p * s2 + 1.0f;
+    return 2.0f * (s * p);
+}
+
+static inline float pd_abs(float x) { return x < 0.0f ? -x : x; }
+
+static float pd_softplus(float x) {
+    return (x > 0.0f ? x : 0.0f) + pd_log1p_small(pd_exp(-pd_abs(x)));
+}
+
+static float pd_sigmoid(float x) {
+    float t = pd_exp(-pd_abs(x));
+    return x >= 0.0f ? 1.0f / (1.0f + t) : t / (1.0f + t);
+}
+
+static float pd_tanh(float x) {
+    float a = pd_abs(x), s;
+    if (a > 9.0f) a = 9.0f;
+    float em1 = pd_expm1_parts(-2.0f * a, &s);
+    float e = s * em1 + (s - 1.0f);
+    float t = -e / (2.0f + e);
+    return x < 0.0f ? -t : t;
+}
+
+/* ---- fixed point -------------------------------------------------------------------- */
+static inline int32_t pd_sat(int64_t v, int32_t lo, int32_t hi) {
+    return v < lo ? lo : (v > hi ? hi : (int32_t)v);
+}
+
+/* round(x * mult / 2^shift), saturated to int32 */
+static inline int32_t pd_rq(int32_t x, int32_t mult, int8_t shift) {
+    int64_t p = ((int64_t)x * mult + ((int64_t)1 << (shift - 1))) >> shift;
+    return pd_sat(p, INT32_MIN, INT32_MAX);
+}
+
+/* interpolated table value at a 16-bit pre-activation, in 1/256 of a table unit */
+static inline int32_t pd_lut(PD_ROM int16_t *table, int32_t a16) {
+    int32_t u = a16 + 32768;
+    int32_t i = u >> 8, f = u & 255;
+    int32_t lo = table[i];
+    return lo * 256 + ((int32_t)table[i + 1] - lo) * f;
+}
+
+/* ---- int8 dot products: acc[o] = bias[o] + sum_i W[o][i] x[i] --------------------------
+ * W is row-major with `cols` a multiple of 4 (zero padded), x has `cols` entries. */
+#if defined(PD_SIMD32)
+/* x as pairs for SXTB16/SMLAD: even[j] = (x[4j], x[4j+2]), odd[j] = (x[4j+1], x[4j+3]) */
+static void pd_pack(const int8_t *x, int cols, uint32_t *even, uint32_t *odd) {
+    for (int j = 0; j < cols / 4; ++j) {
+        even[j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
+        odd[j] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
+    }
+}
+static uint32_t pd_xe[PD_MAX_COLS / 4], pd_xo[PD_MAX_COLS / 4];
+static uint32_t pd_de[PD_MAX_COLS / 4], pd_do[PD_MAX_COLS / 4];
+#endif
+
+#if defined(PD_SIMD32)
+/* SMLAD kernels: two rows at a time, so that each packed input word is loaded once for
+ * both rows; four weights per 32-bit load, two multiply-accumulates per instruction. */
+/* bytes 1 and 3, sign-extended: SXTB16 with its built-in rotation, one instruction */
+static inline uint32_t pd_sxtb16_ror8(uint32_t w) {
+    uint32_t r;
+    __asm__("sxtb16 %0, %1, ror #8" : "=r"(r) : "r"(w));
+    return r;
+}
+static void pd_rows_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                         const uint32_t *xe, const uint32_t *xo, int32_t *acc) {
+    int words = cols / 4, o = 0;
+    const uint32_t *w32 = (const uint32_t *)W;
+    for (; o + 1 < rows; o += 2) {
+        const uint32_t *r0 = w32 + (int32_t)o * words, *r1 = r0 + words;
+        int32_t a0 = bias ? bias[o] : 0, a1 = bias ? bias[o + 1] : 0;
+#pragma GCC unroll 2
+        for (int j = 0; j < words; ++j) {
+            uint32_t w0 = r0[j], w1 = r1[j], e = xe[j], d = xo[j];
+            a0 = __smlad(__sxtb16(w0), e, a0);
+            a1 = __smlad(__sxtb16(w1), e, a1);
+            a0 = __smlad(pd_sxtb16_ror8(w0), d, a0);
+            a1 = __smlad(pd_sxtb16_ror8(w1), d, a1);
+        }
+        acc[o] = a0;
+        acc[o + 1] = a1;
+    }
+    for (; o < rows; ++o) {
+        const uint32_t *r0 = w32 + (int32_t)o * words;
+        int32_t a0 = bias ? bias[o] : 0;
+        for (int j = 0; j < words; ++j) {
+            a0 = __smlad(__sxtb16(r0[j]), xe[j], a0);
+            a0 = __smlad(pd_sxtb16_ror8(r0[j]), xo[j], a0);
+        }
+        acc[o] = a0;
+    }
+}
+#endif
+
+static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                     const int8_t *x, int32_t *acc) {
+#if defined(PD_SIMD32)
+    pd_pack(x, cols, pd_xe, pd_xo);
+    pd_rows_simd(W, bias, rows, cols, pd_xe, pd_xo, acc);
+#else
+    for (int o = 0; o < rows; ++o) {
+        int32_t a = bias ? bias[o] : 0;
+        PD_ROM int8_t *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) a += (int16_t)row[i] * x[i];
+        acc[o] = a;
+    }
+#endif
+}
+
+/* the same rows against two vectors (value and tangent) */
+static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                      const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
+#if defined(PD_SIMD32)
+    pd_pack(x, cols, pd_xe, pd_xo);
+    pd_pack(dx, cols, pd_de, pd_do);
+    pd_rows_simd(W, bias, rows, cols, pd_xe, pd_xo, acc);
+    pd_rows_simd(W, 0, rows, cols, pd_de, pd_do, accd);
+#else
+    for (int o = 0; o < rows; ++o) {
+        int32_t a = bias[o], d = 0;
+        PD_ROM int8_t *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) {
+            int8_t w = row[i];
+            a += (int16_t)w * x[i];
+            d += (int16_t)w * dx[i];
+        }
+        acc[o] = a;
+        accd[o] = d;
+    }
+#endif
+}
+
+/* hidden layer: 16-bit pre-activation, activation and slope from the tables, tangent */
+static void pd_hidden_i8(const int32_t *acc, const int32_t *accd, int rows, int cols_next,
+                         PD_ROM int32_t *act_mult, PD_ROM int8_t *act_shift,
+                         PD_ROM int16_t *values, PD_ROM int16_t *slopes,
+                         PD_ROM int32_t *tan_mult, PD_ROM int8_t *tan_shift,
+                         int8_t *z, int8_t *dz, int16_t *slope) {
+    for (int o = 0; o < rows; ++o) {
+        int32_t a16 = pd_sat(pd_rq(acc[o], act_mult[o], act_shift[o]), -32768, 32767);
+        z[o] = (int8_t)pd_sat((pd_lut(values, a16) + 32768) >> 16, -127, 127);
+        if (accd) {
+            int32_t s = (pd_lut(slopes, a16) + 128) >> 8;
+            int32_t t = pd_rq(accd[o], tan_mult[o], tan_shift[o]);
+            slope[o] = (int16_t)s;
+            dz[o] = (int8_t)pd_sat(((int64_t)t * s + 16384) >> 15, -127, 127);
+        }
+    }
+    for (int o = rows; o < cols_next; ++o) {
+        z[o] = 0;
+        if (accd) dz[o] = 0;
+    }
+}
+
+/* reverse step through a hidden layer: u = requantize(acc * slope), zero padded */
+static void pd_reverse_i8(const int32_t *acc, const int16_t *slope, int rows, int cols,
+                          PD_ROM int32_t *mult, PD_ROM int8_t *shift, int8_t *u) {
+    for (int o = 0; o < rows; ++o) {
+        int32_t t = (int32_t)(((int64_t)acc[o] * slope[o] + 16384) >> 15);
+        u[o] = (int8_t)pd_sat(pd_rq(t, mult[o], shift[o]), -127, 127);
+    }
+    for (int o = rows; o < cols; ++o) u[o] = 0;
+}
+
+/* ---- float32 layers ---------------------------------------------------------------- */
+static void pd_mv_f(PD_ROM float *W, PD_ROM float *bias, int rows, int cols,
+                    const float *x, float *y) {
+    for (int o = 0; o < rows; ++o) {
+        float s = bias ? bias[o] : 0.0f;
+        PD_ROM float *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) s = s + row[i] * x[i];
+        y[o] = s;
+    }
+}
+
+/* y = W^T x for W (rows x cols): the reverse pass */
+static void pd_mvt_f(PD_ROM float *W, int rows, int cols, const float *x, float *y) {
+    for (int i = 0; i < cols; ++i) y[i] = 0.0f;
+    for (int o = 0; o < rows; ++o) {
+        PD_ROM float *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) y[i] = y[i] + row[i] * x[o];
+    }
+}
+
+static void pd_act_f(int softplus, const float *a, int rows, float *z, float *slope) {
+    for (int o = 0; o < rows; ++o) {
+        if (softplus) {
+            z[o] = pd_softplus(a[o]);
+            if (slope) slope[o] = pd_sigmoid(a[o]);
+        } else {
+            z[o] = pd_tanh(a[o]);
+            if (slope) slope[o] = 1.0f - z[o] * z[o];
+        }
+    }
+}
+
+/* ---- the Lagrangian assembly (float32, both modes) -----------------------------------
+ * From the mass network's raw outputs `out` and their derivative along qd `dout`:
+ * H qdd + H_dot qd into `inertia_hdq` and the reverse-pass seed `bar` (d T / d raw). */
+static void pd_assemble(int n, const float *out, const float *dout, const float *qd,
+                        const float *qdd, float shift, float epsilon, float *L, float *Ld,
+                        float *sd, float *inertia_hdq, float *bar) {
+    float v[PD_DOF], w[PD_DOF], u[PD_DOF];
+    for (int i = 0; i < n * n; ++i) { L[i] = 0.0f; Ld[i] = 0.0f; }
+    for (int i = 0; i < n; ++i) {
+        float raw = out[i] + shift;
+        L[i * n + i] = pd_softplus(raw) + epsilon;
+        sd[i] = pd_sigmoid(raw);
+        Ld[i * n + i] = sd[i] * dout[i];
+    }
+    int k = n;
+    for (int r = 1; r < n; ++r)
+        for (int c = 0; c < r; ++c, ++k) { L[r * n + c] = out[k]; Ld[r * n + c] = dout[k]; }
+    for (int j = 0; j < n; ++j) {  /* L^T qd, L^T qdd, Ld^T qd */
+        float sv = L[j * n + j] * qd[j], sw = L[j * n + j] * qdd[j], su = Ld[j * n + j] * qd[j];
+        for (int i = j + 1; i < n; ++i) {
+            sv = sv + L[i * n + j] * qd[i];
+            sw = sw + L[i * n + j] * qdd[i];
+            su = su + Ld[i * n + j] * qd[i];
+        }
+        v[j] = sv; w[j] = sw; u[j] = su;
+    }
+    for (int i = 0; i < n; ++i) {
+        float si = L[i * n] * w[0], sa = Ld[i * n] * v[0], sb = L[i * n] * u[0];
+        for (int j = 1; j <= i; ++j) {
+            si = si + L[i * n + j] * w[j];
+            sa = sa + Ld[i * n + j] * v[j];
+            sb = sb + L[i * n + j] * u[j];
+        }
+        inertia_hdq[i] = si + (sa + sb);
+        bar[i] = qd[i] * v[i] * sd[i];
+    }
+    k = n;
+    for (int r = 1; r < n; ++r)
+        for (int c = 0; c < r; ++c, ++k) bar[k] = qd[r] * v[c];
+}
+
+#endif /* PENNDYN_RT_H */
