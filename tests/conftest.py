@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -54,3 +56,26 @@ def random_states(robot, count, seed=0):
     qd = rng.normal(0, 1.5, (count, robot.dof))
     qdd = rng.normal(0, 3.0, (count, robot.dof))
     return q, qd, qdd
+
+
+def _toolchain_missing() -> list[str]:
+    import shutil
+    from pathlib import Path
+
+    tools = ["avr-gcc", "simavr", "arm-none-eabi-gcc", "qemu-system-arm", "qemu-arm"]
+    missing = [t for t in tools if shutil.which(t) is None]
+    include = os.environ.get("QEMU_PLUGIN_INCLUDE", "/usr/local/include")
+    if not (Path(include) / "qemu-plugin.h").exists():
+        missing.append("qemu-plugin.h")
+    return missing
+
+
+@pytest.fixture(scope="session")
+def toolchain():
+    """Skip (outside CI only) when the cross toolchains are absent; in CI they must exist."""
+    missing = _toolchain_missing()
+    if missing:
+        reason = f"cross toolchain absent ({', '.join(missing)}): scripts/install-toolchains.sh"
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must run the toolchain tests: {reason}")
+        pytest.skip(reason)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from penndyn import robots, sim
-from penndyn.cli import _learn
+from penndyn.cli import _embedded, _learn, _search
 from penndyn.data import Dataset, read_csv
 from penndyn.errors import DataError
 
@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     p.set_defaults(handler=cmd_data_import)
     _learn.add_parsers(sub)
+    _embedded.add_parsers(sub)
+    _search.add_parsers(sub)
     return parser
 
 

@@ -64,7 +64,7 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig5"])
+    p.add_argument("what", choices=["table1", "fig5", "fig6"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g")
     p.add_argument("--seed", type=int, default=0)
@@ -170,7 +170,11 @@ def _print_tracking(result: dict[str, Any]) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from penndyn.reproduce import reproduce_fig5, reproduce_table1  # noqa: PLC0415
+    from penndyn.reproduce import (  # noqa: PLC0415
+        reproduce_fig5,
+        reproduce_fig6,
+        reproduce_table1,
+    )
 
     out = args.out or Path("reproductions") / (args.what + ("-quick" if args.quick else ""))
     if args.what == "table1":
@@ -180,6 +184,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                 raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
         payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=progress(),
                                    threads=args.threads)
+    elif args.what == "fig6":
+        payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
+                                 threads=args.threads)
     else:
         payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=progress(),
                                  threads=args.threads)

@@ -1,6 +1,35 @@
-"""Embedded deployment: C generation, builds for microcontrollers, measured latency."""
+"""Embedded deployment: C generation, builds for microcontrollers, measured latency.
 
+>>> from penndyn.embedded import export, measure_latency
+>>> export(model, "stm32f4", "out/", int8=True, calibration=(data.q, data.qd))  # doctest: +SKIP
+>>> measure_latency(model, "stm32f4", int8=True, calibration=(q, qd)).latency_ms  # doctest: +SKIP
+"""
+
+from penndyn.embedded._api import (
+    FIT_WIDTHS,
+    HOST,
+    check_fits,
+    export,
+    fit_latency_models,
+    generate,
+    measure_latency,
+    random_model,
+)
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
 from penndyn.embedded._host import HostTorque, ToolchainError
+from penndyn.embedded._latency import (
+    LatencyModel,
+    architecture_cost,
+    eq16_seconds,
+    fit_latency,
+    load_latency_models,
+)
+from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
 
-__all__ = ["HostTorque", "Sources", "ToolchainError", "generate_float", "generate_int8"]
+__all__ = [
+    "FIT_WIDTHS", "HOST", "TARGETS", "HostTorque", "LatencyModel", "Measurement", "Sources",
+    "Target", "TargetError", "ToolchainError", "architecture_cost", "check_fits", "eq16_seconds",
+    "export", "fit_latency", "fit_latency_models", "generate", "generate_float", "generate_int8",
+    "get_target", "load_latency_models", "measure", "measure_latency", "random_model",
+]

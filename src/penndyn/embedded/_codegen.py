@@ -6,6 +6,7 @@ torque, written for this model's sizes) and ``penndyn_rt.h`` (the kernels).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from importlib import resources
 
@@ -32,6 +33,8 @@ class Sources:
     int8: bool
     constant_bytes: int  # weights, tables and scales (flash)
     macs: int  # multiply-accumulates of one torque (all passes)
+    buffer_bytes: int = 0  # static work buffers (SRAM)
+    largest_array_bytes: int = 0
 
 
 def runtime_header() -> str:
@@ -67,6 +70,7 @@ class _Emitter:
             items = [str(int(v)) for v in values]
             size = {"int8_t": 1, "int16_t": 2, "int32_t": 4}[ctype]
         self.bytes += size * len(values)
+        self.largest = max(getattr(self, "largest", 0), size * len(values))
         attr = " PD_ALIGN" if align else ""
         per_line = 16 if ctype == "float" else 24
         wrapped = ",\n    ".join(", ".join(items[i:i + per_line])
@@ -199,7 +203,8 @@ def generate_int8(qm: QuantizedModel) -> Sources:
         f"static int8_t pd_x[{widest}], pd_dx[{widest}];",
         f"static int32_t pd_acc[{widest}], pd_accd[{widest}];",
         f"static int16_t pd_slope[{len(hidden_widths)}][{max(hidden_widths)}];",
-        f"static float pd_out[{mass_out}], pd_dout[{m}], pd_grad[{n}], pd_g[{n}], pd_f[{n}];",
+        f"static float pd_out[{mass_out}], pd_dout[{m}], pd_grad[{n}];",
+        *_latent_buffers(n, qm.gravity is not None, qm.friction is not None),
         f"static float pd_L[{n * n}], pd_Ld[{n * n}], pd_sd[{n}], pd_ihq[{n}], pd_bar[{m}];",
     ]
     return _sources(qm.dof, e, buffers, body, widest, True, macs)
@@ -282,11 +287,16 @@ def generate_float(model) -> Sources:
     buffers = [
         f"static float pd_fa[{widest}], pd_fd[{widest}], pd_fz[{widest}], pd_fe[{widest}];",
         f"static float pd_fs[{len(hidden)}][{max(hidden)}];",
-        f"static float pd_out[{mass_out}], pd_dout[{mass_out}], pd_grad[{n}], pd_g[{n}], "
-        f"pd_f[{n}];",
+        f"static float pd_out[{mass_out}], pd_dout[{mass_out}], pd_grad[{n}];",
+        *_latent_buffers(n, model.gravity_net is not None, model.friction_net is not None),
         f"static float pd_L[{n * n}], pd_Ld[{n * n}], pd_sd[{n}], pd_ihq[{n}], pd_bar[{m}];",
     ]
     return _sources(n, e, buffers, body, _pad4(widest), False, macs)
+
+
+def _latent_buffers(n: int, gravity: bool, friction: bool) -> list[str]:
+    return ([f"static float pd_g[{n}];"] if gravity else []) + (
+        [f"static float pd_f[{n}];"] if friction else [])
 
 
 def _sources(dof: int, e: _Emitter, buffers: list[str], body: list[str], widest: int,
@@ -308,9 +318,18 @@ def _sources(dof: int, e: _Emitter, buffers: list[str], body: list[str], widest:
         "}",
         "",
     ])
+    sizes = {"int8_t": 1, "int16_t": 2, "int32_t": 4, "uint32_t": 4, "float": 4}
+    buffer_bytes = 0
+    for line in buffers:
+        ctype = line.split()[1]
+        for dims in re.findall(r"\w+((?:\[\d+\])+)", line):
+            buffer_bytes += sizes[ctype] * int(np.prod([int(d) for d in
+                                                          re.findall(r"\d+", dims)]))
+    if int8:
+        buffer_bytes += 16 * widest  # the packed inputs of the SMLAD kernels (Cortex-M4)
     files = {
         "penndyn_model.h": HEADER.format(dof=dof),
         "penndyn_model.c": text,
         "penndyn_rt.h": runtime_header(),
     }
-    return Sources(files, int8, e.bytes, macs)
+    return Sources(files, int8, e.bytes, macs, buffer_bytes, e.largest)

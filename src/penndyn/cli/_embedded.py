@@ -1,0 +1,134 @@
+"""Sub-commands for deployment: export (C code) and latency (measured on simulated boards)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from penndyn import train
+from penndyn._io import atomic_write_text
+from penndyn.data import Dataset
+from penndyn.errors import PenndynError
+
+TARGET_HELP = "arduino-mega, mkr1000, stm32f4, rpi-zero"
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("export", help="generate self-contained C for a trained model")
+    p.add_argument("model", type=Path, help="model folder")
+    p.add_argument("--target", required=True, help=f"{TARGET_HELP} or host")
+    p.add_argument("--int8", action="store_true", help="int8 networks (needs --data)")
+    p.add_argument("--data", type=Path, help="calibration data set (.npz), e.g. the training "
+                   "set")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_export)
+
+    p = sub.add_parser("latency", help="measure a model's torque on simulated boards, or fit "
+                       "the per-target latency models")
+    p.add_argument("model", type=Path, nargs="?", help="model folder (omit with --fit)")
+    p.add_argument("--target", default="all", help=f"{TARGET_HELP} or all")
+    p.add_argument("--int8", action="store_true", help="int8 networks (needs --data)")
+    p.add_argument("--data", type=Path, help="calibration data set (.npz)")
+    p.add_argument("--reps", type=int, default=3, help="runs in the differenced build")
+    p.add_argument("--fit", action="store_true", help="measure a grid of PENNs and fit the "
+                   "latency models (writes --fit-out)")
+    p.add_argument("--fit-out", type=Path,
+                   default=Path("src/penndyn/embedded/latency_models.json"))
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_latency)
+
+
+def _targets(text: str) -> list[str]:
+    from penndyn.embedded import TARGETS, get_target  # noqa: PLC0415
+
+    if text == "all":
+        return list(TARGETS)
+    names = text.split(",")
+    for name in names:
+        get_target(name)
+    return names
+
+
+def _calibration(args, model):
+    if not args.int8:
+        return None
+    if args.data is None:
+        raise PenndynError("--int8 needs --data DATA.npz to calibrate the activations")
+    data = Dataset.load(args.data)
+    if data.dof != model.config.dof:
+        raise PenndynError(f"--data has {data.dof} joints, the model {model.config.dof}")
+    return data.q, data.qd
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from penndyn.embedded import HOST, export, get_target  # noqa: PLC0415
+
+    if args.target != HOST:
+        get_target(args.target)
+    model = train.load_model(args.model)
+    info = export(model, args.target, args.out, int8=args.int8,
+                  calibration=_calibration(args, model), force=args.force)
+    print(f"{args.out}: {'int8' if args.int8 else 'float32'} torque for {args.target}, "
+          f"{info['macs']} MACs, {info['constant_bytes']} bytes of constants, "
+          f"{info['buffer_bytes']} bytes of buffers; entry point {info['entry_point']}")
+    if args.json:
+        atomic_write_text(args.json, json.dumps(info, indent=2) + "\n")
+    return 0
+
+
+def cmd_latency(args: argparse.Namespace) -> int:
+    from penndyn.embedded import (  # noqa: PLC0415
+        check_fits,
+        fit_latency_models,
+        generate,
+        get_target,
+        load_latency_models,
+        measure,
+    )
+
+    targets = _targets(args.target)
+    if args.fit:
+        models, rows = fit_latency_models(
+            targets, progress=lambda r: print(
+                f"  {r['target']:<13} {'int8' if r['int8'] else 'float32':<8} {r['dof']}-DoF "
+                f"{'x'.join(map(str, r['hidden'])):<12} {r['latency_ms']:10.3f} ms", flush=True))
+        payload = {"models": [m.to_dict() for m in models], "measurements": rows}
+        atomic_write_text(args.fit_out, json.dumps(payload, indent=1) + "\n")
+        for m in models:
+            print(f"{m.target:<13} {'int8' if m.int8 else 'float32':<8} cycles = {m.c0:.0f} + "
+                  f"{m.c_mac:.2f} MAC + {m.c_neuron:.1f} neuron (max error "
+                  f"{100 * m.max_relative_error:.1f} % on {m.points} points); eq. 16 gamma "
+                  f"{m.gamma:.2f}")
+        print(f"written to {args.fit_out}")
+        if args.json:
+            atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
+        return 0
+    if args.model is None:
+        raise PenndynError("give a model folder, or --fit")
+    model = train.load_model(args.model)
+    calibration = _calibration(args, model)
+    fitted = load_latency_models()
+    rows = []
+    print(f"{args.model} ({'int8' if args.int8 else 'float32'}), one torque evaluation:")
+    print(f"  {'target':<13} {'cycles':>12} {'kind':<6} {'ms':>9} {'eq.16 ms':>9} "
+          f"{'flash B':>8} {'SRAM B':>7} fits  <=5ms")
+    sources = generate(model, args.int8, calibration)
+    for name in targets:
+        check_fits(sources, name)
+        m = measure(sources, get_target(name), reps=args.reps)
+        lm = fitted.get((name, args.int8))
+        eq16 = None if lm is None else 1e3 * lm.eq16(model.config)
+        row = {**m.to_dict(), "eq16_ms": eq16}
+        rows.append(row)
+        print(f"  {name:<13} {m.cycles:>12.0f} {'exact' if m.cycles_exact else 'est.':<6} "
+              f"{m.latency_ms:>9.3f} {'-' if eq16 is None else f'{eq16:.3f}':>9} "
+              f"{m.flash_bytes:>8} {m.sram_bytes:>7} {'yes' if m.fits else 'no':<5} "
+              f"{'yes' if m.latency_ms <= 5 else 'no'}")
+    print("cycles: exact (simavr) or estimated from QEMU's exact instruction counts with the "
+          "core's instruction timings; see the assumptions in --json")
+    if args.json:
+        atomic_write_text(args.json, json.dumps(rows, indent=2) + "\n")
+    return 0

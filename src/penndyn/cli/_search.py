@@ -1,0 +1,164 @@
+"""Sub-commands for architecture search: search, nas-bench build | compare."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from penndyn._io import atomic_write_text
+from penndyn.errors import PenndynError
+
+
+def add_parsers(sub) -> None:
+    p = sub.add_parser("search", help="search PENN architectures under a latency constraint")
+    p.add_argument("data", type=Path, help="data set (.npz) the children train on")
+    p.add_argument("--target", default="stm32f4")
+    p.add_argument("--deadline-ms", type=float, default=5.0)
+    p.add_argument("--int8", action="store_true", help="latency of the int8 build")
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--method", default="rl", choices=["rl", "rl-no-latency", "random", "tpe"])
+    p.add_argument("--workers", type=int, default=1, help="parallel child trainings")
+    p.add_argument("--widths", default="0,8,16,32,64,128", help="neurons per layer (0 ends)")
+    p.add_argument("--max-layers", type=int, default=4)
+    p.add_argument("--alphas", default="0.1,1,10,100,400,1000,10000")
+    p.add_argument("--epochs", type=int, default=40, help="child training epochs")
+    p.add_argument("--lam", type=float, default=10.0, help="reward: 100 - lam * error")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster")
+    p.add_argument("--resume", action="store_true", help="continue the search in --out")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_search)
+
+    bench = sub.add_parser("nas-bench", help="the tabular search benchmark")
+    bsub = bench.add_subparsers(title="nas-bench commands", metavar="COMMAND")
+    p = bsub.add_parser("build", help="train every architecture of the benchmark space once")
+    p.add_argument("--out", type=Path, help="table file (default: the one penndyn ships)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=cmd_bench_build)
+    p = bsub.add_parser("compare", help="trials each search method needs on the table")
+    p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
+    p.add_argument("--seeds", type=int, default=30)
+    p.add_argument("--tolerance", type=float, default=0.05, help="relative, to the best error")
+    p.add_argument("--methods", default="rl,random,tpe")
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_bench_compare)
+
+
+def _numbers(text: str, kind, what: str) -> tuple:
+    try:
+        return tuple(kind(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise PenndynError(f"--{what} takes numbers separated by commas, got {text!r}") from None
+
+
+def cmd_search(args: argparse.Namespace) -> int:
+    from penndyn.nas import ChildBudget, Constraint, Reward, SearchSpace, search  # noqa: PLC0415
+
+    if args.ray:
+        raise PenndynError("--ray: the Ray Tune adapter is not implemented in this version; "
+                           "run locally with --workers")
+    if not args.data.is_file():
+        raise PenndynError(f"data set not found: {args.data}")
+    from penndyn.data import Dataset  # noqa: PLC0415
+
+    dof = Dataset.load(args.data).dof
+    space = SearchSpace(_numbers(args.widths, int, "widths"), args.max_layers,
+                        _numbers(args.alphas, float, "alphas"))
+    constraint = Constraint(args.target, dof, args.deadline_ms / 1e3, int8=args.int8)
+    reward = Reward(lam=args.lam, use_latency=args.method != "rl-no-latency")
+    tty = sys.stderr.isatty()
+
+    def show(rec, result):
+        best = result.best
+        text = (f"trial {len(result.trials)}/{args.trials}: {rec['status']:<13} "
+                f"{'x'.join(map(str, rec['hidden'])):<16} alpha {rec['alpha']:<7g} "
+                f"{rec['latency_ms']:.3f} ms"
+                + (f", error {rec['error_percent']:.3f} %" if rec["error_percent"] is not None
+                   else "")
+                + (f" | best {best['error_percent']:.3f} % at {best['latency_ms']:.3f} ms"
+                   if best else ""))
+        print(("\r" if tty else "") + text, file=sys.stderr, flush=True)
+
+    result = search(args.data, args.out, constraint=constraint, space=space,
+                    method=args.method, trials=args.trials, workers=args.workers,
+                    seed=args.seed, budget=ChildBudget(epochs=args.epochs), reward=reward,
+                    resume=args.resume, progress=show)
+    summary = result.summary()
+    atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _plot_search(result.trials, args.out / "search.png", args.deadline_ms)
+    best = summary["best"]
+    print(f"{summary['trials']} trials ({summary['trained']} trained, "
+          f"{summary['over_deadline']} over the deadline and not trained, "
+          f"{summary['cached']} repeats answered from the journal, {summary['failed']} failed)")
+    if best:
+        print(f"best: {'x'.join(map(str, best['hidden']))} alpha {best['alpha']:g}: error "
+              f"{best['error_percent']:.3f} %, {best['latency_ms']:.3f} ms on {args.target}; "
+              f"model in {args.out / 'best'}")
+    if args.json:
+        atomic_write_text(args.json, json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def _plot_search(trials: list[dict], path: Path, deadline_ms: float) -> None:
+    from penndyn._plotting import pyplot, save_png  # noqa: PLC0415
+
+    done = [t for t in trials if t["error_percent"] is not None]
+    if not done:
+        return
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    a.scatter([t["latency_ms"] for t in done], [t["error_percent"] for t in done], s=12)
+    a.axvline(deadline_ms, color="r", ls="--", label="deadline")
+    a.set_xlabel("latency (ms)")
+    a.set_ylabel("validation error (%)")
+    a.set_yscale("log")
+    a.legend()
+    b.plot([t["trial"] for t in done], [t["error_percent"] for t in done], ".", label="error %")
+    b.set_yscale("log")
+    b.set_xlabel("trial")
+    b.set_ylabel("validation error (%)")
+    fig.tight_layout()
+    save_png(fig, path)
+
+
+def cmd_bench_build(args: argparse.Namespace) -> int:
+    from penndyn.nas import DEFAULT_TABLE, build_table  # noqa: PLC0415
+
+    out = args.out or DEFAULT_TABLE
+    table = build_table(out, workers=args.workers, seed=args.seed,
+                        progress=lambda i, n, e: print(
+                            f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
+                            f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))
+    print(f"\n{len(table['entries'])} architectures trained in {table['seconds']:.0f} s; "
+          f"written to {out}")
+    return 0
+
+
+def cmd_bench_compare(args: argparse.Namespace) -> int:
+    from penndyn.nas import DEFAULT_TABLE, compare_methods  # noqa: PLC0415
+
+    path = args.table or DEFAULT_TABLE
+    if not Path(path).is_file():
+        raise PenndynError(f"no benchmark table at {path}; run penndyn nas-bench build")
+    table = json.loads(Path(path).read_text())
+    result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
+                             tolerance=args.tolerance)
+    print(f"table: {result['architectures']} architectures, {result['feasible']} within "
+          f"{table['deadline_ms']:g} ms on {table['target']}; best error "
+          f"{result['best_error_percent']:.3f} %, goal <= {result['goal_error_percent']:.3f} % "
+          f"({result['at_goal']} architectures reach it); {result['seeds']} seeds")
+    print(f"  {'method':<8} {'median':>7} {'IQR':>15} unsolved")
+    for name, r in result["methods"].items():
+        print(f"  {name:<8} {r['median']:>7.1f} {r['q25']:>7.1f}-{r['q75']:<7.1f} "
+              f"{r['unsolved']:>3}")
+    ratio = result["random_over_rl"]
+    if ratio is not None:
+        verdict = "met" if ratio >= 3 else "MISSED"
+        print(f"random / rl median trials: {ratio:.2f} (the paper's claim: >= 3: {verdict})")
+    if args.json:
+        atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")
+    return 0

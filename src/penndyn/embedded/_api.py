@@ -1,0 +1,156 @@
+"""The embedded workflow: generate, export, measure, fit latency models."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from penndyn.embedded._codegen import Sources, generate_float, generate_int8
+from penndyn.embedded._latency import LatencyModel, architecture_cost, fit_latency
+from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._targets import TARGETS, TargetError, get_target
+from penndyn.errors import PenndynError
+from penndyn.models import ModelConfig, build
+from penndyn.quant import QuantizationError, quantize
+
+HOST = "host"
+
+
+def generate(model, int8: bool = False, calibration=None) -> Sources:
+    """C sources of ``model``'s torque; ``int8`` needs calibration states (q, qd)."""
+    for name, tensor in model.state_dict().items():
+        if not torch.all(torch.isfinite(tensor)):
+            raise QuantizationError(f"the model's {name} contains NaN or inf; it cannot be "
+                                    "exported")
+    if not int8:
+        return generate_float(model)
+    if calibration is None:
+        raise QuantizationError("int8 export needs calibration data (the training set's q "
+                                "and qd): pass --data DATA.npz")
+    q, qd = calibration
+    return generate_int8(quantize(model, q, qd))
+
+
+def check_fits(sources: Sources, target: str) -> None:
+    """Refuse a model whose constants or buffers exceed the target's memories."""
+    if target == HOST:
+        return
+    t = get_target(target)
+    if sources.constant_bytes > t.flash_bytes or sources.buffer_bytes > t.sram_bytes:
+        raise TargetError(
+            f"the model does not fit the {t.board}: {sources.constant_bytes} bytes of "
+            f"constants for {t.flash_bytes} of flash, {sources.buffer_bytes} bytes of buffers "
+            f"for {t.sram_bytes} of SRAM; choose smaller layers or --int8")
+    if t.toolchain == "avr" and sources.largest_array_bytes > 32767:
+        raise TargetError(
+            f"the model does not fit the {t.board}: a weight array of "
+            f"{sources.largest_array_bytes} bytes exceeds avr-gcc's 32 KB object limit; "
+            "choose smaller layers or --int8")
+
+
+def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
+           calibration=None, force: bool = False) -> dict:
+    """Write the C sources for ``target`` into the folder ``out`` (whole or not at all)."""
+    if target != HOST:
+        get_target(target)
+    out = Path(out)
+    if out.exists() and not force:
+        raise PenndynError(f"{out} exists; use --force to replace it")
+    sources = generate(model, int8, calibration)
+    check_fits(sources, target)
+    info = {
+        "target": target, "int8": int8, "dof": model.config.dof,
+        "model": model.config.to_dict(), "macs": sources.macs,
+        "constant_bytes": sources.constant_bytes, "buffer_bytes": sources.buffer_bytes,
+        "entry_point": "void penndyn_torque(const float *q, const float *qd, "
+                       "const float *qdd, float *tau)",
+        "build_flags": "-O2 -ffp-contract=off -fno-strict-aliasing "
+                       "-fno-tree-loop-distribute-patterns"
+                       + (f" {' '.join(TARGETS[target].cflags)}" if target in TARGETS else ""),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        for name, text in sources.files.items():
+            (tmp / name).write_text(text)
+        (tmp / "export.json").write_text(json.dumps(info, indent=2) + "\n")
+        for path in tmp.iterdir():
+            with open(path, "rb") as fh:
+                os.fsync(fh.fileno())
+        os.chmod(tmp, 0o755)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return info
+
+
+def measure_latency(model, target: str, int8: bool = True, calibration=None,
+                    reps: int = 3) -> Measurement:
+    """Measured cost of one torque of ``model`` on ``target`` (see ``Measurement``)."""
+    t = get_target(target)
+    sources = generate(model, int8, calibration)
+    check_fits(sources, target)
+    return measure(sources, t, reps=reps)
+
+
+#: Architectures measured to fit the latency models (mass-network widths of a PENN).
+FIT_WIDTHS = ((16,), (32, 32), (64,), (64, 64), (32, 32, 32, 32), (64, 64, 64, 64),
+              (128, 128), (128, 64, 32))
+
+
+def random_model(config: ModelConfig, seed: int = 0):
+    """A freshly initialised model and random calibration states (for latency only)."""
+    torch.manual_seed(seed)
+    model = build(config).eval()
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (512, config.dof))
+    qd = rng.uniform(-2, 2, (512, config.dof))
+    return model, (q, qd)
+
+
+def fit_latency_models(targets=tuple(TARGETS), modes=(True, False), dofs=(3, 5, 7),
+                       widths=FIT_WIDTHS, friction_hidden=(16, 16), progress=None
+                       ) -> tuple[list[LatencyModel], list[dict]]:
+    """Measure PENNs over ``widths`` x ``dofs`` on each target and mode; fit the models."""
+    models, rows = [], []
+    for target in targets:
+        for int8 in modes:
+            configs, cycles = [], []
+            for dof in dofs:
+                for hidden in widths:
+                    config = ModelConfig("penn", dof, hidden, friction_hidden=friction_hidden,
+                                         alpha=400.0)
+                    model, calib = random_model(config)
+                    sources = generate(model, int8, calib)
+                    try:
+                        check_fits(sources, target)
+                    except TargetError:
+                        continue
+                    m = measure(sources, get_target(target), reps=2 if target ==
+                                "arduino-mega" and not int8 else 3)
+                    configs.append(config)
+                    cycles.append(m.cycles)
+                    macs, neurons = architecture_cost(config)
+                    rows.append({"target": target, "int8": int8, "dof": dof,
+                                 "hidden": list(hidden), "macs": macs, "neurons": neurons,
+                                 "cycles": m.cycles, "latency_ms": m.latency_ms,
+                                 "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes})
+                    if progress:
+                        progress(rows[-1])
+            if len(configs) >= 3:
+                models.append(fit_latency(target, int8, configs, cycles))
+    return models, rows

@@ -1,0 +1,23 @@
+"""Architecture search under a real-time latency constraint (the paper's Section V).
+
+>>> from penndyn.nas import Constraint, search
+>>> result = search("data.npz", "runs/s1", constraint=Constraint("stm32f4", 3, 5e-3),
+...                 method="rl", trials=100, workers=2)              # doctest: +SKIP
+
+Searchers share ``propose() -> Architecture`` and ``observe(arch, reward)``: the LSTM
+controller (REINFORCE), random search, the controller without the latency term, and
+Optuna's TPE. Counting rule: every proposal is a trial; proposals over the deadline are
+known from the latency model before training, get reward -penalty and are not trained.
+"""
+
+from penndyn.nas._bench import BENCH_SPACE, DEFAULT_TABLE, build_table, compare_methods
+from penndyn.nas._run import ChildBudget, SearchResult, read_journal, search, train_child
+from penndyn.nas._searchers import METHODS, RandomSearch, RLController, TPESearch, make_searcher
+from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
+
+__all__ = [
+    "BENCH_SPACE", "DEFAULT_TABLE", "METHODS", "Architecture", "ChildBudget", "Constraint",
+    "RLController", "RandomSearch", "Reward", "SearchError", "SearchResult", "SearchSpace",
+    "TPESearch", "build_table", "compare_methods", "make_searcher", "read_journal", "search",
+    "train_child",
+]

@@ -1,0 +1,173 @@
+"""Searchers with one interface: ``propose() -> Architecture``, ``observe(arch, reward)``.
+
+``replay(arch, reward)`` rebuilds a searcher's state from a journal on resume: the
+controller's state is a deterministic function of its seed and the observed trials.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from penndyn.nas._space import Architecture, SearchSpace
+
+
+class RandomSearch:
+    """Uniform over the decisions (the paper's exhaustive random search)."""
+
+    name = "random"
+
+    def __init__(self, space: SearchSpace, seed: int = 0):
+        self.space = space
+        self.rng = np.random.default_rng(seed)
+
+    def propose(self) -> Architecture:
+        return self.space.decode([int(self.rng.integers(len(c))) for _, c in
+                                  self.space.slots()])
+
+    def observe(self, arch: Architecture, reward: float) -> None:
+        pass
+
+    def replay(self, arch: Architecture, reward: float) -> None:
+        self.propose()
+
+
+class RLController(nn.Module):
+    """The paper's controller: one LSTM cell, a learned start token, an embedding and a
+    softmax head per decision, REINFORCE (eqs. 13-14) with a moving-average baseline and
+    an entropy bonus. Layer decisions stop at the first 0; alpha is always decided."""
+
+    name = "rl"
+
+    def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
+                 learning_rate: float = 0.01, baseline_decay: float = 0.9,
+                 entropy_weight: float = 0.05, reward_scale: float = 0.01):
+        super().__init__()
+        self.space = space
+        self.slots = space.slots()
+        self.generator = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        self.cell = nn.LSTMCell(units, units)
+        self.start = nn.Parameter(torch.zeros(1, units))
+        self.embeddings = nn.ModuleList(nn.Embedding(len(c), units) for _, c in self.slots)
+        self.heads = nn.ModuleList(nn.Linear(units, len(c)) for _, c in self.slots)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=learning_rate)
+        self.baseline: float | None = None
+        self.decay, self.entropy_weight, self.scale = baseline_decay, entropy_weight, reward_scale
+        self.steps = 0
+
+    def _run(self, decisions: list[int] | None):
+        units = self.start.shape[1]
+        h = c = torch.zeros(1, units)
+        x = self.start
+        chosen, logp, entropy = [], torch.zeros(()), torch.zeros(())
+        order = list(range(len(self.slots) - 1))
+        k = 0
+        while True:
+            slot = order[k] if k < len(order) else len(self.slots) - 1
+            h, c = self.cell(x, (h, c))
+            dist = torch.distributions.Categorical(logits=self.heads[slot](h)[0])
+            if decisions is None:
+                a = int(torch.multinomial(dist.probs, 1, generator=self.generator))
+            else:
+                a = decisions[slot]
+            logp = logp + dist.log_prob(torch.tensor(a))
+            entropy = entropy + dist.entropy()
+            chosen.append((slot, a))
+            x = self.embeddings[slot](torch.tensor([a]))
+            if slot == len(self.slots) - 1:
+                break
+            k += 1
+            if self.slots[slot][1][a] == 0:
+                k = len(order)
+        indices = [0] * len(self.slots)
+        for slot, a in chosen:
+            indices[slot] = a
+        return indices, logp, entropy
+
+    def propose(self) -> Architecture:
+        with torch.no_grad():
+            indices, _, _ = self._run(None)
+        return self.space.decode(indices)
+
+    def observe(self, arch: Architecture, reward: float) -> None:
+        r = reward * self.scale
+        self.baseline = r if self.baseline is None else (
+            self.decay * self.baseline + (1 - self.decay) * r)
+        _, logp, entropy = self._run(self.space.encode(arch))
+        loss = -(r - self.baseline) * logp - self.entropy_weight * entropy
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        self.steps += 1
+
+    def replay(self, arch: Architecture, reward: float) -> None:
+        self.propose()
+        self.observe(arch, reward)
+
+
+class TPESearch:
+    """Optuna's TPE through its ask/tell interface (a strong off-the-shelf search)."""
+
+    name = "tpe"
+
+    def __init__(self, space: SearchSpace, seed: int = 0):
+        import optuna  # noqa: PLC0415
+
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        self._optuna = optuna
+        self.space = space
+        self.study = optuna.create_study(
+            direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
+        self.pending: dict[Architecture, list] = {}
+
+    def _params(self, trial) -> Architecture:
+        slots = self.space.slots()
+        hidden = []
+        for i, (name, choices) in enumerate(slots[:-1]):
+            w = trial.suggest_categorical(name, list(choices))
+            if w == 0:
+                break
+            hidden.append(w)
+            if i == len(slots) - 2:
+                break
+        return Architecture(tuple(hidden), float(trial.suggest_categorical(
+            "alpha", list(slots[-1][1]))))
+
+    def propose(self) -> Architecture:
+        trial = self.study.ask()
+        arch = self._params(trial)
+        self.pending.setdefault(arch, []).append(trial)
+        return arch
+
+    def observe(self, arch: Architecture, reward: float) -> None:
+        waiting = self.pending.get(arch)
+        if waiting:
+            self.study.tell(waiting.pop(0), reward)
+        else:
+            self.replay(arch, reward)
+
+    def replay(self, arch: Architecture, reward: float) -> None:
+        slots = self.space.slots()
+        params, dists = {}, {}
+        widths = list(arch.hidden) + ([0] if len(arch.hidden) < len(slots) - 1 else [])
+        for (name, choices), w in zip(slots[:-1], widths, strict=False):
+            params[name] = w
+            dists[name] = self._optuna.distributions.CategoricalDistribution(list(choices))
+        params["alpha"] = arch.alpha
+        dists["alpha"] = self._optuna.distributions.CategoricalDistribution(list(slots[-1][1]))
+        self.study.add_trial(self._optuna.trial.create_trial(params=params, distributions=dists,
+                                                             value=reward))
+
+
+METHODS = {"rl": RLController, "rl-no-latency": RLController, "random": RandomSearch,
+           "tpe": TPESearch}
+
+
+def make_searcher(method: str, space: SearchSpace, seed: int = 0):
+    if method not in METHODS:
+        from penndyn.nas._space import SearchError  # noqa: PLC0415
+
+        raise SearchError(f"unknown search method {method!r}; use one of {sorted(METHODS)}")
+    return METHODS[method](space, seed=seed)

@@ -1,0 +1,245 @@
+"""int8 quantization, the C generator (host build against Python references), and the
+cross builds measured in simavr and QEMU."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from penndyn.cli import main
+from penndyn.embedded import (
+    HostTorque,
+    TargetError,
+    architecture_cost,
+    export,
+    fit_latency,
+    generate,
+    get_target,
+    load_latency_models,
+    measure,
+    random_model,
+)
+from penndyn.embedded._host import HOST_FLAGS, write_sources
+from penndyn.embedded._targets import instruction_class
+from penndyn.models import ModelConfig
+from penndyn.quant import QuantizationError, fixed_point, int8_torque, quantize, requantize
+from penndyn.quant import _f32math as fm
+from penndyn.train import save_model
+
+CONFIGS = [
+    ModelConfig("lnn", 3, (32, 24)),
+    ModelConfig("penn", 3, (32, 32), friction_hidden=(16,), alpha=400.0),
+    ModelConfig("tspenn", 7, (24, 16), gravity_hidden=(16,), friction_hidden=(8, 8),
+                alpha=10.0),
+    ModelConfig("penn", 5, (16, 16), friction_hidden=(8,), activation="softplus", alpha=2.0),
+]
+
+
+def states(dof, count=64, seed=1):
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(-2.5, 2.5, (count, dof)), rng.normal(0, 1.5, (count, dof)),
+            rng.normal(0, 3.0, (count, dof)))
+
+
+def float64_torque(model, q, qd, qdd):
+    m64 = model.double()
+    with torch.no_grad():
+        tau = m64.torque(*(torch.as_tensor(v, dtype=torch.float64) for v in (q, qd, qdd)))
+    model.float()
+    return tau.numpy()
+
+
+# -- float32 math and fixed point -----------------------------------------------------------
+def test_f32_math_matches_float64_references():
+    x = np.linspace(-30, 30, 20001).astype(np.float32)
+    x64 = x.astype(np.float64)
+    assert np.max(np.abs(fm.exp(x[x < 20]) / np.exp(x64[x < 20]) - 1)) < 1e-6
+    assert np.max(np.abs(fm.softplus(x) - np.logaddexp(0, x64)) / (1 + np.abs(x64))) < 1e-6
+    assert np.max(np.abs(fm.sigmoid(x) - 1 / (1 + np.exp(-x64)))) < 1e-7
+    assert np.max(np.abs(fm.tanh(x) - np.tanh(x64)) / np.maximum(np.abs(np.tanh(x64)), 1e-3)
+                  ) < 1e-5
+
+
+def test_fixed_point_requantization_rounds_to_nearest():
+    rng = np.random.default_rng(0)
+    mults = 10.0 ** rng.uniform(-9, 3, 200)
+    m, s = fixed_point(mults)
+    assert np.all((m >= 2**29) & (m < 2**31))
+    x = rng.integers(-2**24, 2**24, 200)
+    exact = x * mults
+    got = requantize(x, m, s)
+    ok = np.abs(exact) < 2**31 - 1
+    assert np.all(np.abs(got[ok] - exact[ok]) <= 0.5 + np.abs(exact[ok]) * 2e-9 + 1e-9)
+    with pytest.raises(QuantizationError):
+        fixed_point([np.inf])
+
+
+# -- quantization accuracy ------------------------------------------------------------------
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+def test_int8_torque_is_close_to_float(config):
+    model, _ = random_model(config, seed=2)
+    q, qd, qdd = states(config.dof, 2000)
+    qm = quantize(model, q, qd)
+    ref = float64_torque(model, q[:300], qd[:300], qdd[:300])
+    got = int8_torque(qm, q[:300], qd[:300], qdd[:300])
+    error = np.linalg.norm(got - ref) / np.linalg.norm(ref)
+    assert error < 0.05, error
+
+
+def test_quantize_rejects_nonfinite_weights_and_bad_calibration():
+    model, (q, qd) = random_model(CONFIGS[1])
+    with pytest.raises(QuantizationError, match="calibration"):
+        quantize(model, q[:, :2], qd[:, :2])
+    with torch.no_grad():
+        model.mass_net.layers[0].weight[0, 0] = float("nan")
+    with pytest.raises(QuantizationError, match="non-finite"):
+        quantize(model, q, qd)
+    with pytest.raises(QuantizationError, match="NaN"):
+        generate(model)
+
+
+# -- host C -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+def test_float32_c_matches_float64_model(config):
+    model, _ = random_model(config, seed=3)
+    q, qd, qdd = states(config.dof, 200)
+    ref = float64_torque(model, q, qd, qdd)
+    got = HostTorque(generate(model), config.dof)(q, qd, qdd).astype(np.float64)
+    per_sample = np.linalg.norm(got - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    assert np.max(per_sample) < 1e-5, np.max(per_sample)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+def test_int8_c_is_bit_exact_with_numpy_reference(config):
+    model, _ = random_model(config, seed=4)
+    q, qd, qdd = states(config.dof, 1000, seed=5)
+    qm = quantize(model, q, qd)
+    sources = generate(model, True, (q, qd))
+    got = HostTorque(sources, config.dof)(q[:300], qd[:300], qdd[:300])
+    ref = int8_torque(qm, q[:300], qd[:300], qdd[:300])
+    assert got.dtype == ref.dtype == np.float32
+    assert np.array_equal(got.view(np.int32), ref.view(np.int32))
+    # out-of-range states saturate rather than wrap: still bit-exact
+    big = (q[:20] * 5, qd[:20] * 5, qdd[:20] * 5)
+    assert np.array_equal(HostTorque(sources, config.dof)(*big).view(np.int32),
+                          int8_torque(qm, *big).view(np.int32))
+
+
+def test_generated_c_links_to_nothing_and_keeps_weights_in_rom(tmp_path):
+    """No libc, no libm, no malloc: the compiled model object has no undefined symbol."""
+    model, calib = random_model(CONFIGS[1])
+    for int8 in (False, True):
+        s = generate(model, int8, calib)
+        folder = tmp_path / str(int8)
+        write_sources(s, folder)
+        obj = folder / "model.o"
+        subprocess.run(["gcc", *HOST_FLAGS, "-c", "-o", str(obj),
+                        str(folder / "penndyn_model.c")], check=True)
+        undefined = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True,
+                                   check=True).stdout.split()
+        assert undefined == []
+        assert "static PD_ROM" in s.files["penndyn_model.c"]
+        assert s.macs == architecture_cost(model.config)[0]
+
+
+# -- export -----------------------------------------------------------------------------------
+def test_export_writes_a_folder_and_refuses_bad_input(tmp_path, capsys):
+    model, (q, qd) = random_model(CONFIGS[1])
+    folder = save_model(model, tmp_path / "model")
+    out = tmp_path / "c"
+    assert main(["export", str(folder), "--target", "stm32f4", "--out", str(out)]) == 0
+    info = json.loads((out / "export.json").read_text())
+    assert {"penndyn_model.c", "penndyn_model.h", "penndyn_rt.h"} <= {p.name for p in
+                                                                       out.iterdir()}
+    assert info["macs"] == architecture_cost(model.config)[0]
+    capsys.readouterr()
+    assert main(["export", str(folder), "--target", "stm32f4", "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert main(["export", str(folder), "--target", "esp32", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown target 'esp32'" in err and "stm32f4" in err and "arduino-mega" in err
+    assert main(["export", str(folder), "--target", "stm32f4", "--int8",
+                 "--out", str(tmp_path / "y")]) == 2
+    assert "--data" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
+
+
+def test_export_refuses_a_model_too_large_and_leaves_nothing(tmp_path):
+    big, _ = random_model(ModelConfig("penn", 3, (128, 128, 128), friction_hidden=(32,)))
+    with pytest.raises(TargetError, match="does not fit the Arduino Mega"):
+        export(big, "arduino-mega", tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- latency models ---------------------------------------------------------------------------
+def test_latency_fit_recovers_a_linear_cost_and_shipped_models_load():
+    configs = [ModelConfig("penn", d, h, friction_hidden=(16, 16)) for d in (3, 7)
+               for h in ((16,), (32, 32), (64, 64, 64))]
+    cycles = [500 + 3 * architecture_cost(c)[0] + 40 * architecture_cost(c)[1] for c in configs]
+    lm = fit_latency("stm32f4", True, configs, cycles)
+    assert lm.c_mac == pytest.approx(3) and lm.c_neuron == pytest.approx(40)
+    assert lm.max_relative_error < 1e-9
+    shipped = load_latency_models()
+    assert {("stm32f4", True), ("arduino-mega", True), ("mkr1000", False)} <= set(shipped)
+    config = ModelConfig("penn", 3, (64, 64, 64, 64), friction_hidden=(16, 16))
+    assert 0 < shipped[("stm32f4", True)].estimate(config) < shipped[("arduino-mega", True)
+                                                                     ].estimate(config)
+
+
+def test_instruction_classes():
+    assert instruction_class("smlad r0, r1, r2, r0") == ("mul", 0)
+    assert instruction_class("push {r4, r5, r6, lr}") == ("multiple", 4)
+    assert instruction_class("ldmia.w sp!, {r4-r11, pc}") == ("multiple", 9)
+    assert instruction_class("bne.n #0x100") == ("branch", 0)
+    assert instruction_class("bl #0x200") == ("call", 0)
+    assert instruction_class("bics r0, r1") == ("alu", 0)
+    assert instruction_class("ldrb.w r3, [r2], #1") == ("load", 0)
+    assert instruction_class("vdiv.f32 s0, s1, s2") == ("fdiv", 0)
+
+
+# -- cross builds in simulators (toolchain) -----------------------------------------------------
+SMALL = ModelConfig("penn", 3, (16, 16), friction_hidden=(8,), alpha=100.0)
+
+
+@pytest.mark.toolchain
+@pytest.mark.parametrize("target", ["arduino-mega", "mkr1000", "stm32f4", "rpi-zero"])
+def test_measured_cost_is_repeatable_and_grows_with_the_model(toolchain, target):
+    t = get_target(target)
+    model, calib = random_model(SMALL)
+    small = generate(model, True, calib)
+    a = measure(small, t, reps=2)
+    b = measure(small, t, reps=3)
+    assert a.cycles > 0 and a.cycles == pytest.approx(b.cycles, rel=0.01)
+    assert a.cycles_exact == (target == "arduino-mega")
+    assert 0 < a.flash_bytes <= t.flash_bytes and 0 < a.sram_bytes <= t.sram_bytes and a.fits
+    if not a.cycles_exact:
+        assert a.instructions > 0 and a.cycles >= a.instructions
+    bigger, calib = random_model(ModelConfig("penn", 3, (32, 32), friction_hidden=(8,)))
+    big = measure(generate(bigger, True, calib), t, reps=2)
+    # at least half a cycle per extra multiply-accumulate (SMLAD does two per cycle)
+    assert big.cycles - a.cycles >= 0.5 * (big.macs - a.macs) > 0
+
+
+@pytest.mark.toolchain
+def test_cortex_m4_build_uses_smlad(toolchain):
+    model, calib = random_model(SMALL)
+    m = measure(generate(model, True, calib), get_target("stm32f4"), reps=2)
+    # Each SMLAD does two multiply-accumulates; the padded MAC count bounds them.
+    assert m.classes["mul"] >= 0.45 * m.macs
+
+
+@pytest.mark.toolchain
+def test_latency_cli_prints_measurements(toolchain, tmp_path, capsys):
+    model, _ = random_model(SMALL)
+    folder = save_model(model, tmp_path / "model")
+    out = tmp_path / "lat.json"
+    assert main(["latency", str(folder), "--target", "stm32f4,arduino-mega", "--reps", "2",
+                 "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["target"] for r in rows] == ["stm32f4", "arduino-mega"]
+    assert all(r["latency_ms"] > 0 and r["eq16_ms"] > 0 for r in rows)
+    assert "stm32f4" in capsys.readouterr().out

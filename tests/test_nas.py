@@ -1,0 +1,184 @@
+"""Architecture search: the space, the searchers, the journal, resume and worker failures."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from penndyn import robots, sim
+from penndyn.cli import main
+from penndyn.nas import (
+    Architecture,
+    Constraint,
+    Reward,
+    SearchError,
+    SearchSpace,
+    compare_methods,
+    make_searcher,
+    read_journal,
+    search,
+)
+
+SMALL_SPACE = SearchSpace(widths=(0, 8, 16), max_layers=2, alphas=(1.0, 10.0))
+
+
+def fake_child(data_path, arch, dof, friction_hidden, budget, seed, folder):
+    """A child whose error is a known function of its architecture (no training)."""
+    a = Architecture.from_dict(arch)
+    if os.environ.get("PENNDYN_TEST_CRASH") == "x".join(map(str, a.hidden)):
+        marker = os.environ["PENNDYN_TEST_CRASH_MARKER"]
+        if not os.path.exists(marker):  # die once in the whole run: the retries succeed
+            open(marker, "w").close()
+            os._exit(9)
+    return {"error_percent": 1.0 + abs(sum(a.hidden) - 24) / 8 + abs(np.log10(a.alpha) - 1),
+            "seconds": 0.0}
+
+
+def always_crash(data_path, arch, dof, friction_hidden, budget, seed, folder):
+    os._exit(9)
+
+
+def test_space_encodes_and_rejects_bad_spaces():
+    space = SearchSpace()
+    archs = space.architectures()
+    assert len(archs) == (5 + 25 + 125 + 625) * 7 == len(set(archs))
+    for a in archs[::97]:
+        assert space.decode(space.encode(a)) == a
+    with pytest.raises(SearchError, match="no layer width"):
+        SearchSpace(widths=(0,))
+    with pytest.raises(SearchError, match="alphas"):
+        SearchSpace(alphas=())
+
+
+def test_deadline_no_architecture_meets_is_an_error_before_training():
+    with pytest.raises(SearchError, match="no architecture .* meets"):
+        Constraint("arduino-mega", 3, 1e-3).check(SMALL_SPACE)
+
+
+def test_reward_is_eq15():
+    r = Reward(lam=10, penalty=100)
+    assert r(2.0, False) == 80.0 and r(2.0, True) == -100.0
+    assert Reward(use_latency=False)(2.0, True) == 80.0
+
+
+@pytest.mark.parametrize("method", ["rl", "random", "tpe"])
+def test_searchers_propose_valid_architectures(method):
+    s = make_searcher(method, SMALL_SPACE, seed=1)
+    valid = set(SMALL_SPACE.architectures())
+    for _ in range(20):
+        a = s.propose()
+        assert a in valid
+        s.observe(a, 50.0)
+
+
+def test_rl_controller_learns_the_best_architecture():
+    space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    best = Architecture((16, 8), 10.0)
+    rl = make_searcher("rl", space, seed=0)
+    for _ in range(300):
+        a = rl.propose()
+        rl.observe(a, 100.0 if a == best else 0.0)
+    late = [rl.propose() for _ in range(50)]
+    assert sum(a == best for a in late) > 25  # random would hit it 1 time in 63
+
+
+@pytest.fixture(scope="module")
+def search_data(tmp_path_factory):
+    robot = robots.load("robot-friction")
+    refs = sim.random_trajectories(robot, 3, 6.0, "mixed", seed=2)
+    path = tmp_path_factory.mktemp("nas") / "data.npz"
+    sim.simulate(robot, refs, 6.0, 40.0, seed=2).save(path)
+    return path
+
+
+def test_search_journal_counts_and_caches(search_data, tmp_path):
+    c = Constraint("stm32f4", 3, 5e-3)
+    r = search(search_data, tmp_path / "s", constraint=c, space=SMALL_SPACE, method="random",
+               trials=30, child_fn=fake_child)
+    journal = read_journal(tmp_path / "s")
+    assert [t["trial"] for t in journal] == list(range(30))
+    trained = [Architecture.from_dict(t) for t in journal if t["trained"]]
+    assert len(trained) == len(set(trained))  # repeats are answered from the journal
+    assert r.summary()["cached"] == 30 - len(trained)
+    assert r.best["error_percent"] == min(t["error_percent"] for t in journal)
+    with pytest.raises(SearchError, match="--resume"):
+        search(search_data, tmp_path / "s", constraint=c, space=SMALL_SPACE, method="random",
+               trials=30, child_fn=fake_child)
+
+
+def test_over_deadline_trials_are_counted_not_trained(search_data, tmp_path):
+    space = SearchSpace(widths=(0, 8, 128), max_layers=3, alphas=(1.0,))
+    c = Constraint("stm32f4", 3, 1.2e-3)
+    assert 0 < c.check(space) < len(space.architectures())
+    search(search_data, tmp_path / "s", constraint=c, space=space, method="random",
+           trials=25, child_fn=fake_child)
+    journal = read_journal(tmp_path / "s")
+    over = [t for t in journal if t["over_deadline"]]
+    assert over and all(not t["trained"] and t["reward"] == -100.0 for t in over)
+    assert all(t["latency_ms"] <= 1.2 for t in journal if t["trained"])
+
+
+def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkeypatch):
+    monkeypatch.setenv("PENNDYN_TEST_CRASH", "16")
+    monkeypatch.setenv("PENNDYN_TEST_CRASH_MARKER", str(tmp_path / "crashed"))
+    c = Constraint("stm32f4", 3, 5e-3)
+    search(search_data, tmp_path / "a", constraint=c, space=SMALL_SPACE, method="random",
+           trials=12, workers=2, child_fn=fake_child)
+    journal = read_journal(tmp_path / "a")
+    assert len(journal) == 12 and all(t["status"] != "failed" for t in journal)
+    assert (tmp_path / "crashed").exists()  # a worker did die
+    r = search(search_data, tmp_path / "b", constraint=c, space=SMALL_SPACE, method="random",
+               trials=3, child_fn=always_crash)
+    assert [t["status"] for t in r.trials] == ["failed"] * 3
+
+
+def test_search_resumes_after_a_kill(search_data, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "8",
+           "--epochs", "3", "--method", "rl", "--widths", "0,8,16", "--max-layers", "2",
+           "--alphas", "1,10", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(read_journal(out)) < 2:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = read_journal(out)
+    assert 2 <= len(before) < 8
+    assert subprocess.run(cmd + ["--resume"], capture_output=True, timeout=300).returncode == 0
+    after = read_journal(out)
+    assert after[:len(before)] == before  # nothing finished is lost or rewritten
+    assert [t["trial"] for t in after] == list(range(8))
+    trained = [(tuple(t["hidden"]), t["alpha"]) for t in after if t["trained"]]
+    assert len(trained) == len(set(trained))  # nothing trained twice
+    assert (out / "best" / "weights.safetensors").exists()
+
+
+def test_compare_on_a_synthetic_table():
+    space = SearchSpace(widths=(0, 8, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    entries = [{**a.to_dict(), "error_percent": 1 + abs(sum(a.hidden) - 40) / 8
+                + abs(np.log10(a.alpha) - 1), "latency_ms": 0.1 * sum(a.hidden)}
+               for a in space.architectures()]
+    table = {"space": {"widths": [0, 8, 32], "max_layers": 2, "alphas": [1.0, 10.0, 100.0]},
+             "deadline_ms": 5.0, "entries": entries}
+    result = compare_methods(table, ("rl", "random"), seeds=5)
+    for r in result["methods"].values():
+        assert r["unsolved"] == 0 and 1 <= r["median"] <= result["max_trials"]
+
+
+def test_search_cli_bad_input(capsys, search_data, tmp_path):
+    assert main(["search", str(search_data), "--deadline-ms", "0.001", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "no architecture" in capsys.readouterr().err
+    assert main(["search", str(search_data), "--widths", "0", "--out", str(tmp_path / "y")]) == 2
+    assert "no layer width" in capsys.readouterr().err
+    assert main(["search", str(search_data), "--ray", "127.0.0.1:1", "--out",
+                 str(tmp_path / "z")]) == 2
+    assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
