@@ -140,9 +140,9 @@ def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkey
 
 def test_search_resumes_after_a_kill(search_data, tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "8",
-           "--epochs", "3", "--method", "rl", "--widths", "0,8,16", "--max-layers", "2",
-           "--alphas", "1,10", "--out", str(out)]
+    cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "30",
+           "--epochs", "5", "--method", "rl", "--widths", "0,8,16,32", "--max-layers", "3",
+           "--alphas", "1,10,100", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     deadline = time.time() + 120
@@ -151,11 +151,11 @@ def test_search_resumes_after_a_kill(search_data, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     before = read_journal(out)
-    assert 2 <= len(before) < 8
+    assert 2 <= len(before) < 30
     assert subprocess.run(cmd + ["--resume"], capture_output=True, timeout=300).returncode == 0
     after = read_journal(out)
     assert after[:len(before)] == before  # nothing finished is lost or rewritten
-    assert [t["trial"] for t in after] == list(range(8))
+    assert [t["trial"] for t in after] == list(range(30))
     trained = [(tuple(t["hidden"]), t["alpha"]) for t in after if t["trained"]]
     assert len(trained) == len(set(trained))  # nothing trained twice
     assert (out / "best" / "weights.safetensors").exists()

@@ -128,7 +128,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "
                               "--out")
         saved = json.loads((out / SETTINGS).read_text())
-        changed = [k for k in settings if k != "data" and saved.get(k) != settings[k]]
+        now = json.loads(json.dumps(settings))
+        changed = [k for k in now if k != "data" and saved.get(k) != now[k]]
         if changed:
             raise SearchError(f"--resume with different settings: {changed}")
     out.mkdir(parents=True, exist_ok=True)
