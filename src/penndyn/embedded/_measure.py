@@ -84,6 +84,7 @@ class Measurement:
     fits: bool
     classes: dict[str, float] | None
     assumptions: str
+    result: list[float] | None = None  # tau_m the firmware computed on bench_inputs()
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -113,11 +114,25 @@ SECTIONS {{
 """
 
 
-def _inputs(dof: int) -> str:
+def bench_inputs(dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (q, qd, qdd) the measurement harness evaluates, float32 (n,) each."""
     rng = np.random.default_rng(7)
     values = np.concatenate([rng.uniform(-1, 1, dof), rng.uniform(-1, 1, dof),
                              rng.uniform(-2, 2, dof)])
-    return ",".join(f"{v:.6f}f" for v in values)
+    values = np.array([float(f"{v:.6f}") for v in values], np.float32)
+    return values[:dof], values[dof:2 * dof], values[2 * dof:]
+
+
+def _inputs(dof: int) -> str:
+    return ",".join(f"{float(v):.9g}f" for v in np.concatenate(bench_inputs(dof)))
+
+
+def _parse_result(text: str, dof: int) -> np.ndarray | None:
+    for line in reversed(text.splitlines()):
+        line = line.strip()
+        if len(line) == 8 * dof and all(c in "0123456789abcdef" for c in line):
+            return np.frombuffer(bytes.fromhex(line), "<f4").copy()
+    return None
 
 
 def _model_memory(target: Target, obj: Path, su: Path) -> tuple[int, int]:
@@ -186,12 +201,27 @@ def _dof(sources: Sources) -> int:
     raise ValueError("no PENNDYN_DOF")
 
 
-def run_firmware(elf: Path, target: Target, timeout: float = 600) -> dict[str, float]:
-    """Counts of one simulator run: {"cycles": ...} (AVR) or instruction classes."""
+def _avr_result_address(elf: Path) -> int:
+    proc = run_tool(["avr-nm", str(elf)], "avr-nm of the firmware")
+    for line in proc.stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[2] == "pd_result":
+            return int(parts[0], 16) - 0x800000  # AVR data addresses in the ELF
+    raise ToolchainError("the firmware has no pd_result symbol")
+
+
+def run_firmware(elf: Path, target: Target, dof: int, timeout: float = 600
+                 ) -> tuple[dict[str, float], np.ndarray | None]:
+    """Counts of one simulator run ({"cycles": ...} on AVR, else instruction classes)
+    and the torque the firmware computed (float32, read back from the simulator)."""
     if target.simulator == "simavr":
         proc = run_tool([str(simavr_runner()), target.machine, str(int(target.clock_hz)),
-                         str(elf)], f"simavr run on {target.name}", timeout=timeout)
-        return {"cycles": float(proc.stdout.split()[-1])}
+                         str(elf), str(_avr_result_address(elf)), str(4 * dof)],
+                        f"simavr run on {target.name}", timeout=timeout)
+        # simavr may log its own lines ("Loaded ..."): ours are the last two
+        lines = proc.stdout.split("\n")
+        lines = [x.strip() for x in lines if x.strip()]
+        return {"cycles": float(lines[-2])}, _parse_result(lines[-1], dof)
     plugin = qemu_plugin()
     counts_file = elf.with_suffix(".counts.tsv")
     plug = f"{plugin},outfile={counts_file}"
@@ -201,7 +231,7 @@ def run_firmware(elf: Path, target: Target, timeout: float = 600) -> dict[str, f
                "-kernel", str(elf), "-plugin", plug]
     else:
         cmd = ["qemu-arm", "-cpu", target.machine, "-plugin", plug, str(elf)]
-    run_tool(cmd, f"QEMU run on {target.name}", timeout=timeout)
+    proc = run_tool(cmd, f"QEMU run on {target.name}", timeout=timeout)
     if not counts_file.exists():
         raise ToolchainError(f"the QEMU plugin wrote no counts for {target.name}")
     classes: dict[str, float] = {}
@@ -214,7 +244,7 @@ def run_firmware(elf: Path, target: Target, timeout: float = 600) -> dict[str, f
         if registers:
             classes["multiple_reg"] = classes.get("multiple_reg", 0.0) + count * registers
         classes["instructions"] = classes.get("instructions", 0.0) + count
-    return classes
+    return classes, _parse_result(proc.stdout + proc.stderr, dof)
 
 
 def measure(sources: Sources, target: Target, reps: int = 3,
@@ -233,7 +263,10 @@ def measure(sources: Sources, target: Target, reps: int = 3,
                 f"the model needs {sram} bytes of SRAM; the simulated {target.machine} has "
                 f"{target.sim_ram_bytes} (the {target.board} has {target.sram_bytes})")
         many = build_firmware(sources, target, reps, folder)
-        c1, cn = run_firmware(one, target), run_firmware(many, target)
+        dof = _dof(sources)
+        (c1, r1), (cn, rn) = run_firmware(one, target, dof), run_firmware(many, target, dof)
+    if r1 is None or rn is None or not np.array_equal(r1, rn):
+        raise ToolchainError(f"the {target.name} firmware did not report its torque")
     per = {k: (cn.get(k, 0.0) - c1.get(k, 0.0)) / (reps - 1) for k in set(c1) | set(cn)}
     if target.cycles_exact:
         cycles, instructions, classes = per["cycles"], None, None
@@ -243,4 +276,4 @@ def measure(sources: Sources, target: Target, reps: int = 3,
         cycles = estimate_cycles(target, classes)
     return Measurement(target.name, sources.int8, sources.macs, instructions, cycles,
                        target.cycles_exact, 1e3 * cycles / target.clock_hz, flash, sram, fits,
-                       classes, target.assumptions)
+                       classes, target.assumptions, [float(v) for v in r1])

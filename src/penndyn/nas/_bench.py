@@ -24,7 +24,7 @@ from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchSpace
 
 BENCH_SPACE = SearchSpace(widths=(0, 8, 32, 128), max_layers=3)
-BENCH_BUDGET = ChildBudget(epochs=30, batch_size=256, patience=10)
+BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
 DEFAULT_TABLE = Path(__file__).with_name("bench_robot-friction.json")
 
 
@@ -32,7 +32,7 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
                 budget: ChildBudget = BENCH_BUDGET, progress=None) -> dict:
     r = robots.load(robot)
-    refs = sim.random_trajectories(r, 6, 10.0, "mixed", seed, hold=0.4, move=0.5, step=0.5)
+    refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed, hold=0.4, move=0.5, step=0.5)
     data = sim.simulate(r, refs, 10.0, 50.0, seed=seed)
     work = Path(out).parent / f".{Path(out).name}.work"
     work.mkdir(parents=True, exist_ok=True)

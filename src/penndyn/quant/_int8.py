@@ -48,7 +48,7 @@ def fixed_point(multiplier) -> tuple[np.ndarray, np.ndarray]:
     shift = 31 - exp.astype(np.int64)
     if np.any(shift < 1):
         raise QuantizationError(f"a requantization multiplier is too large ({m.max():.3g})")
-    # Tiny multipliers: drop mantissa bits so that the shift stays <= 62 (int64 maths).
+    # Tiny multipliers: drop mantissa bits so that the shift stays <= 62.
     excess = np.maximum(shift - 62, 0)
     mult = mult >> np.minimum(excess, 62)
     shift = shift - excess
@@ -56,9 +56,21 @@ def fixed_point(multiplier) -> tuple[np.ndarray, np.ndarray]:
 
 
 def requantize(x: np.ndarray, mult: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """round(x * mult / 2^shift), saturated to int32 (C: ``pd_rq``)."""
-    p = (np.asarray(x, np.int64) * mult + (np.int64(1) << (shift - 1))) >> shift
-    return np.clip(p, -(2**31), 2**31 - 1)
+    """x * mult / 2^shift, rounded, saturated to int32 (C: ``pd_rq``).
+
+    For shift >= 32 (multipliers under 0.5): the rounded top 32 bits of x * mult (what
+    SMMULR computes), then a rounding right shift by ``shift - 32``: two roundings, within
+    one step of the exact value. For smaller shifts: one rounding shift of x * mult.
+    """
+    x = np.asarray(x, np.int64)
+    mult = np.broadcast_to(np.asarray(mult, np.int64), np.broadcast_shapes(
+        np.shape(x), np.shape(mult)))
+    shift = np.broadcast_to(np.asarray(shift, np.int64), mult.shape)
+    direct = (x * mult + (np.int64(1) << np.maximum(shift - 1, 0))) >> np.minimum(shift, 62)
+    hi = (x * mult + (np.int64(1) << 31)) >> 32
+    s = np.maximum(shift - 32, 0)
+    two_step = (hi + ((np.int64(1) << np.maximum(s - 1, 0)) * (s > 0))) >> s
+    return np.clip(np.where(shift < 32, direct, two_step), -(2**31), 2**31 - 1)
 
 
 def table_lookup(table: np.ndarray, a16: np.ndarray) -> np.ndarray:

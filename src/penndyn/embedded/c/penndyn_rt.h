@@ -101,10 +101,19 @@ static inline int32_t pd_sat(int64_t v, int32_t lo, int32_t hi) {
     return v < lo ? lo : (v > hi ? hi : (int32_t)v);
 }
 
-/* round(x * mult / 2^shift), saturated to int32 */
+/* x * mult / 2^shift, rounded, saturated to int32. For shift >= 32 (multipliers under
+ * 0.5, the common case): a rounding high multiply (SMMULR on the Cortex-M4), then a
+ * rounding right shift by shift - 32 in 32 bits; otherwise one 64-bit rounding shift.
+ * penndyn.quant.requantize is the reference. */
 static inline int32_t pd_rq(int32_t x, int32_t mult, int8_t shift) {
-    int64_t p = ((int64_t)x * mult + ((int64_t)1 << (shift - 1))) >> shift;
-    return pd_sat(p, INT32_MIN, INT32_MAX);
+    if (shift < 32) {
+        int64_t p = ((int64_t)x * mult + ((int64_t)1 << (shift - 1))) >> shift;
+        return pd_sat(p, INT32_MIN, INT32_MAX);
+    }
+    int32_t hi = (int32_t)(((int64_t)x * mult + ((int64_t)1 << 31)) >> 32);
+    if (shift == 32) return hi;
+    int8_t s = (int8_t)(shift - 32);  /* |hi| < 2^30 and s <= 30: no overflow in int32 */
+    return (hi + ((int32_t)1 << (s - 1))) >> s;
 }
 
 /* interpolated table value at a 16-bit pre-activation, in 1/256 of a table unit */
@@ -118,15 +127,15 @@ static inline int32_t pd_lut(PD_ROM int16_t *table, int32_t a16) {
 /* ---- int8 dot products: acc[o] = bias[o] + sum_i W[o][i] x[i] --------------------------
  * W is row-major with `cols` a multiple of 4 (zero padded), x has `cols` entries. */
 #if defined(PD_SIMD32)
-/* x as pairs for SXTB16/SMLAD: even[j] = (x[4j], x[4j+2]), odd[j] = (x[4j+1], x[4j+3]) */
-static void pd_pack(const int8_t *x, int cols, uint32_t *even, uint32_t *odd) {
+/* x as pairs for SXTB16/SMLAD, interleaved: p[2j] = (x[4j], x[4j+2]),
+ * p[2j+1] = (x[4j+1], x[4j+3]) */
+static void pd_pack(const int8_t *x, int cols, uint32_t *p) {
     for (int j = 0; j < cols / 4; ++j) {
-        even[j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
-        odd[j] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
+        p[2 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
+        p[2 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
     }
 }
-static uint32_t pd_xe[PD_MAX_COLS / 4], pd_xo[PD_MAX_COLS / 4];
-static uint32_t pd_de[PD_MAX_COLS / 4], pd_do[PD_MAX_COLS / 4];
+static uint32_t pd_xp[PD_MAX_COLS / 2];
 #endif
 
 #if defined(PD_SIMD32)
@@ -139,19 +148,20 @@ static inline uint32_t pd_sxtb16_ror8(uint32_t w) {
     return r;
 }
 static void pd_rows_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
-                         const uint32_t *xe, const uint32_t *xo, int32_t *acc) {
+                         const uint32_t *xp, int32_t *acc) {
     int words = cols / 4, o = 0;
     const uint32_t *w32 = (const uint32_t *)W;
     for (; o + 1 < rows; o += 2) {
         const uint32_t *r0 = w32 + (int32_t)o * words, *r1 = r0 + words;
+        const uint32_t *p = xp, *end = xp + 2 * words;
         int32_t a0 = bias ? bias[o] : 0, a1 = bias ? bias[o + 1] : 0;
-#pragma GCC unroll 2
-        for (int j = 0; j < words; ++j) {
-            uint32_t w0 = r0[j], w1 = r1[j], e = xe[j], d = xo[j];
+        while (p < end) {
+            uint32_t w0 = *r0++, w1 = *r1++, e = p[0], d = p[1];
             a0 = __smlad(__sxtb16(w0), e, a0);
             a1 = __smlad(__sxtb16(w1), e, a1);
             a0 = __smlad(pd_sxtb16_ror8(w0), d, a0);
             a1 = __smlad(pd_sxtb16_ror8(w1), d, a1);
+            p += 2;
         }
         acc[o] = a0;
         acc[o + 1] = a1;
@@ -160,8 +170,8 @@ static void pd_rows_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int c
         const uint32_t *r0 = w32 + (int32_t)o * words;
         int32_t a0 = bias ? bias[o] : 0;
         for (int j = 0; j < words; ++j) {
-            a0 = __smlad(__sxtb16(r0[j]), xe[j], a0);
-            a0 = __smlad(pd_sxtb16_ror8(r0[j]), xo[j], a0);
+            a0 = __smlad(__sxtb16(r0[j]), xp[2 * j], a0);
+            a0 = __smlad(pd_sxtb16_ror8(r0[j]), xp[2 * j + 1], a0);
         }
         acc[o] = a0;
     }
@@ -171,8 +181,8 @@ static void pd_rows_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int c
 static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
                      const int8_t *x, int32_t *acc) {
 #if defined(PD_SIMD32)
-    pd_pack(x, cols, pd_xe, pd_xo);
-    pd_rows_simd(W, bias, rows, cols, pd_xe, pd_xo, acc);
+    pd_pack(x, cols, pd_xp);
+    pd_rows_simd(W, bias, rows, cols, pd_xp, acc);
 #else
     for (int o = 0; o < rows; ++o) {
         int32_t a = bias ? bias[o] : 0;
@@ -184,13 +194,57 @@ static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
 }
 
 /* the same rows against two vectors (value and tangent) */
+#if defined(PD_SIMD32)
+/* x and dx packed together, (x even, x odd, dx even, dx odd) per 4 columns, so that each
+ * weight word is loaded and unpacked once for both vectors and both rows */
+static uint32_t pd_xd[PD_MAX_COLS];
+#endif
 static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
                       const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
 #if defined(PD_SIMD32)
-    pd_pack(x, cols, pd_xe, pd_xo);
-    pd_pack(dx, cols, pd_de, pd_do);
-    pd_rows_simd(W, bias, rows, cols, pd_xe, pd_xo, acc);
-    pd_rows_simd(W, 0, rows, cols, pd_de, pd_do, accd);
+    int words = cols / 4, o = 0;
+    for (int j = 0; j < words; ++j) {
+        pd_xd[4 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
+        pd_xd[4 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
+        pd_xd[4 * j + 2] = (uint16_t)dx[4 * j] | ((uint32_t)(uint16_t)dx[4 * j + 2] << 16);
+        pd_xd[4 * j + 3] = (uint16_t)dx[4 * j + 1] | ((uint32_t)(uint16_t)dx[4 * j + 3] << 16);
+    }
+    const uint32_t *w32 = (const uint32_t *)W;
+    for (; o + 1 < rows; o += 2) {
+        const uint32_t *r0 = w32 + (int32_t)o * words, *r1 = r0 + words;
+        const uint32_t *p = pd_xd, *end = pd_xd + 4 * words;
+        int32_t a0 = bias[o], a1 = bias[o + 1], d0 = 0, d1 = 0;
+        while (p < end) {
+            uint32_t w0 = *r0++, w1 = *r1++;
+            uint32_t e0 = __sxtb16(w0), e1 = __sxtb16(w1);
+            uint32_t v = p[0];
+            a0 = __smlad(e0, v, a0);
+            a1 = __smlad(e1, v, a1);
+            v = p[2];
+            d0 = __smlad(e0, v, d0);
+            d1 = __smlad(e1, v, d1);
+            e0 = pd_sxtb16_ror8(w0);
+            e1 = pd_sxtb16_ror8(w1);
+            v = p[1];
+            a0 = __smlad(e0, v, a0);
+            a1 = __smlad(e1, v, a1);
+            v = p[3];
+            d0 = __smlad(e0, v, d0);
+            d1 = __smlad(e1, v, d1);
+            p += 4;
+        }
+        acc[o] = a0; acc[o + 1] = a1; accd[o] = d0; accd[o + 1] = d1;
+    }
+    for (; o < rows; ++o) {
+        const uint32_t *r0 = w32 + (int32_t)o * words;
+        int32_t a0 = bias[o], d0 = 0;
+        for (int j = 0; j < words; ++j) {
+            uint32_t e0 = __sxtb16(r0[j]), o0 = pd_sxtb16_ror8(r0[j]);
+            a0 = __smlad(o0, pd_xd[4 * j + 1], __smlad(e0, pd_xd[4 * j], a0));
+            d0 = __smlad(o0, pd_xd[4 * j + 3], __smlad(e0, pd_xd[4 * j + 2], d0));
+        }
+        acc[o] = a0; accd[o] = d0;
+    }
 #else
     for (int o = 0; o < rows; ++o) {
         int32_t a = bias[o], d = 0;

@@ -2,6 +2,13 @@
 #include <stdint.h>
 extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
 int pd_bench(void);
+extern char pd_hex[];
+
+static void pd_print(const char *text) {
+    /* semihosting SYS_WRITE0 (0x04): a NUL-terminated string to the host's console */
+    __asm__ volatile("movs r0, #0x04\n\tmov r1, %0\n\tbkpt 0xab" :: "r"(text) : "r0", "r1",
+                     "memory");
+}
 
 static void pd_exit(void) {
     /* semihosting SYS_EXIT (0x18) with ADP_Stopped_ApplicationExit (0x20026) */
@@ -18,6 +25,7 @@ void pd_reset(void) {
     __asm__ volatile("dsb\n\tisb");
 #endif
     pd_bench();
+    pd_print(pd_hex);
     pd_exit();
 }
 
