@@ -182,3 +182,50 @@ def test_search_cli_bad_input(capsys, search_data, tmp_path):
     assert main(["search", str(search_data), "--ray", "127.0.0.1:1", "--out",
                  str(tmp_path / "z")]) == 2
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
+
+
+@pytest.fixture()
+def ray_cluster(tmp_path):
+    """A local Ray head bound to 127.0.0.1 with 2 CPUs and a token of its own."""
+    import secrets
+    import shutil
+    import socket
+    import tempfile
+
+    if shutil.which("ray") is None:
+        pytest.skip("Ray is not installed (pip install 'penndyn[ray]')")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    short = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must be short
+    start = subprocess.run(["ray", "start", "--head", "--node-ip-address=127.0.0.1",
+                            f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                            "--disable-usage-stats", f"--temp-dir={short}"],
+                           env=env, capture_output=True, text=True, timeout=120)
+    assert start.returncode == 0, start.stderr[-500:]
+    try:
+        yield f"127.0.0.1:{port}", env
+    finally:
+        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)
+        shutil.rmtree(short, ignore_errors=True)
+
+
+def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
+    address, env = ray_cluster
+    out = tmp_path / "ray-run"
+    cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "5",
+           "--epochs", "2", "--widths", "0,8,16", "--max-layers", "2", "--alphas", "1,10",
+           "--ray", address, "--out", str(out)]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-800:]
+    journal = read_journal(out)
+    assert [t["trial"] for t in journal] == list(range(5))
+    assert all(t["status"] in ("ok", "cached") for t in journal)
+    assert (out / "best" / "weights.safetensors").exists()
+    # a wrong token is a clear error, and nothing is written to the journal
+    bad = {**env, "RAY_AUTH_TOKEN": "0" * 32}
+    run = subprocess.run(cmd[:-1] + [str(tmp_path / "bad")], env=bad, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 2 and "Ray cluster" in run.stderr
+    assert read_journal(tmp_path / "bad") == []

@@ -59,8 +59,9 @@ def cmd_search(args: argparse.Namespace) -> int:
     from penndyn.nas import ChildBudget, Constraint, Reward, SearchSpace, search  # noqa: PLC0415
 
     if args.ray:
-        raise PenndynError("--ray: the Ray Tune adapter is not implemented in this version; "
-                           "run locally with --workers")
+        from penndyn.nas._ray import _check_reachable  # noqa: PLC0415
+
+        _check_reachable(args.ray)
     if not args.data.is_file():
         raise PenndynError(f"data set not found: {args.data}")
     from penndyn.data import Dataset  # noqa: PLC0415
@@ -86,7 +87,7 @@ def cmd_search(args: argparse.Namespace) -> int:
     result = search(args.data, args.out, constraint=constraint, space=space,
                     method=args.method, trials=args.trials, workers=args.workers,
                     seed=args.seed, budget=ChildBudget(epochs=args.epochs), reward=reward,
-                    resume=args.resume, progress=show)
+                    resume=args.resume, progress=show, ray_address=args.ray)
     summary = result.summary()
     atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
     _plot_search(result.trials, args.out / "search.png", args.deadline_ms)

@@ -100,16 +100,73 @@ def _is_better(trial: dict, best: dict | None) -> bool:
         best is None or trial["error_percent"] < best["error_percent"])
 
 
+def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, children) -> None:
+    """Spawned worker processes (one torch thread each, reused). A worker that dies takes
+    the pool with it: every trial running then is retried once, then marked failed."""
+    data_path, dof, friction_hidden, budget, seed = child_args
+    context = get_context("spawn")
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
+    pending: dict[Any, tuple[int, Architecture, float, int]] = {}
+
+    def submit(trial_id, arch, latency, attempt):
+        fut = pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden, budget,
+                          seed + trial_id, str(children / f"{trial_id:05d}"))
+        pending[fut] = (trial_id, arch, latency, attempt)
+        in_flight[0] = len(pending)
+
+    try:
+        while True:
+            while len(pending) < workers:
+                nxt = next_trial()
+                if nxt is None:
+                    break
+                submit(*nxt, 0)
+            if not pending:
+                return
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            broken = []
+            for fut in done:
+                trial_id, arch, latency, attempt = pending.pop(fut)
+                in_flight[0] = len(pending)
+                try:
+                    value = fut.result()
+                except BrokenProcessPool:
+                    broken.append((trial_id, arch, latency, attempt))
+                    continue
+                except Exception as exc:  # noqa: BLE001 - a child that fails is a result
+                    if attempt == 0:
+                        submit(trial_id, arch, latency, 1)
+                    else:
+                        finish(trial_id, arch, latency, None, str(exc))
+                    continue
+                finish(trial_id, arch, latency, value)
+            if broken:
+                broken += list(pending.values())
+                pending.clear()
+                in_flight[0] = 0
+                pool.shutdown(wait=False, cancel_futures=True)
+                pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
+                for trial_id, arch, latency, attempt in sorted(broken, key=lambda b: b[0]):
+                    if attempt == 0:
+                        submit(trial_id, arch, latency, 1)
+                    else:
+                        finish(trial_id, arch, latency, None, "the worker process died twice")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
            constraint: Constraint, space: SearchSpace | None = None, method: str = "rl",
            trials: int = 50, workers: int = 1, seed: int = 0,
            budget: ChildBudget | None = None, reward: Reward | None = None,
-           resume: bool = False, progress=None, child_fn=train_child) -> SearchResult:
+           resume: bool = False, progress=None, child_fn=train_child,
+           ray_address: str | None = None) -> SearchResult:
     """Search ``space`` for the most accurate child meeting ``constraint``.
 
     Counting rule: every proposal is a trial, including those over the deadline, which
     are known before training (the latency model), get reward -penalty and are not
-    trained; a proposal already trained is answered from the journal (status cached)."""
+    trained; a proposal already trained is answered from the journal (status cached).
+    ``ray_address``: run the children on that Ray cluster (the searcher stays here)."""
     out = Path(out)
     space = space or SearchSpace()
     budget = budget or ChildBudget()
@@ -150,12 +207,9 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         # rewrite without a torn tail, so that appends start on a clean line
         atomic_write_text(journal, "".join(json.dumps(r) + "\n" for r in result.trials))
     children = out / "children"
-    pool = None
-    pending: dict[Any, tuple[int, Architecture, int, float]] = {}
     next_id = len(result.trials)
 
     def record(trial_id, arch, status, error, latency, seconds=0.0):
-        nonlocal pool
         over = latency > constraint.deadline_s
         r = reward(error, over) if status != "failed" else -reward.penalty
         rec = {"trial": trial_id, **arch.to_dict(), "latency_ms": 1e3 * latency,
@@ -184,68 +238,40 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         if progress:
             progress(rec, result)
 
-    def submit(trial_id, arch, attempt):
-        fut = pool.submit(child_fn, str(data_path), arch.to_dict(), constraint.dof,
-                          list(constraint.friction_hidden), asdict(budget), seed + trial_id,
-                          str(children / f"{trial_id:05d}"))
-        pending[fut] = (trial_id, arch, attempt, constraint.latency(arch))
+    def next_trial():
+        """The next proposal that needs training, recording over-deadline and repeated
+        proposals on the way; None when the trial budget is spent."""
+        nonlocal next_id
+        while len(result.trials) + in_flight[0] < trials:
+            arch = searcher.propose()
+            latency = constraint.latency(arch)
+            trial_id = next_id
+            next_id += 1
+            if reward.use_latency and latency > constraint.deadline_s:
+                record(trial_id, arch, "over_deadline", None, latency)
+            elif arch in seen:
+                record(trial_id, arch, "cached", seen[arch]["error_percent"], latency)
+            else:
+                return trial_id, arch, latency
+        return None
 
-    try:
-        while len(result.trials) < trials:
-            while pool is None or (len(pending) < workers
-                                   and len(result.trials) + len(pending) < trials):
-                if pool is None:
-                    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                                               initializer=_worker_init)
-                    continue
-                arch = searcher.propose()
-                latency = constraint.latency(arch)
-                trial_id = next_id
-                next_id += 1
-                if reward.use_latency and latency > constraint.deadline_s:
-                    record(trial_id, arch, "over_deadline", None, latency)
-                elif arch in seen:
-                    record(trial_id, arch, "cached", seen[arch]["error_percent"], latency)
-                else:
-                    submit(trial_id, arch, 0)
-                if len(result.trials) >= trials:
-                    break
-            if not pending:
-                continue
-            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-            broken = []
-            for fut in done:
-                trial_id, arch, attempt, latency = pending.pop(fut)
-                try:
-                    value = fut.result()
-                except BrokenProcessPool:
-                    broken.append((trial_id, arch, attempt))
-                    continue
-                except Exception as exc:  # noqa: BLE001 - a child that fails is a result
-                    if attempt == 0:
-                        submit(trial_id, arch, 1)
-                    else:
-                        record(trial_id, arch, "failed", None, latency)
-                        result.trials[-1]["error"] = str(exc)[:200]
-                    continue
-                err = value["error_percent"]
-                record(trial_id, arch, "ok" if math.isfinite(err) else "failed", err,
-                       latency, value["seconds"])
-            if broken:
-                # a worker died: every running trial is lost with the pool; retry each once
-                for trial_id, arch, attempt, _ in list(pending.values()):
-                    broken.append((trial_id, arch, attempt))
-                pending.clear()
-                pool.shutdown(wait=False, cancel_futures=True)
-                pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                                           initializer=_worker_init)
-                for trial_id, arch, attempt in sorted(broken, key=lambda b: b[0]):
-                    if attempt == 0:
-                        submit(trial_id, arch, 1)
-                    else:
-                        record(trial_id, arch, "failed", None, constraint.latency(arch))
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+    def finish(trial_id, arch, latency, value=None, error=None):
+        err = None if value is None else value["error_percent"]
+        if err is None or not math.isfinite(err):
+            record(trial_id, arch, "failed", None, latency)
+            result.trials[-1]["error"] = (error or "non-finite error")[:200]
+        else:
+            record(trial_id, arch, "ok", err, latency, value["seconds"])
+
+    in_flight = [0]
+    child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
+                  asdict(budget), seed)
+    if ray_address is not None:
+        from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
+
+        run_on_ray(ray_address, next_trial, finish, in_flight, child_fn, child_args,
+                   str(children.resolve()))
+    else:
+        _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, children)
     shutil.rmtree(children, ignore_errors=True)
     return result

@@ -1,0 +1,90 @@
+"""Ray Tune adapter: the searcher stays in this process as a Tune ``Searcher`` that
+proposes configurations centrally; the children train on the cluster's workers.
+
+``pip install 'penndyn[ray]'``, then ``penndyn search ... --ray HOST:PORT`` against an
+existing cluster (``ray start --head``). The data set's path must be readable on the
+workers (a shared file system, or a single machine).
+"""
+
+from __future__ import annotations
+
+import socket
+
+from penndyn.nas._space import Architecture, SearchError
+
+
+def _check_reachable(address: str, timeout: float = 3.0) -> None:
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise SearchError(f"--ray takes HOST:PORT of a Ray cluster's head, got {address!r}")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise SearchError(f"cannot reach the Ray cluster at {address} ({exc}); start one with "
+                          "'ray start --head' or check the address") from None
+
+
+def run_on_ray(address: str, next_trial, finish, in_flight, child_fn, child_args,
+               children: str) -> None:
+    _check_reachable(address)
+    try:
+        import ray  # noqa: PLC0415
+        from ray import tune  # noqa: PLC0415
+        from ray.tune.search import Searcher  # noqa: PLC0415
+    except ImportError:
+        raise SearchError("--ray needs Ray Tune: pip install 'penndyn[ray]'") from None
+
+    data_path, dof, friction_hidden, budget, seed = child_args
+
+    class CentralSearcher(Searcher):
+        """Proposals come from penndyn's searcher; results go back to it and the journal."""
+
+        def __init__(self):
+            super().__init__(metric="error_percent", mode="min")
+            self.running: dict[str, tuple[int, Architecture, float]] = {}
+
+        def suggest(self, trial_id: str):
+            nxt = next_trial()
+            if nxt is None:
+                return Searcher.FINISHED
+            self.running[trial_id] = nxt
+            in_flight[0] = len(self.running)
+            number, arch, _ = nxt
+            return {"arch": arch.to_dict(), "number": number}
+
+        def on_trial_complete(self, trial_id: str, result=None, error: bool = False):
+            number, arch, latency = self.running.pop(trial_id)
+            in_flight[0] = len(self.running)
+            if error or not result or "error_percent" not in result:
+                finish(number, arch, latency, None, "the trial failed on Ray (after a retry)")
+            else:
+                finish(number, arch, latency, {"error_percent": result["error_percent"],
+                                               "seconds": result.get("seconds", 0.0)})
+
+    def trainable(config):
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(1)
+        number = config["number"]
+        return child_fn(data_path, config["arch"], dof, friction_hidden, budget,
+                        seed + number, f"{children}/{number:05d}")
+
+    try:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+                 logging_level="ERROR")
+    except Exception as exc:  # noqa: BLE001 - Ray's connection and authentication errors
+        raise SearchError(f"cannot join the Ray cluster at {address}: "
+                          f"{str(exc).splitlines()[0][:300]}") from None
+    try:
+        tuner = tune.Tuner(
+            tune.with_resources(trainable, {"cpu": 1}),
+            tune_config=tune.TuneConfig(search_alg=CentralSearcher(), num_samples=-1,
+                                        metric="error_percent", mode="min"),
+            run_config=tune.RunConfig(
+                name="penndyn", storage_path=f"{children}/ray", verbose=0,
+                failure_config=tune.FailureConfig(max_failures=1)),
+        )
+        tuner.fit()
+    finally:
+        ray.shutdown()
