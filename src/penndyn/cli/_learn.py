@@ -64,11 +64,12 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig5", "fig6"])
+    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    p.add_argument("--workers", type=int, default=2, help="fig8/fig9: parallel children")
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)
@@ -173,10 +174,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from penndyn.reproduce import (  # noqa: PLC0415
         reproduce_fig5,
         reproduce_fig6,
+        reproduce_fig8,
         reproduce_table1,
     )
 
-    out = args.out or Path("reproductions") / (args.what + ("-quick" if args.quick else ""))
+    stem = "fig8" if args.what == "fig9" else args.what  # figs. 8 and 9 share their runs
+    out = args.out or Path("reproductions") / (stem + ("-quick" if args.quick else ""))
     if args.what == "table1":
         names = args.robots.split(",") if args.robots else None
         for name in names or []:
@@ -184,13 +187,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                 raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
         payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=progress(),
                                    threads=args.threads)
+    elif stem == "fig8":
+        payload = reproduce_fig8(out, args.quick, seed=args.seed, workers=args.workers,
+                                 progress=True)
     elif args.what == "fig6":
         payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
                                  threads=args.threads)
     else:
         payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=progress(),
                                  threads=args.threads)
-    print((out / f"{args.what}.md").read_text())
+    print((out / f"{stem}.md").read_text())
     print(f"written to {out}")
     write_json(args.json, payload)
     return 0

@@ -36,6 +36,8 @@ def add_parsers(sub) -> None:
     bsub = bench.add_subparsers(title="nas-bench commands", metavar="COMMAND")
     p = bsub.add_parser("build", help="train every architecture of the benchmark space once")
     p.add_argument("--out", type=Path, help="table file (default: the one penndyn ships)")
+    p.add_argument("--robot", default="robot-friction", help="the robot whose data the "
+                   "children learn")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=cmd_bench_build)
@@ -130,7 +132,7 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
     from penndyn.nas import DEFAULT_TABLE, build_table  # noqa: PLC0415
 
     out = args.out or DEFAULT_TABLE
-    table = build_table(out, workers=args.workers, seed=args.seed,
+    table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
                         progress=lambda i, n, e: print(
                             f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
                             f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))

@@ -6,6 +6,8 @@ controller's state is a deterministic function of its seed and the observed tria
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import nn
@@ -36,13 +38,19 @@ class RandomSearch:
 class RLController(nn.Module):
     """The paper's controller: one LSTM cell, a learned start token, an embedding and a
     softmax head per decision, REINFORCE (eqs. 13-14) with a moving-average baseline and
-    an entropy bonus. Layer decisions stop at the first 0; alpha is always decided."""
+    an entropy bonus. Layer decisions stop at the first 0; alpha is always decided.
+
+    The advantage is the reward minus the moving-average baseline (taken before this
+    reward updates it); with ``normalize`` it is also divided by a moving standard
+    deviation of the rewards, so that the step size does not depend on the reward's
+    scale (eq. 15's rewards span hundreds)."""
 
     name = "rl"
 
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
                  learning_rate: float = 0.01, baseline_decay: float = 0.9,
-                 entropy_weight: float = 0.05, reward_scale: float = 0.01):
+                 entropy_weight: float = 0.05, reward_scale: float = 0.01,
+                 normalize: bool = False):
         super().__init__()
         self.space = space
         self.slots = space.slots()
@@ -54,6 +62,8 @@ class RLController(nn.Module):
         self.heads = nn.ModuleList(nn.Linear(units, len(c)) for _, c in self.slots)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=learning_rate)
         self.baseline: float | None = None
+        self.variance = 0.0
+        self.normalize = normalize
         self.decay, self.entropy_weight, self.scale = baseline_decay, entropy_weight, reward_scale
         self.steps = 0
 
@@ -93,10 +103,17 @@ class RLController(nn.Module):
 
     def observe(self, arch: Architecture, reward: float) -> None:
         r = reward * self.scale
-        self.baseline = r if self.baseline is None else (
-            self.decay * self.baseline + (1 - self.decay) * r)
+        if self.baseline is None:
+            self.baseline = r
+        advantage = r - self.baseline
+        if self.normalize:
+            square = advantage * advantage
+            self.variance = square if self.variance == 0 else (
+                self.decay * self.variance + (1 - self.decay) * square)
+            advantage /= math.sqrt(self.variance) + 1e-12
+        self.baseline = self.decay * self.baseline + (1 - self.decay) * r
         _, logp, entropy = self._run(self.space.encode(arch))
-        loss = -(r - self.baseline) * logp - self.entropy_weight * entropy
+        loss = -advantage * logp - self.entropy_weight * entropy
         self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.step()

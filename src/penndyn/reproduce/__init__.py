@@ -1,7 +1,8 @@
-"""Reproductions of the paper's figures (``penndyn reproduce table1 | fig5 | fig6``)."""
+"""Reproductions of the paper's figures: ``penndyn reproduce table1|fig5|fig6|fig8|fig9``."""
 
 from penndyn.reproduce.fig5 import reproduce_fig5
 from penndyn.reproduce.fig6 import reproduce_fig6
+from penndyn.reproduce.fig8 import reproduce_fig8
 from penndyn.reproduce.table1 import reproduce_table1
 
-__all__ = ["reproduce_fig5", "reproduce_fig6", "reproduce_table1"]
+__all__ = ["reproduce_fig5", "reproduce_fig6", "reproduce_fig8", "reproduce_table1"]
