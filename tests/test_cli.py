@@ -169,3 +169,29 @@ def test_console_script_prints_no_traceback(tmp_path):
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "unknown robot 'nope'" in proc.stderr
+
+
+@pytest.mark.toolchain
+def test_reproduce_fig6_quick(toolchain, tmp_path, capsys):
+    out = tmp_path / "fig6"
+    assert main(["reproduce", "fig6", "--quick", "--threads", "1", "--out", str(out),
+                 "--json", str(tmp_path / "f6.json")]) == 0
+    payload = json.loads((tmp_path / "f6.json").read_text())
+    assert [r["dof"] for r in payload["fig6a"]] == [3, 5, 7]
+    assert all(r["c_bit_exact"] for r in payload["fig6a"])
+    boards = {(r["target"], r["mode"]) for r in payload["fig6b"] if "latency_ms" in r}
+    assert ("stm32f4", "int8") in boards and ("arduino-mega", "float32") in boards
+    assert (out / "fig6.png").stat().st_size > 10_000 and "eq. 16" in (out / "fig6.md").read_text()
+
+
+def test_reproduce_fig8_quick_and_fig9_reuses_the_runs(tmp_path, capsys):
+    out = tmp_path / "fig8"
+    assert main(["reproduce", "fig8", "--quick", "--out", str(out)]) == 0
+    payload = json.loads((out / "fig8.json").read_text())
+    assert set(payload["summary"]) == {"random search", "baseline NAS",
+                                       "NAS with 5 ms constraint"}
+    assert all(s["trials"] == 6 for s in payload["summary"].values())
+    journals = {p: p.read_text() for p in out.glob("searches/*/journal.jsonl")}
+    assert main(["reproduce", "fig9", "--quick", "--out", str(out)]) == 0
+    assert {p: p.read_text() for p in out.glob("searches/*/journal.jsonl")} == journals
+    assert (out / "fig9.png").exists() and (out / "fig8.png").exists()

@@ -154,6 +154,9 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
           f"{table['deadline_ms']:g} ms on {table['target']}; best error "
           f"{result['best_error_percent']:.3f} %, goal <= {result['goal_error_percent']:.3f} % "
           f"({result['at_goal']} architectures reach it); {result['seeds']} seeds")
+    print("  counting rule: every proposal is a trial, those over the deadline included "
+          "(they are not trained); unsolved: not reached in "
+          f"{result['max_trials']} trials")
     print(f"  {'method':<8} {'median':>7} {'IQR':>15} unsolved")
     for name, r in result["methods"].items():
         print(f"  {name:<8} {r['median']:>7.1f} {r['q25']:>7.1f}-{r['q75']:<7.1f} "

@@ -48,8 +48,8 @@ class RLController(nn.Module):
     name = "rl"
 
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
-                 learning_rate: float = 0.01, baseline_decay: float = 0.9,
-                 entropy_weight: float = 0.05, reward_scale: float = 0.01,
+                 learning_rate: float = 0.005, baseline_decay: float = 0.95,
+                 entropy_weight: float = 0.1, reward_scale: float = 0.01,
                  normalize: bool = False):
         super().__init__()
         self.space = space
