@@ -8,6 +8,7 @@ from pathlib import Path
 
 from penndyn import train
 from penndyn._io import atomic_write_text
+from penndyn.cli._learn import write_json
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 
@@ -74,8 +75,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     print(f"{args.out}: {'int8' if args.int8 else 'float32'} torque for {args.target}, "
           f"{info['macs']} MACs, {info['constant_bytes']} bytes of constants, "
           f"{info['buffer_bytes']} bytes of buffers; entry point {info['entry_point']}")
-    if args.json:
-        atomic_write_text(args.json, json.dumps(info, indent=2) + "\n")
+    write_json(args.json, info)
     return 0
 
 
@@ -103,8 +103,7 @@ def cmd_latency(args: argparse.Namespace) -> int:
                   f"{100 * m.max_relative_error:.1f} % on {m.points} points); eq. 16 gamma "
                   f"{m.gamma:.2f}")
         print(f"written to {args.fit_out}")
-        if args.json:
-            atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
+        write_json(args.json, payload)
         return 0
     if args.model is None:
         raise PenndynError("give a model folder, or --fit")
@@ -129,6 +128,5 @@ def cmd_latency(args: argparse.Namespace) -> int:
               f"{'yes' if m.latency_ms <= 5 else 'no'}")
     print("cycles: exact (simavr) or estimated from QEMU's exact instruction counts with the "
           "core's instruction timings; see the assumptions in --json")
-    if args.json:
-        atomic_write_text(args.json, json.dumps(rows, indent=2) + "\n")
+    write_json(args.json, rows)
     return 0

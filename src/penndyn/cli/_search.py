@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from penndyn._io import atomic_write_text
+from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
 
 
@@ -101,8 +102,7 @@ def cmd_search(args: argparse.Namespace) -> int:
         print(f"best: {'x'.join(map(str, best['hidden']))} alpha {best['alpha']:g}: error "
               f"{best['error_percent']:.3f} %, {best['latency_ms']:.3f} ms on {args.target}; "
               f"model in {args.out / 'best'}")
-    if args.json:
-        atomic_write_text(args.json, json.dumps(summary, indent=2) + "\n")
+    write_json(args.json, summary)
     return 0
 
 
@@ -165,6 +165,5 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     if ratio is not None:
         verdict = "met" if ratio >= 3 else "MISSED"
         print(f"random / rl median trials: {ratio:.2f} (the paper's claim: >= 3: {verdict})")
-    if args.json:
-        atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")
+    write_json(args.json, result)
     return 0

@@ -111,6 +111,13 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
         W = e.array("int8_t", f"{name}{li}_W", _padded(w), align=True)
         B = e.array("int32_t", f"{name}{li}_B", net.biases[li])
         last = li == n_layers - 1
+        if dx:
+            body.append(f"    pd_mv2_i8({W}, {B}, {rows}, {cols}, pd_x, pd_dx, pd_acc, "
+                        "pd_accd);")
+            macs += 2 * w.size
+        else:
+            body.append(f"    pd_mv_i8({W}, {B}, {rows}, {cols}, pd_x, pd_acc);")
+            macs += w.size
         if not last:
             h = net.hidden[li]
             am = e.array("int32_t", f"{name}{li}_AM", h.act_mult)
@@ -119,32 +126,19 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
             if dx:
                 tm = e.array("int32_t", f"{name}{li}_TM", h.tan_mult)
                 ts = e.array("int8_t", f"{name}{li}_TS", h.tan_shift)
-                body.append(f"    pd_mv2_i8({W}, {B}, {rows}, {cols}, pd_x, pd_dx, pd_acc, "
-                            "pd_accd);")
-                body.append(f"    pd_hidden_i8(pd_acc, pd_accd, {rows}, {_pad4(rows)}, {am}, "
-                            f"{ash}, {vt}, {st}, {tm}, {ts}, pd_x, pd_dx, pd_slope[{li}]);")
-                macs += 2 * w.size
+                tangent = f"{tm}, {ts}, pd_x, pd_dx, pd_slope[{li}]"
             else:
-                body.append(f"    pd_mv_i8({W}, {B}, {rows}, {cols}, pd_x, pd_acc);")
-                body.append(f"    pd_hidden_i8(pd_acc, 0, {rows}, {_pad4(rows)}, {am}, {ash}, "
-                            f"{vt}, {st}, 0, 0, pd_x, 0, 0);")
-                macs += w.size
+                tangent = "0, 0, pd_x, 0, 0"
+            body.append(f"    pd_hidden_i8(pd_acc, {'pd_accd' if dx else '0'}, {rows}, "
+                        f"{_pad4(rows)}, {am}, {ash}, {vt}, {st}, {tangent});")
         else:
             od = e.array("float", f"{name}{li}_OD", net.out_dequant)
+            body.append(f"    for (int o = 0; o < {rows}; ++o) {out}[o] = "
+                        f"(float)pd_acc[o] * {od}[o];")
             if dx:
                 td = e.array("float", f"{name}{li}_TD", net.tangent_dequant[:rows_tangent])
-                body.append(f"    pd_mv2_i8({W}, {B}, {rows}, {cols}, pd_x, pd_dx, pd_acc, "
-                            "pd_accd);")
-                body.append(f"    for (int o = 0; o < {rows}; ++o) {out}[o] = "
-                            f"(float)pd_acc[o] * {od}[o];")
                 body.append(f"    for (int o = 0; o < {rows_tangent}; ++o) {dout}[o] = "
                             f"(float)pd_accd[o] * {td}[o];")
-                macs += 2 * w.size
-            else:
-                body.append(f"    pd_mv_i8({W}, {B}, {rows}, {cols}, pd_x, pd_acc);")
-                body.append(f"    for (int o = 0; o < {rows}; ++o) {out}[o] = "
-                            f"(float)pd_acc[o] * {od}[o];")
-                macs += w.size
     return macs
 
 
