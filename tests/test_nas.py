@@ -152,13 +152,28 @@ def test_search_resumes_after_a_kill(search_data, tmp_path):
     proc.wait()
     before = read_journal(out)
     assert 2 <= len(before) < 30
-    assert subprocess.run(cmd + ["--resume"], capture_output=True, timeout=300).returncode == 0
+    resume = [sys.executable, "-m", "penndyn", "search", "--resume", str(out)]
+    assert subprocess.run(resume, capture_output=True, timeout=300).returncode == 0
     after = read_journal(out)
     assert after[:len(before)] == before  # nothing finished is lost or rewritten
     assert [t["trial"] for t in after] == list(range(30))
     trained = [(tuple(t["hidden"]), t["alpha"]) for t in after if t["trained"]]
     assert len(trained) == len(set(trained))  # nothing trained twice
     assert (out / "best" / "weights.safetensors").exists()
+    assert (out / "controller.safetensors").exists()
+
+
+def test_controller_state_restores_exactly(search_data, tmp_path):
+    """Resuming from the journaled controller state continues as if never stopped."""
+    c = Constraint("stm32f4", 3, 5e-3)
+    kw = dict(constraint=c, space=SMALL_SPACE, method="rl", child_fn=fake_child)
+    search(search_data, tmp_path / "whole", trials=20, **kw)
+    search(search_data, tmp_path / "split", trials=8, **kw)
+    search(search_data, tmp_path / "split", trials=20, resume=True, **kw)
+    strip = [{k: v for k, v in t.items() if k != "seconds"}
+             for t in read_journal(tmp_path / "whole")]
+    assert strip == [{k: v for k, v in t.items() if k != "seconds"}
+                     for t in read_journal(tmp_path / "split")]
 
 
 def test_compare_on_a_synthetic_table():

@@ -14,11 +14,13 @@ from penndyn.errors import PenndynError
 
 def add_parsers(sub) -> None:
     p = sub.add_parser("search", help="search PENN architectures under a latency constraint")
-    p.add_argument("data", type=Path, help="data set (.npz) the children train on")
+    p.add_argument("data", type=Path, nargs="?", help="data set (.npz) the children train on "
+                   "(not needed with --resume DIR)")
     p.add_argument("--target", default="stm32f4")
     p.add_argument("--deadline-ms", type=float, default=5.0)
     p.add_argument("--int8", action="store_true", help="latency of the int8 build")
-    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--trials", type=int, help="trials in all (default 50; on --resume, the "
+                   "saved number)")
     p.add_argument("--method", default="rl", choices=["rl", "rl-no-latency", "random", "tpe"])
     p.add_argument("--workers", type=int, default=1, help="parallel child trainings")
     p.add_argument("--widths", default="0,8,16,32,64,128", help="neurons per layer (0 ends)")
@@ -28,8 +30,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--lam", type=float, default=10.0, help="reward: 100 - lam * error")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster")
-    p.add_argument("--resume", action="store_true", help="continue the search in --out")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="DIR",
+                   help="continue the search in DIR (its saved settings) or in --out")
+    p.add_argument("--out", type=Path)
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_search)
 
@@ -58,8 +61,33 @@ def _numbers(text: str, kind, what: str) -> tuple:
         raise PenndynError(f"--{what} takes numbers separated by commas, got {text!r}") from None
 
 
+def _resume_settings(args: argparse.Namespace) -> None:
+    """``--resume DIR``: every setting from DIR/search.json (``--trials`` may extend)."""
+    folder = Path(args.resume)
+    path = folder / "search.json"
+    if not path.is_file():
+        raise PenndynError(f"--resume {folder}: no search there (missing search.json)")
+    saved = json.loads(path.read_text())
+    space, budget = saved["space"], saved["budget"]
+    args.out, args.data = folder, Path(saved["data"])
+    args.target, args.deadline_ms = saved["target"], 1e3 * saved["deadline_s"]
+    args.int8, args.method, args.seed = saved["int8"], saved["method"], saved["seed"]
+    args.widths = ",".join(str(w) for w in space["widths"])
+    args.max_layers = space["max_layers"]
+    args.alphas = ",".join(repr(a) for a in space["alphas"])
+    args.epochs, args.lam = budget["epochs"], saved["reward"]["lam"]
+    args.trials = args.trials or saved.get("trials")
+    args.resume = True
+
+
 def cmd_search(args: argparse.Namespace) -> int:
     from penndyn.nas import ChildBudget, Constraint, Reward, SearchSpace, search  # noqa: PLC0415
+
+    if isinstance(args.resume, str):
+        _resume_settings(args)
+    if args.out is None or args.data is None:
+        raise PenndynError("give the data set and --out DIR (or --resume DIR)")
+    args.trials = args.trials or 50
 
     if args.ray:
         from penndyn.nas._ray import _check_reachable  # noqa: PLC0415

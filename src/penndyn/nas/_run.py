@@ -20,6 +20,7 @@ from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, Se
 
 JOURNAL = "journal.jsonl"
 SETTINGS = "search.json"
+CONTROLLER = "controller.safetensors"
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,40 @@ def read_journal(folder: Path) -> list[dict]:
         except json.JSONDecodeError:
             break  # a torn last line (killed mid-write) is dropped; the trial reruns
     return out
+
+
+def _save_controller(searcher, out: Path, trials: int) -> None:
+    """The controller's state after ``trials`` journaled trials (atomic)."""
+    if not hasattr(searcher, "state_tensors"):
+        return
+    from safetensors.torch import save  # noqa: PLC0415
+
+    from penndyn._io import atomic_write_bytes  # noqa: PLC0415
+
+    tensors, meta = searcher.state_tensors()
+    atomic_write_bytes(out / CONTROLLER, save(tensors, metadata={**meta,
+                                                                 "trials": str(trials)}))
+
+
+def _load_controller(searcher, out: Path, trials: int) -> bool:
+    """Restore the saved controller if it is the state after exactly ``trials`` trials
+    (else the journal is replayed into a fresh controller: its state is a deterministic
+    function of the seed and the trials)."""
+    path = out / CONTROLLER
+    if not (hasattr(searcher, "load_state_tensors") and path.exists() and trials):
+        return False
+    from safetensors import safe_open  # noqa: PLC0415
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            if meta.get("trials") != str(trials):
+                return False
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118
+        searcher.load_state_tensors(tensors, meta)
+    except Exception:  # noqa: BLE001 - a damaged checkpoint: fall back to the replay
+        return False
+    return True
 
 
 def _is_better(trial: dict, best: dict | None) -> bool:
@@ -179,14 +214,15 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     settings = {"method": method, "seed": seed, "space": asdict(space),
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
-                "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path)}
+                "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
+                "trials": trials}
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "
                               "--out")
         saved = json.loads((out / SETTINGS).read_text())
         now = json.loads(json.dumps(settings))
-        changed = [k for k in now if k != "data" and saved.get(k) != now[k]]
+        changed = [k for k in now if k not in ("data", "trials") and saved.get(k) != now[k]]
         if changed:
             raise SearchError(f"--resume with different settings: {changed}")
     out.mkdir(parents=True, exist_ok=True)
@@ -195,9 +231,14 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     result = SearchResult(folder=out)
     journal = out / JOURNAL
     seen: dict[Architecture, dict] = {}
-    for record in read_journal(out):
+    records = read_journal(out)
+    restored = _load_controller(searcher, out, len(records))
+    if not restored:  # a failed load may have changed it: replay into a fresh one
+        searcher = make_searcher(method, space, seed)
+    for record in records:
         arch = Architecture.from_dict(record)
-        searcher.replay(arch, record["reward"])
+        if not restored:
+            searcher.replay(arch, record["reward"])
         result.trials.append(record)
         if record["status"] == "ok":
             seen[arch] = record
@@ -219,6 +260,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         _append(journal, rec)
         searcher.observe(arch, r)
         result.trials.append(rec)
+        _save_controller(searcher, out, len(result.trials))
         if status == "ok":
             seen[arch] = rec
         if _is_better(rec, result.best):

@@ -102,7 +102,7 @@ class RLController(nn.Module):
         return self.space.decode(indices)
 
     def observe(self, arch: Architecture, reward: float) -> None:
-        r = reward * self.scale
+        r = float(reward) * self.scale
         if self.baseline is None:
             self.baseline = r
         advantage = r - self.baseline
@@ -122,6 +122,34 @@ class RLController(nn.Module):
     def replay(self, arch: Architecture, reward: float) -> None:
         self.propose()
         self.observe(arch, reward)
+
+    # -- the controller's state, for the search journal --------------------------------
+    def state_tensors(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        """Weights, Adam moments, sampling generator (tensors) and scalars (metadata)."""
+        tensors = {f"param.{k}": v.detach().clone() for k, v in self.state_dict().items()}
+        opt = self.optimizer.state_dict()
+        for index, state in opt["state"].items():
+            for key in ("exp_avg", "exp_avg_sq", "step"):
+                tensors[f"adam.{index}.{key}"] = torch.as_tensor(state[key]).clone()
+        tensors["generator"] = self.generator.get_state()
+        baseline = None if self.baseline is None else float(self.baseline)
+        meta = {"baseline": repr(baseline), "variance": repr(float(self.variance)),
+                "steps": str(self.steps)}
+        return tensors, meta
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor], meta: dict[str, str]
+                           ) -> None:
+        self.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("param.")})
+        opt = self.optimizer.state_dict()
+        for index in range(len(opt["param_groups"][0]["params"])):
+            if f"adam.{index}.exp_avg" in tensors:
+                opt["state"][index] = {key: tensors[f"adam.{index}.{key}"]
+                                       for key in ("exp_avg", "exp_avg_sq", "step")}
+        self.optimizer.load_state_dict(opt)
+        self.generator.set_state(tensors["generator"])
+        baseline = meta["baseline"]
+        self.baseline = None if baseline == "None" else float(baseline)
+        self.variance, self.steps = float(meta["variance"]), int(meta["steps"])
 
 
 class TPESearch:
