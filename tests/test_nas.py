@@ -65,6 +65,7 @@ def test_reward_is_eq15():
     r = Reward(lam=10, penalty=100)
     assert r(2.0, False) == 80.0 and r(2.0, True) == -100.0
     assert Reward(use_latency=False)(2.0, True) == 80.0
+    assert Reward(lam=10)(5.0, True) == -1000.0  # default penalty: 100 lam
 
 
 @pytest.mark.parametrize("method", ["rl", "random", "tpe"])
@@ -120,7 +121,7 @@ def test_over_deadline_trials_are_counted_not_trained(search_data, tmp_path):
            trials=25, child_fn=fake_child)
     journal = read_journal(tmp_path / "s")
     over = [t for t in journal if t["over_deadline"]]
-    assert over and all(not t["trained"] and t["reward"] == -100.0 for t in over)
+    assert over and all(not t["trained"] and t["reward"] == -1000.0 for t in over)
     assert all(t["latency_ms"] <= 1.2 for t in journal if t["trained"])
 
 

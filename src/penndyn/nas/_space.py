@@ -140,11 +140,21 @@ class Constraint:
 
 @dataclass(frozen=True)
 class Reward:
-    """Eq. 15: R = -penalty if La > L, else 100 - lam * e (e: validation error in %)."""
+    """Eq. 15: R = -penalty if La > L, else 100 - lam * e (e: validation error in %).
+
+    The default penalty is 100 lam: an architecture over the deadline scores as badly as
+    a child with 110 % error. A smaller one (100, say) rewards breaking the deadline over
+    training any child worse than 20 % error, and the controller learns to do exactly
+    that when short child budgets leave errors high (seen on the robot-7dof table).
+    """
 
     lam: float = 10.0
-    penalty: float = 100.0
+    penalty: float | None = None  # None: 100 * lam
     use_latency: bool = True  # False: the paper's baseline NAS
+
+    def __post_init__(self) -> None:
+        if self.penalty is None:
+            object.__setattr__(self, "penalty", 100.0 * self.lam)
 
     def __call__(self, error_percent: float | None, over_deadline: bool) -> float:
         if self.use_latency and over_deadline:
