@@ -67,7 +67,8 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
                             if nas["best_feasible"] else None},
         "paper": PAPER, "quick": quick, "seconds": time.time() - start,
         "counting_rule": "every proposal is a trial; over-deadline proposals are not "
-                         "trained (reward -penalty, 100 lambda by default); repeats are answered from the journal",
+                         "trained (reward -penalty, 100 lambda by default); repeats are "
+                         "answered from the journal",
     }
     _plot_fig8(runs, out / "fig8.png")
     _plot_fig9(runs["NAS with 5 ms constraint"], out / "fig9.png")
