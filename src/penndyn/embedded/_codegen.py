@@ -59,6 +59,7 @@ class _Emitter:
     def __init__(self) -> None:
         self.lines: list[str] = []
         self.bytes = 0
+        self.largest = 0  # bytes of the largest array
         self._tables: dict[bytes, str] = {}
 
     def array(self, ctype: str, name: str, values, align: bool = False) -> str:
@@ -70,7 +71,7 @@ class _Emitter:
             items = [str(int(v)) for v in values]
             size = {"int8_t": 1, "int16_t": 2, "int32_t": 4}[ctype]
         self.bytes += size * len(values)
-        self.largest = max(getattr(self, "largest", 0), size * len(values))
+        self.largest = max(self.largest, size * len(values))
         attr = " PD_ALIGN" if align else ""
         per_line = 16 if ctype == "float" else 24
         wrapped = ",\n    ".join(", ".join(items[i:i + per_line])

@@ -263,18 +263,15 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         _save_controller(searcher, out, len(result.trials))
         if status == "ok":
             seen[arch] = rec
-        if _is_better(rec, result.best):
-            old = result.best
+        if _is_better(rec, result.best):  # only a trained child can be strictly better
             result.best = rec
-            best_dir = out / "best"
-            src = children / f"{seen[arch]['trial']:05d}"
+            src = children / f"{trial_id:05d}"
             if src.exists():
                 tmp = out / ".best.tmp"
                 shutil.rmtree(tmp, ignore_errors=True)
                 shutil.copytree(src, tmp)
-                shutil.rmtree(best_dir, ignore_errors=True)
-                tmp.rename(best_dir)
-            del old
+                shutil.rmtree(out / "best", ignore_errors=True)
+                tmp.rename(out / "best")
         if status == "ok":
             shutil.rmtree(children / f"{trial_id:05d}", ignore_errors=True)
         if progress:

@@ -19,7 +19,7 @@ Scheme (what the generated C does, bit for bit):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -118,9 +118,6 @@ class QuantNet:
     def widths(self) -> list[int]:
         return [self.weights[0].shape[1], *(w.shape[0] for w in self.weights)]
 
-    def macs(self) -> int:
-        return int(sum(w.size for w in self.weights))
-
 
 @dataclass(frozen=True)
 class QuantizedModel:
@@ -135,7 +132,6 @@ class QuantizedModel:
     gravity: QuantNet | None
     friction: QuantNet | None
     calibration_samples: int = 0
-    notes: dict = field(default_factory=dict)
 
     @property
     def n_entries(self) -> int:
