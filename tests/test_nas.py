@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from penndyn import robots, sim
 from penndyn.cli import main
@@ -79,14 +80,40 @@ def test_searchers_propose_valid_architectures(method):
 
 
 def test_rl_controller_learns_the_best_architecture():
+    """Rewarded by closeness to one architecture, the policy moves its mass there (it
+    sees each architecture once per pass over the space: no repeats)."""
     space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
     best = Architecture((16, 8), 10.0)
-    rl = make_searcher("rl", space, seed=0)
-    for _ in range(300):
-        a = rl.propose()
-        rl.observe(a, 100.0 if a == best else 0.0)
-    late = [rl.propose() for _ in range(50)]
-    assert sum(a == best for a in late) > 25  # random would hit it 1 time in 63
+    code = space.encode(best)
+    p_best = []
+    for seed in range(3):
+        rl = make_searcher("rl", space, seed=seed)
+        with torch.no_grad():
+            assert abs(float(rl._run(code)[1].exp()) - 1 / 36) < 0.02  # near uniform
+        for _ in range(300):
+            a = rl.propose()
+            rl.observe(a, 100.0 - 30 * sum(x != y for x, y in zip(space.encode(a), code,
+                                                                   strict=True)))
+        with torch.no_grad():
+            p_best.append(float(rl._run(code)[1].exp()))
+    assert np.mean(p_best) > 5 / 36, p_best  # the policy's probability of the best
+
+
+@pytest.mark.parametrize("method", ["rl", "random", "tpe"])
+def test_searchers_do_not_repeat_before_the_space_is_exhausted(method):
+    space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    every = set(space.architectures())
+    s = make_searcher(method, space, seed=3)
+    seen = []
+    for _ in range(len(every) + 5):
+        a = s.propose()
+        # a reward that pulls the searchers towards one architecture
+        s.observe(a, 100.0 if a == Architecture((16, 8), 10.0) else 0.0)
+        seen.append(a)
+    if method == "tpe":  # TPE takes the best of 24 candidates: asked again, it may repeat
+        assert len(set(seen[:10])) == 10  # its 10 random start-up trials
+    else:
+        assert set(seen[:len(every)]) == every  # each exactly once, then repeats
 
 
 @pytest.fixture(scope="module")

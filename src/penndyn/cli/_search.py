@@ -43,6 +43,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--robot", default="robot-friction", help="the robot whose data the "
                    "children learn")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3, help="trainings per architecture "
+                   "(child seeds); the table keeps their mean error")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
@@ -161,10 +163,12 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
 
     out = args.out or DEFAULT_TABLE
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
+                        repeats=args.repeats,
                         progress=lambda i, n, e: print(
                             f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
                             f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))
-    print(f"\n{len(table['entries'])} architectures trained in {table['seconds']:.0f} s; "
+    print(f"\n{len(table['entries'])} architectures trained {args.repeats} times in "
+          f"{table['seconds']:.0f} s; "
           f"written to {out}")
     return 0
 
@@ -182,8 +186,10 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
           f"{table['deadline_ms']:g} ms on {table['target']}; best error "
           f"{result['best_error_percent']:.3f} %, goal <= {result['goal_error_percent']:.3f} % "
           f"({result['at_goal']} architectures reach it); {result['seeds']} seeds")
-    print("  counting rule: every proposal is a trial, those over the deadline included "
-          "(they are not trained); unsolved: not reached in "
+    print(f"  errors: mean of {table.get('repeats', 1)} trainings per architecture; counting "
+          "rule: every proposal is a trial, those over the deadline included (they are not "
+          "trained); no searcher repeats an architecture before the space is exhausted "
+          "(random search: uniform without replacement); unsolved: not reached in "
           f"{result['max_trials']} trials")
     print(f"  {'method':<8} {'median':>7} {'IQR':>15} unsolved")
     for name, r in result["methods"].items():

@@ -6,8 +6,9 @@
 
 Searchers share ``propose() -> Architecture`` and ``observe(arch, reward)``: the LSTM
 controller (REINFORCE), random search, the controller without the latency term, and
-Optuna's TPE. Counting rule: every proposal is a trial; proposals over the deadline are
-known from the latency model before training, get reward -penalty and are not trained.
+Optuna's TPE; none proposes an architecture twice before the space is exhausted.
+Counting rule: every proposal is a trial; proposals over the deadline are known from the
+latency model before training, get reward -penalty and are not trained.
 """
 
 from penndyn.nas._bench import BENCH_SPACE, DEFAULT_TABLE, build_table, compare_methods

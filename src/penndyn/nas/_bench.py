@@ -2,13 +2,15 @@
 methods can be compared over many seeds in seconds (NAS-Bench style).
 
 The space: up to 3 hidden layers of {8, 32, 128} and the paper's 7 alphas: all
-39 x 7 = 273 architectures are trained (not a sample), each with the same short child
-budget on one robot's data; latencies come from the target's fitted latency model.
+39 x 7 = 273 architectures are trained (not a sample), each ``repeats`` times with the
+same short child budget on one robot's data; latencies come from the target's fitted
+latency model.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
@@ -19,48 +21,81 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn._io import atomic_write_text
-from penndyn.nas._run import ChildBudget, _worker_init, train_child
+from penndyn.data import Dataset
+from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journal_file, train_child
 from penndyn.nas._searchers import make_searcher
-from penndyn.nas._space import Architecture, Constraint, Reward, SearchSpace
+from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 BENCH_SPACE = SearchSpace(widths=(0, 8, 32, 128), max_layers=3)
 BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
+BENCH_REPEATS = 3
 DEFAULT_TABLE = Path(__file__).with_name("bench_robot-friction.json")
 
 
 def build_table(out: str | Path, robot: str = "robot-friction", target: str = "stm32f4",
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
-                budget: ChildBudget = BENCH_BUDGET, progress=None) -> dict:
+                budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
+                progress=None) -> dict:
+    """Train every architecture of ``BENCH_SPACE`` ``repeats`` times (child seeds
+    ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
+
+    An entry's ``error_percent`` is the mean over the repeats (``error_runs`` holds each),
+    so that the table ranks architectures rather than lucky initialisations. Finished
+    runs go to a journal beside ``out``: a build killed midway resumes where it stopped.
+    """
+    if repeats < 1 or workers < 1:
+        raise SearchError("repeats and workers must be >= 1")
     r = robots.load(robot)
-    refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed, hold=0.4, move=0.5, step=0.5)
-    data = sim.simulate(r, refs, 10.0, 50.0, seed=seed)
     work = Path(out).parent / f".{Path(out).name}.work"
     work.mkdir(parents=True, exist_ok=True)
-    data.save(work / "data.npz")
+    data_path = work / "data.npz"
+    settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
+                "budget": asdict(budget)}
+    settings_path = work / "settings.json"
+    if settings_path.exists() and json.loads(settings_path.read_text()) != settings:
+        raise SearchError(f"{work} holds an unfinished build with other settings; remove it "
+                          "or build to another file")
+    atomic_write_text(settings_path, json.dumps(settings) + "\n")
+    if not data_path.exists():
+        refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed, hold=0.4, move=0.5,
+                                       step=0.5)
+        sim.simulate(r, refs, 10.0, 50.0, seed=seed).save(data_path)
+    samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
     archs = BENCH_SPACE.architectures()
-    entries = []
-    start = time.time()
+    journal = work / "runs.jsonl"
+    done: dict[tuple[Architecture, int], dict] = {}
+    for record in read_journal_file(journal):
+        done[(Architecture.from_dict(record), record["repeat"])] = record
+    todo = [(a, k) for k in range(repeats) for a in archs if (a, k) not in done]
+    total = len(archs) * repeats
+    start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = {pool.submit(train_child, str(work / "data.npz"), a.to_dict(), r.dof,
-                               list(constraint.friction_hidden), asdict(budget), seed,
-                               str(work / f"child{i}")): a for i, a in enumerate(archs)}
+        futures = {pool.submit(train_child, str(data_path), a.to_dict(), r.dof,
+                               list(constraint.friction_hidden), asdict(budget), seed + k,
+                               str(work / f"child{i}")): (a, k)
+                   for i, (a, k) in enumerate(todo)}
         for fut in as_completed(futures):
-            a = futures[fut]
+            a, k = futures[fut]
             value = fut.result()
-            entries.append({**a.to_dict(), "error_percent": value["error_percent"],
-                            "latency_ms": 1e3 * constraint.latency(a),
-                            "train_seconds": value["seconds"]})
+            record = {**a.to_dict(), "repeat": k, "error_percent": value["error_percent"],
+                      "train_seconds": value["seconds"]}
+            append_line(journal, record)
+            done[(a, k)] = record
             if progress:
-                progress(len(entries), len(archs), entries[-1])
+                progress(len(done), total, record)
+    entries = []
+    for a in archs:
+        runs = [done[(a, k)] for k in range(repeats)]
+        errors = [run["error_percent"] for run in runs]
+        entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)),
+                        "error_runs": errors, "latency_ms": 1e3 * constraint.latency(a),
+                        "train_seconds": float(sum(run["train_seconds"] for run in runs))})
     entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
-    table = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "int8": False,
-             "space": asdict(BENCH_SPACE), "budget": asdict(budget), "seed": seed,
-             "samples": len(data.q), "seconds": time.time() - start, "entries": entries}
+    table = {**settings, "int8": False, "space": asdict(BENCH_SPACE), "repeats": repeats,
+             "samples": samples, "seconds": time.time() - start, "entries": entries}
     atomic_write_text(out, json.dumps(table, indent=1) + "\n")
-    import shutil  # noqa: PLC0415
-
     shutil.rmtree(work, ignore_errors=True)
     return table
 

@@ -76,7 +76,8 @@ class SearchResult:
                 "best": self.best}
 
 
-def _append(path: Path, record: dict) -> None:
+def append_line(path: Path, record: dict) -> None:
+    """Append one JSON line, flushed and fsynced."""
     with open(path, "a") as fh:
         fh.write(json.dumps(record) + "\n")
         fh.flush()
@@ -84,7 +85,12 @@ def _append(path: Path, record: dict) -> None:
 
 
 def read_journal(folder: Path) -> list[dict]:
-    path = Path(folder) / JOURNAL
+    return read_journal_file(Path(folder) / JOURNAL)
+
+
+def read_journal_file(path: Path) -> list[dict]:
+    """The records of a JSON-lines journal, without a torn last line."""
+    path = Path(path)
     if not path.exists():
         return []
     out = []
@@ -200,7 +206,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
 
     Counting rule: every proposal is a trial, including those over the deadline, which
     are known before training (the latency model), get reward -penalty and are not
-    trained; a proposal already trained is answered from the journal (status cached).
+    trained. Searchers do not repeat an architecture until the space is exhausted; a
+    proposal already trained is answered from the journal (status cached).
     ``ray_address``: run the children on that Ray cluster (the searcher stays here)."""
     out = Path(out)
     space = space or SearchSpace()
@@ -257,7 +264,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
                "over_deadline": over, "error_percent": error, "reward": r,
                "trained": status == "ok", "status": status, "seconds": seconds,
                "method": method}
-        _append(journal, rec)
+        append_line(journal, rec)
         searcher.observe(arch, r)
         result.trials.append(rec)
         _save_controller(searcher, out, len(result.trials))

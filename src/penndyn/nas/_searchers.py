@@ -2,6 +2,13 @@
 
 ``replay(arch, reward)`` rebuilds a searcher's state from a journal on resume: the
 controller's state is a deterministic function of its seed and the observed trials.
+
+No searcher proposes an architecture twice while the space has one it has not proposed:
+a repeat costs a trial and teaches nothing. Random search is therefore the paper's
+exhaustive random search (uniform over the architectures, without replacement), the
+controller samples its policy restricted to untried architectures, and a repeat of
+TPE's is dropped and TPE asked again, up to 100 times (TPE takes the best of its
+candidates, so a converged TPE can still repeat; such a proposal is a cached trial).
 """
 
 from __future__ import annotations
@@ -15,18 +22,56 @@ from torch import nn
 from penndyn.nas._space import Architecture, SearchSpace
 
 
+class _Untried:
+    """The architectures not proposed yet, as decision codes (-1: a slot not visited), so
+    that a searcher can sample without replacement. Once every architecture has been
+    proposed, all are open again (a longer run repeats)."""
+
+    def __init__(self, space: SearchSpace):
+        self.archs = space.architectures()
+        self.index = {a: i for i, a in enumerate(self.archs)}
+        n_slots = len(space.slots())
+        self.codes = np.full((len(self.archs), n_slots), -1)
+        for i, a in enumerate(self.archs):
+            code = space.encode(a)
+            visited = len(a.hidden) + (len(a.hidden) < n_slots - 1)
+            self.codes[i, :visited] = code[:visited]
+            self.codes[i, -1] = code[-1]
+        self.open = np.ones(len(self.archs), bool)
+
+    def mark(self, arch: Architecture) -> None:
+        i = self.index.get(arch)
+        if i is not None:
+            self.open[i] = False
+        if not self.open.any():
+            self.open[:] = True
+
+    def allowed(self, prefix: list[tuple[int, int]], slot: int, choices: int) -> np.ndarray:
+        """Which choices of ``slot``, after the decisions ``prefix``, still lead to an
+        untried architecture."""
+        rows = self.open.copy()
+        for s, a in prefix:
+            rows &= self.codes[:, s] == a
+        out = np.zeros(choices, bool)
+        out[np.unique(self.codes[rows, slot])] = True
+        return out
+
+
 class RandomSearch:
-    """Uniform over the decisions (the paper's exhaustive random search)."""
+    """The paper's exhaustive random search: uniform over the architectures, without
+    replacement."""
 
     name = "random"
 
     def __init__(self, space: SearchSpace, seed: int = 0):
         self.space = space
         self.rng = np.random.default_rng(seed)
+        self.untried = _Untried(space)
 
     def propose(self) -> Architecture:
-        return self.space.decode([int(self.rng.integers(len(c))) for _, c in
-                                  self.space.slots()])
+        arch = self.untried.archs[int(self.rng.choice(np.flatnonzero(self.untried.open)))]
+        self.untried.mark(arch)
+        return arch
 
     def observe(self, arch: Architecture, reward: float) -> None:
         pass
@@ -48,7 +93,7 @@ class RLController(nn.Module):
     name = "rl"
 
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
-                 learning_rate: float = 0.005, baseline_decay: float = 0.95,
+                 learning_rate: float = 0.01, baseline_decay: float = 0.95,
                  entropy_weight: float = 0.1, reward_scale: float = 0.01,
                  normalize: bool = False):
         super().__init__()
@@ -66,8 +111,12 @@ class RLController(nn.Module):
         self.normalize = normalize
         self.decay, self.entropy_weight, self.scale = baseline_decay, entropy_weight, reward_scale
         self.steps = 0
+        self.untried = _Untried(space)
 
-    def _run(self, decisions: list[int] | None):
+    def _run(self, decisions: list[int] | None = None):
+        """One pass of the controller: samples an architecture among the untried ones
+        (``decisions`` None) or scores ``decisions``. Returns the decision indices, their
+        log-probability under the policy, and the policy's entropy."""
         units = self.start.shape[1]
         h = c = torch.zeros(1, units)
         x = self.start
@@ -77,9 +126,12 @@ class RLController(nn.Module):
         while True:
             slot = order[k] if k < len(order) else len(self.slots) - 1
             h, c = self.cell(x, (h, c))
-            dist = torch.distributions.Categorical(logits=self.heads[slot](h)[0])
+            logits = self.heads[slot](h)[0]
+            dist = torch.distributions.Categorical(logits=logits)
             if decisions is None:
-                a = int(torch.multinomial(dist.probs, 1, generator=self.generator))
+                allowed = torch.from_numpy(self.untried.allowed(chosen, slot, len(logits)))
+                probs = torch.softmax(logits.masked_fill(~allowed, -math.inf), 0)
+                a = int(torch.multinomial(probs, 1, generator=self.generator))
             else:
                 a = decisions[slot]
             logp = logp + dist.log_prob(torch.tensor(a))
@@ -98,8 +150,10 @@ class RLController(nn.Module):
 
     def propose(self) -> Architecture:
         with torch.no_grad():
-            indices, _, _ = self._run(None)
-        return self.space.decode(indices)
+            indices, _, _ = self._run()
+        arch = self.space.decode(indices)
+        self.untried.mark(arch)
+        return arch
 
     def observe(self, arch: Architecture, reward: float) -> None:
         r = float(reward) * self.scale
@@ -132,6 +186,7 @@ class RLController(nn.Module):
             for key in ("exp_avg", "exp_avg_sq", "step"):
                 tensors[f"adam.{index}.{key}"] = torch.as_tensor(state[key]).clone()
         tensors["generator"] = self.generator.get_state()
+        tensors["untried"] = torch.from_numpy(self.untried.open.astype(np.uint8))
         baseline = None if self.baseline is None else float(self.baseline)
         meta = {"baseline": repr(baseline), "variance": repr(float(self.variance)),
                 "steps": str(self.steps)}
@@ -147,6 +202,8 @@ class RLController(nn.Module):
                                        for key in ("exp_avg", "exp_avg_sq", "step")}
         self.optimizer.load_state_dict(opt)
         self.generator.set_state(tensors["generator"])
+        if "untried" in tensors:
+            self.untried.open = tensors["untried"].numpy().astype(bool)
         baseline = meta["baseline"]
         self.baseline = None if baseline == "None" else float(baseline)
         self.variance, self.steps = float(meta["variance"]), int(meta["steps"])
@@ -166,6 +223,9 @@ class TPESearch:
         self.study = optuna.create_study(
             direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
         self.pending: dict[Architecture, list] = {}
+        self.known: dict[Architecture, float] = {}
+        self.size = len(space.architectures())
+        self.redraws = 100
 
     def _params(self, trial) -> Architecture:
         slots = self.space.slots()
@@ -181,12 +241,19 @@ class TPESearch:
             "alpha", list(slots[-1][1]))))
 
     def propose(self) -> Architecture:
-        trial = self.study.ask()
-        arch = self._params(trial)
+        for attempt in range(self.redraws):
+            trial = self.study.ask()
+            arch = self._params(trial)
+            if (arch not in self.known or len(self.known) >= self.size
+                    or attempt == self.redraws - 1):
+                break
+            # a repeat: dropped (TPE ignores failed trials), and asked again
+            self.study.tell(trial, state=self._optuna.trial.TrialState.FAIL)
         self.pending.setdefault(arch, []).append(trial)
         return arch
 
     def observe(self, arch: Architecture, reward: float) -> None:
+        self.known[arch] = reward
         waiting = self.pending.get(arch)
         if waiting:
             self.study.tell(waiting.pop(0), reward)
@@ -194,6 +261,7 @@ class TPESearch:
             self.replay(arch, reward)
 
     def replay(self, arch: Architecture, reward: float) -> None:
+        self.known[arch] = reward
         slots = self.space.slots()
         params, dists = {}, {}
         widths = list(arch.hidden) + ([0] if len(arch.hidden) < len(slots) - 1 else [])
