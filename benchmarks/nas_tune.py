@@ -15,10 +15,10 @@ from pathlib import Path
 from penndyn.nas import _searchers, compare_methods
 from penndyn.nas._searchers import RLController
 
-# A first grid over learning rates 0.005-0.05 (and decay 0.8) found the smallest rate
-# best; this grid extends it downwards.
-GRID = {"learning_rate": (0.001, 0.002, 0.005), "entropy_weight": (0.01, 0.05, 0.1),
-        "baseline_decay": (0.9, 0.95), "normalize": (False, True)}
+# The grid of the settings in use (chosen on the robot-5dof table of 3 trainings per
+# architecture, with searchers that do not repeat); earlier grids went down to 0.001.
+GRID = {"learning_rate": (0.005, 0.01, 0.02, 0.05), "entropy_weight": (0.03, 0.1, 0.3),
+        "baseline_decay": (0.95,), "normalize": (False, True)}
 
 
 def with_settings(settings: dict):

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from penndyn.nas import (
     Reward,
     SearchError,
     SearchSpace,
+    build_table,
     compare_methods,
     make_searcher,
     read_journal,
@@ -140,6 +142,22 @@ def test_search_journal_counts_and_caches(search_data, tmp_path):
                trials=30, child_fn=fake_child)
 
 
+def test_resume_refuses_another_searcher_version(search_data, tmp_path):
+    import json  # noqa: PLC0415
+
+    c = Constraint("stm32f4", 3, 5e-3)
+    kw = dict(constraint=c, space=SMALL_SPACE, method="rl", child_fn=fake_child)
+    search(search_data, tmp_path / "s", trials=3, **kw)
+    settings = tmp_path / "s" / "search.json"
+    saved = json.loads(settings.read_text())
+    assert saved["searcher"]["learning_rate"] == 0.01
+    saved["searcher"]["learning_rate"] = 0.005  # a journal of another controller
+    settings.write_text(json.dumps(saved))
+    with pytest.raises(SearchError, match="different settings: \\['searcher'\\]"):
+        search(search_data, tmp_path / "s", trials=6, resume=True, **kw)
+    assert len(read_journal(tmp_path / "s")) == 3
+
+
 def test_over_deadline_trials_are_counted_not_trained(search_data, tmp_path):
     space = SearchSpace(widths=(0, 8, 128), max_layers=3, alphas=(1.0,))
     c = Constraint("stm32f4", 3, 1.2e-3)
@@ -202,6 +220,29 @@ def test_controller_state_restores_exactly(search_data, tmp_path):
              for t in read_journal(tmp_path / "whole")]
     assert strip == [{k: v for k, v in t.items() if k != "seconds"}
                      for t in read_journal(tmp_path / "split")]
+
+
+def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "table.json"
+    kw = dict(robot="robot-a", workers=1, repeats=2, space=SMALL_SPACE)
+    monkeypatch.setenv("PENNDYN_TEST_CRASH", "16x8")
+    monkeypatch.setenv("PENNDYN_TEST_CRASH_MARKER", str(tmp_path / "crashed"))
+    with pytest.raises(BrokenProcessPool):
+        build_table(out, child_fn=fake_child, **kw)
+    runs = tmp_path / ".table.json.work" / "runs.jsonl"
+    done = len(runs.read_text().splitlines())
+    assert 0 < done < 24 and not out.exists()
+    seen = []
+    table = build_table(out, child_fn=fake_child, progress=lambda i, n, e: seen.append(i),
+                        **kw)
+    assert seen == list(range(done + 1, 25))  # only the runs not journaled
+    assert len(table["entries"]) == 12 and not runs.parent.exists()
+    for e in table["entries"]:
+        assert len(e["error_runs"]) == 2 and e["error_percent"] == np.mean(e["error_runs"])
+    with pytest.raises(SearchError, match="other settings"):
+        runs.parent.mkdir()
+        (runs.parent / "settings.json").write_text("{}")
+        build_table(out, child_fn=fake_child, **kw)
 
 
 def test_compare_on_a_synthetic_table():

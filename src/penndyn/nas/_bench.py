@@ -35,8 +35,8 @@ DEFAULT_TABLE = Path(__file__).with_name("bench_robot-friction.json")
 def build_table(out: str | Path, robot: str = "robot-friction", target: str = "stm32f4",
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
                 budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
-                progress=None) -> dict:
-    """Train every architecture of ``BENCH_SPACE`` ``repeats`` times (child seeds
+                progress=None, space: SearchSpace = BENCH_SPACE, child_fn=train_child) -> dict:
+    """Train every architecture of ``space`` ``repeats`` times (child seeds
     ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
 
     An entry's ``error_percent`` is the mean over the repeats (``error_runs`` holds each),
@@ -50,7 +50,8 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
     work.mkdir(parents=True, exist_ok=True)
     data_path = work / "data.npz"
     settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
-                "budget": asdict(budget)}
+                "budget": asdict(budget), "space": asdict(space)}
+    settings = json.loads(json.dumps(settings))  # as it reads back
     settings_path = work / "settings.json"
     if settings_path.exists() and json.loads(settings_path.read_text()) != settings:
         raise SearchError(f"{work} holds an unfinished build with other settings; remove it "
@@ -62,7 +63,7 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
         sim.simulate(r, refs, 10.0, 50.0, seed=seed).save(data_path)
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
-    archs = BENCH_SPACE.architectures()
+    archs = space.architectures()
     journal = work / "runs.jsonl"
     done: dict[tuple[Architecture, int], dict] = {}
     for record in read_journal_file(journal):
@@ -72,7 +73,7 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = {pool.submit(train_child, str(data_path), a.to_dict(), r.dof,
+        futures = {pool.submit(child_fn, str(data_path), a.to_dict(), r.dof,
                                list(constraint.friction_hidden), asdict(budget), seed + k,
                                str(work / f"child{i}")): (a, k)
                    for i, (a, k) in enumerate(todo)}
@@ -93,7 +94,7 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
                         "error_runs": errors, "latency_ms": 1e3 * constraint.latency(a),
                         "train_seconds": float(sum(run["train_seconds"] for run in runs))})
     entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
-    table = {**settings, "int8": False, "space": asdict(BENCH_SPACE), "repeats": repeats,
+    table = {**settings, "int8": False, "repeats": repeats,
              "samples": samples, "seconds": time.time() - start, "entries": entries}
     atomic_write_text(out, json.dumps(table, indent=1) + "\n")
     shutil.rmtree(work, ignore_errors=True)

@@ -222,7 +222,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
                 "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
-                "trials": trials}
+                "trials": trials, "searcher": make_searcher(method, space, seed).settings()}
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "

@@ -7,7 +7,7 @@ No searcher proposes an architecture twice while the space has one it has not pr
 a repeat costs a trial and teaches nothing. Random search is therefore the paper's
 exhaustive random search (uniform over the architectures, without replacement), the
 controller samples its policy restricted to untried architectures, and a repeat of
-TPE's is dropped and TPE asked again, up to 100 times (TPE takes the best of its
+TPE's is dropped and TPE asked again, up to 10 times (TPE takes the best of its
 candidates, so a converged TPE can still repeat; such a proposal is a cached trial).
 """
 
@@ -20,6 +20,10 @@ import torch
 from torch import nn
 
 from penndyn.nas._space import Architecture, SearchSpace
+
+# Increased when a searcher's algorithm changes, so that a search journaled by another
+# version is not resumed as if it were the same (2: no repeats before exhaustion).
+SEARCHER_VERSION = 2
 
 
 class _Untried:
@@ -68,6 +72,10 @@ class RandomSearch:
         self.rng = np.random.default_rng(seed)
         self.untried = _Untried(space)
 
+    def settings(self) -> dict:
+        """What defines the searcher's behaviour (a resumed search must match it)."""
+        return {"name": self.name, "version": SEARCHER_VERSION}
+
     def propose(self) -> Architecture:
         arch = self.untried.archs[int(self.rng.choice(np.flatnonzero(self.untried.open)))]
         self.untried.mark(arch)
@@ -110,6 +118,9 @@ class RLController(nn.Module):
         self.variance = 0.0
         self.normalize = normalize
         self.decay, self.entropy_weight, self.scale = baseline_decay, entropy_weight, reward_scale
+        self.hyper = {"units": units, "learning_rate": learning_rate,
+                      "baseline_decay": baseline_decay, "entropy_weight": entropy_weight,
+                      "reward_scale": reward_scale, "normalize": normalize}
         self.steps = 0
         self.untried = _Untried(space)
 
@@ -147,6 +158,10 @@ class RLController(nn.Module):
         for slot, a in chosen:
             indices[slot] = a
         return indices, logp, entropy
+
+    def settings(self) -> dict:
+        """What defines the controller's behaviour (a resumed search must match it)."""
+        return {"name": self.name, "version": SEARCHER_VERSION, **self.hyper}
 
     def propose(self) -> Architecture:
         with torch.no_grad():
@@ -225,7 +240,7 @@ class TPESearch:
         self.pending: dict[Architecture, list] = {}
         self.known: dict[Architecture, float] = {}
         self.size = len(space.architectures())
-        self.redraws = 100
+        self.redraws = 10
 
     def _params(self, trial) -> Architecture:
         slots = self.space.slots()
@@ -239,6 +254,11 @@ class TPESearch:
                 break
         return Architecture(tuple(hidden), float(trial.suggest_categorical(
             "alpha", list(slots[-1][1]))))
+
+    def settings(self) -> dict:
+        """What defines the searcher's behaviour (a resumed search must match it)."""
+        return {"name": self.name, "version": SEARCHER_VERSION, "redraws": self.redraws,
+                "optuna": self._optuna.__version__}
 
     def propose(self) -> Architecture:
         for attempt in range(self.redraws):
