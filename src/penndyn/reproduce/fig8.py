@@ -67,8 +67,9 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
                             if nas["best_feasible"] else None},
         "paper": PAPER, "quick": quick, "seconds": time.time() - start,
         "counting_rule": "every proposal is a trial; over-deadline proposals are not "
-                         "trained (reward -penalty, 100 lambda by default); repeats are "
-                         "answered from the journal",
+                         "trained (reward -penalty, 100 lambda by default); no searcher "
+                         "repeats an architecture before the space is exhausted (random "
+                         "search: uniform without replacement)",
     }
     _plot_fig8(runs, out / "fig8.png")
     _plot_fig9(runs["NAS with 5 ms constraint"], out / "fig9.png")
@@ -113,7 +114,8 @@ def _markdown(p: dict) -> str:
         if b is None:
             return "-"
         return (f"{b['error_percent']:.3f} ({b['latency_ms']:.2f} ms, "
-                f"{'x'.join(map(str, b['hidden']))}, alpha {b['alpha']:g})")
+                f"{'x'.join(map(str, b['hidden']))}, alpha {b['alpha']:g}, trial "
+                f"{b['trial']})")
 
     for label, s in p["summary"].items():
         lines.append(f"| {label} | {s['trained']} | {s['over_deadline_not_trained']} | "
