@@ -70,6 +70,7 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
         done[(Architecture.from_dict(record), record["repeat"])] = record
     todo = [(a, k) for k in range(repeats) for a in archs if (a, k) not in done]
     total = len(archs) * repeats
+    # wall time of a resumed build: the journaled runs' training time over the workers
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                              initializer=_worker_init) as pool:

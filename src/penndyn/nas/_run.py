@@ -218,11 +218,12 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         raise SearchError("trials and workers must be >= 1")
     if reward.use_latency:
         constraint.check(space)
+    searcher = make_searcher(method, space, seed)
     settings = {"method": method, "seed": seed, "space": asdict(space),
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
                 "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
-                "trials": trials, "searcher": make_searcher(method, space, seed).settings()}
+                "trials": trials, "searcher": searcher.settings()}
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "
@@ -234,7 +235,6 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
             raise SearchError(f"--resume with different settings: {changed}")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / SETTINGS, json.dumps(settings, indent=2) + "\n")
-    searcher = make_searcher(method, space, seed)
     result = SearchResult(folder=out)
     journal = out / JOURNAL
     seen: dict[Architecture, dict] = {}
