@@ -1,8 +1,20 @@
-"""Choose the RL controller's hyperparameters on one tabular benchmark (the tuning
-table) and report them on another (the evaluation table), so that the comparison in
-`penndyn nas-bench compare` is not tuned on its own table.
+"""Choose the RL controller's settings on tuning tables and report them on held-out ones,
+so that `penndyn nas-bench compare` is not tuned on the tables it reports.
 
-    python benchmarks/nas_tune.py TUNING_TABLE.json [--eval TABLE.json] --json out.json
+    python benchmarks/nas_tune.py TUNING.json [TUNING2.json ...] [--eval HELD_OUT.json ...]
+        [--seeds 30] [--confirm 4] [--confirm-seeds 60] --json out.json
+
+Every setting of the grid runs on every tuning table (seeds 0..seeds-1) and is scored by
+the geometric mean, over the tables, of random search's exact median trials divided by
+the controller's median (ties: the larger smallest ratio). The best ``--confirm``
+settings run again on other seeds (1000 onwards) and the best there is picked, so that
+the pick is not the luckiest of many noisy medians. A setting qualifies only if it also
+learns: rewarded by closeness to one architecture of a small space for 300 trials (as in
+tests/test_nas.py), the policy's mean probability of that architecture over 6 seeds must
+reach 0.5; a setting that commits too fast settles on a wrong architecture there (at
+learning rate 0.1, 4 of 6 seeds end below 0.02), which the trials-to-first-hit count
+does not see. The held-out tables then get the full comparison (controller, random
+search, TPE; 30 seeds).
 """
 
 from __future__ import annotations
@@ -10,15 +22,16 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 from pathlib import Path
 
-from penndyn.nas import _searchers, compare_methods
+import torch
+
+from penndyn.nas import Architecture, SearchSpace, _searchers, compare_methods
 from penndyn.nas._searchers import RLController
 
-# The grid of the settings in use (chosen on the robot-5dof table of 3 trainings per
-# architecture, with searchers that do not repeat); earlier grids went down to 0.001.
-GRID = {"learning_rate": (0.005, 0.01, 0.02, 0.05), "entropy_weight": (0.03, 0.1, 0.3),
-        "baseline_decay": (0.95,), "normalize": (False, True)}
+GRID = {"alpha_first": (True, False), "learning_rate": (0.01, 0.02, 0.05),
+        "entropy_weight": (0.03, 0.1), "baseline_decay": (0.8, 0.95)}
 
 
 def with_settings(settings: dict):
@@ -28,40 +41,87 @@ def with_settings(settings: dict):
     return Tuned
 
 
-def median_trials(table: dict, settings: dict, seeds: int) -> dict:
+def learns(settings: dict, seeds: int = 6, trials: int = 300) -> float:
+    """Mean probability, over ``seeds``, of the rewarded architecture after ``trials``
+    with reward 100 - 30 x (decisions that differ from it)."""
+    space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    code = space.encode(Architecture((16, 8), 10.0))
+    p = []
+    for seed in range(seeds):
+        rl = RLController(space, seed=seed, **settings)
+        for _ in range(trials):
+            a = rl.propose()
+            rl.observe(a, 100.0 - 30 * sum(x != y for x, y in zip(space.encode(a), code,
+                                                                   strict=True)))
+        with torch.no_grad():
+            p.append(float(rl._run(code)[1].exp()))
+    return sum(p) / len(p)
+
+
+def score(tables: dict[str, dict], settings: dict, seeds: int, seed_offset: int = 0) -> dict:
+    """The controller's median trials per table, and the geometric mean and the smallest
+    of random search's exact median over it."""
     _searchers.METHODS["rl"] = with_settings(settings)
     try:
-        return compare_methods(table, ("rl",), seeds=seeds)["methods"]["rl"]
+        medians, ratios = {}, {}
+        for name, table in tables.items():
+            r = compare_methods(table, ("rl",), seeds=seeds, seed_offset=seed_offset)
+            medians[name] = r["methods"]["rl"]["median"]
+            ratios[name] = r["random_exact_median"] / medians[name]
     finally:
         _searchers.METHODS["rl"] = RLController
+    geo = math.exp(sum(math.log(x) for x in ratios.values()) / len(ratios))
+    return {"medians": medians, "ratios": ratios, "geomean": geo, "min": min(ratios.values())}
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("tuning", type=Path)
-    parser.add_argument("--eval", type=Path)
-    parser.add_argument("--seeds", type=int, default=15)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("tuning", type=Path, nargs="+")
+    parser.add_argument("--eval", type=Path, nargs="*", default=[])
+    parser.add_argument("--seeds", type=int, default=30)
+    parser.add_argument("--confirm", type=int, default=4)
+    parser.add_argument("--confirm-seeds", type=int, default=60)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    tuning = json.loads(args.tuning.read_text())
+    torch.set_num_threads(1)  # the controller's tensors are tiny: threads only add overhead
+    tuning = {p.stem: json.loads(p.read_text()) for p in args.tuning}
     rows = []
     for values in itertools.product(*GRID.values()):
         settings = dict(zip(GRID, values, strict=True))
-        r = median_trials(tuning, settings, args.seeds)
-        rows.append({**settings, "median": r["median"], "q75": r["q75"],
-                     "unsolved": r["unsolved"]})
-        print(settings, r["median"], r["q75"], r["unsolved"], flush=True)
-    best = min(rows, key=lambda r: (r["unsolved"], r["median"], r["q75"]))
-    out = {"tuning_table": str(args.tuning), "grid": GRID, "rows": rows, "best": best}
-    print("best on the tuning table:", best)
-    if args.eval:
-        settings = {k: best[k] for k in GRID}
-        table = json.loads(args.eval.read_text())
-        _searchers.METHODS["rl"] = with_settings(settings)
-        out["evaluation"] = compare_methods(table, ("rl", "random", "tpe"), seeds=30)
+        r = score(tuning, settings, args.seeds)
+        rows.append({"settings": settings, **r})
+        print(settings, {k: round(v, 2) for k, v in r["ratios"].items()},
+              f"geomean {r['geomean']:.2f}", flush=True)
+    rows.sort(key=lambda r: (-r["geomean"], -r["min"]))
+    confirmed = []
+    for row in rows:
+        if len(confirmed) == args.confirm:
+            break
+        row["learns"] = learns(row["settings"])
+        if row["learns"] < 0.5:
+            print("does not learn", row["settings"], f"p = {row['learns']:.2f}", flush=True)
+            continue
+        r = score(tuning, row["settings"], args.confirm_seeds, seed_offset=1000)
+        confirmed.append({"settings": row["settings"], "learns": row["learns"], **r})
+        print("confirm", row["settings"], f"geomean {r['geomean']:.2f} (was "
+              f"{row['geomean']:.2f}), learns p = {row['learns']:.2f}", flush=True)
+    best = max(confirmed, key=lambda r: (r["geomean"], r["min"]))
+    print("picked:", best["settings"], f"geomean {best['geomean']:.2f} on other seeds")
+    out = {"tuning_tables": [str(p) for p in args.tuning], "grid": GRID, "seeds": args.seeds,
+           "rows": rows, "confirmed": confirmed, "best": best, "evaluation": {}}
+    _searchers.METHODS["rl"] = with_settings(best["settings"])
+    try:
+        for path in args.eval:
+            e = compare_methods(json.loads(path.read_text()), ("rl", "random", "tpe"),
+                                seeds=30)
+            out["evaluation"][str(path)] = e
+            m = e["methods"]
+            print(f"held out {path.name}: rl {m['rl']['median']}, random "
+                  f"{m['random']['median']} (exact {e['random_exact_median']}), tpe "
+                  f"{m['tpe']['median']}", flush=True)
+    finally:
         _searchers.METHODS["rl"] = RLController
-        e = out["evaluation"]["methods"]
-        print("on the evaluation table:", {m: e[m]["median"] for m in e})
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")
 

@@ -19,6 +19,7 @@ from penndyn.nas import (
     Architecture,
     Constraint,
     Reward,
+    RLController,
     SearchError,
     SearchSpace,
     build_table,
@@ -98,7 +99,53 @@ def test_rl_controller_learns_the_best_architecture():
                                                                    strict=True)))
         with torch.no_grad():
             p_best.append(float(rl._run(code)[1].exp()))
-    assert np.mean(p_best) > 5 / 36, p_best  # the policy's probability of the best
+    # the policy's probability of the best (uniform: 1/36); benchmarks/nas_tune.py asks
+    # 0.5 of a setting on 6 seeds
+    assert np.mean(p_best) > 0.5, p_best
+
+
+def _alpha_marginal(rl, space, alpha):
+    """The policy's probability of ``alpha``, summed over every architecture with it."""
+    with torch.no_grad():
+        return sum(float(rl._run(space.encode(a))[1].exp())
+                   for a in space.architectures() if a.alpha == alpha)
+
+
+@pytest.mark.parametrize("alpha_first", [True, False])
+def test_rl_controller_decides_alpha_first_or_last(alpha_first):
+    """The policy is a distribution over architectures either way (it sums to 1); with
+    alpha first, alpha's probability is one softmax that does not depend on the widths."""
+    space = SearchSpace(widths=(0, 8, 16), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    rl = RLController(space, seed=0, alpha_first=alpha_first)
+    total = sum(_alpha_marginal(rl, space, a) for a in space.alphas)
+    assert total == pytest.approx(1.0, abs=1e-5)
+    assert rl.settings()["alpha_first"] is alpha_first
+    indices, _, _ = rl._run()
+    assert space.decode(indices) in set(space.architectures())
+    with torch.no_grad():
+        x = rl.cell(rl.start)[0]
+        first = torch.softmax(rl.heads[len(rl.slots) - 1 if alpha_first else 0](x)[0], 0)
+    marginal = [_alpha_marginal(rl, space, a) for a in space.alphas]
+    if alpha_first:  # the first head is alpha's, and its softmax is the marginal
+        assert marginal == pytest.approx(first.tolist(), abs=1e-5)
+    else:  # the first head is the first layer's
+        assert len(first) == 2
+
+
+def test_rl_controller_learns_alpha_within_a_few_dozen_trials():
+    """Rewarded by alpha alone (alpha = 10: 90, else 0, as eq. 15 for 1 % and 10 %
+    error), the default controller puts most of its mass on alpha = 10 within 30 of the
+    96 architectures (uniform: 1/3)."""
+    space = SearchSpace(widths=(0, 8, 16, 32), max_layers=3, alphas=(1.0, 10.0, 100.0))
+    p = []
+    for seed in range(3):
+        rl = make_searcher("rl", space, seed=seed)
+        assert _alpha_marginal(rl, space, 10.0) == pytest.approx(1 / 3, abs=0.05)
+        for _ in range(30):
+            a = rl.propose()
+            rl.observe(a, 90.0 if a.alpha == 10.0 else 0.0)
+        p.append(_alpha_marginal(rl, space, 10.0))
+    assert np.mean(p) > 0.6, p
 
 
 @pytest.mark.parametrize("method", ["rl", "random", "tpe"])
@@ -150,8 +197,9 @@ def test_resume_refuses_another_searcher_version(search_data, tmp_path):
     search(search_data, tmp_path / "s", trials=3, **kw)
     settings = tmp_path / "s" / "search.json"
     saved = json.loads(settings.read_text())
-    assert saved["searcher"]["learning_rate"] == 0.01
-    saved["searcher"]["learning_rate"] = 0.005  # a journal of another controller
+    assert saved["searcher"]["learning_rate"] == 0.05
+    assert saved["searcher"]["alpha_first"] is True
+    saved["searcher"]["learning_rate"] = 0.01  # a journal of another controller
     settings.write_text(json.dumps(saved))
     with pytest.raises(SearchError, match="different settings: \\['searcher'\\]"):
         search(search_data, tmp_path / "s", trials=6, resume=True, **kw)
@@ -313,3 +361,16 @@ def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
                          text=True, timeout=300)
     assert run.returncode == 2 and "Ray cluster" in run.stderr
     assert read_journal(tmp_path / "bad") == []
+
+
+def test_random_search_exact_median_matches_sampling():
+    from penndyn.nas._bench import random_search_median  # noqa: PLC0415
+
+    rng = np.random.default_rng(0)
+    for n, k in [(273, 1), (273, 2), (50, 4), (7, 7)]:
+        goals = np.zeros(n, bool)
+        goals[:k] = True
+        first = [int(np.argmax(goals[rng.permutation(n)])) + 1 for _ in range(4000)]
+        assert abs(random_search_median(n, k) - np.median(first)) <= max(1, 0.05 * n / k)
+    with pytest.raises(ValueError):
+        random_search_median(10, 0)

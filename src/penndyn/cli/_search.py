@@ -180,6 +180,9 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     if not Path(path).is_file():
         raise PenndynError(f"no benchmark table at {path}; run penndyn nas-bench build")
     table = json.loads(Path(path).read_text())
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(1)  # the controller's tensors are tiny: threads only add overhead
     result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
                              tolerance=args.tolerance)
     print(f"table: {result['architectures']} architectures, {result['feasible']} within "
@@ -195,9 +198,13 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     for name, r in result["methods"].items():
         print(f"  {name:<8} {r['median']:>7.1f} {r['q25']:>7.1f}-{r['q75']:<7.1f} "
               f"{r['unsolved']:>3}")
+    exact = result["random_exact_median"]
+    print(f"  random search's exact median (no sampling noise): {exact}")
     ratio = result["random_over_rl"]
     if ratio is not None:
-        verdict = "met" if ratio >= 3 else "MISSED"
-        print(f"random / rl median trials: {ratio:.2f} (the paper's claim: >= 3: {verdict})")
+        exact_ratio = exact / result["methods"]["rl"]["median"]
+        verdict = "met" if min(ratio, exact_ratio) >= 3 else "MISSED"
+        print(f"random / rl median trials: {ratio:.2f}; exact random median / rl: "
+              f"{exact_ratio:.2f} (the paper's claim, >= 3 by both: {verdict})")
     write_json(args.json, result)
     return 0

@@ -10,6 +10,7 @@ latency model.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -106,11 +107,24 @@ def _lookup(table: dict) -> dict[Architecture, dict]:
     return {Architecture.from_dict(e): e for e in table["entries"]}
 
 
+def random_search_median(architectures: int, at_goal: int) -> int:
+    """The exact median number of trials uniform random search without replacement needs
+    to draw one of ``at_goal`` goal architectures out of ``architectures``: the smallest t
+    with P(T <= t) = 1 - C(N - t, k) / C(N, k) >= 1/2."""
+    n, k = architectures, at_goal
+    if not 1 <= k <= n:
+        raise ValueError(f"need 1 <= at_goal <= architectures, got {k} of {n}")
+    total = math.comb(n, k)
+    return next(t for t in range(1, n + 1) if 2 * math.comb(n - t, k) <= total)
+
+
 def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 30,
                     tolerance: float = 0.05, max_trials: int | None = None,
-                    lam: float = 10.0) -> dict:
+                    lam: float = 10.0, seed_offset: int = 0) -> dict:
     """Trials each method needs to reach the table's best feasible error (within
-    ``tolerance``, relative) over ``seeds`` runs: median and interquartile range."""
+    ``tolerance``, relative) over ``seeds`` runs (seeds ``seed_offset`` onwards): median
+    and interquartile range. ``random_exact_median`` is random search's median without
+    sampling noise (:func:`random_search_median`)."""
     space = SearchSpace(**{k: tuple(v) if isinstance(v, list) else v
                            for k, v in table["space"].items()})
     lookup = _lookup(table)
@@ -124,7 +138,7 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
     results = {}
     for method in methods:
         counts = []
-        for seed in range(seeds):
+        for seed in range(seed_offset, seed_offset + seeds):
             searcher = make_searcher(method, space, seed)
             needed = max_trials + 1
             for trial in range(1, max_trials + 1):
@@ -142,6 +156,8 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
                            "unsolved": int(np.sum(c > max_trials)), "trials": counts}
     return {"best_error_percent": best, "goal_error_percent": goal, "tolerance": tolerance,
             "architectures": len(table["entries"]), "feasible": len(feasible),
-            "at_goal": n_goal, "max_trials": max_trials, "seeds": seeds, "methods": results,
+            "at_goal": n_goal, "max_trials": max_trials, "seeds": seeds,
+            "seed_offset": seed_offset, "methods": results,
+            "random_exact_median": random_search_median(len(table["entries"]), n_goal),
             "random_over_rl": results.get("random", {}).get("median", np.nan)
             / results.get("rl", {}).get("median", np.nan) if "rl" in results else None}

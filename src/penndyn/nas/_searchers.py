@@ -22,8 +22,9 @@ from torch import nn
 from penndyn.nas._space import Architecture, SearchSpace
 
 # Increased when a searcher's algorithm changes, so that a search journaled by another
-# version is not resumed as if it were the same (2: no repeats before exhaustion).
-SEARCHER_VERSION = 2
+# version is not resumed as if it were the same (2: no repeats before exhaustion;
+# 3: the controller decides alpha first).
+SEARCHER_VERSION = 3
 
 
 class _Untried:
@@ -93,6 +94,13 @@ class RLController(nn.Module):
     softmax head per decision, REINFORCE (eqs. 13-14) with a moving-average baseline and
     an entropy bonus. Layer decisions stop at the first 0; alpha is always decided.
 
+    With ``alpha_first`` (the default) alpha is the first decision, taken from the start
+    token alone, and the widths follow given alpha: alpha matters most (a wrong one
+    costs tens of percent of error, whatever the widths) and so is learned as a single
+    softmax instead of through every width context. ``alpha_first=False`` decides it
+    after the widths (penndyn before searcher version 3); on the shipped tables that
+    needs more trials (docs/nas.md).
+
     The advantage is the reward minus the moving-average baseline (taken before this
     reward updates it); with ``normalize`` it is also divided by a moving standard
     deviation of the rewards, so that the step size does not depend on the reward's
@@ -101,9 +109,9 @@ class RLController(nn.Module):
     name = "rl"
 
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
-                 learning_rate: float = 0.01, baseline_decay: float = 0.95,
-                 entropy_weight: float = 0.1, reward_scale: float = 0.01,
-                 normalize: bool = False):
+                 learning_rate: float = 0.05, baseline_decay: float = 0.8,
+                 entropy_weight: float = 0.03, reward_scale: float = 0.01,
+                 normalize: bool = False, alpha_first: bool = True):
         super().__init__()
         self.space = space
         self.slots = space.slots()
@@ -117,12 +125,20 @@ class RLController(nn.Module):
         self.baseline: float | None = None
         self.variance = 0.0
         self.normalize = normalize
+        self.alpha_first = alpha_first
         self.decay, self.entropy_weight, self.scale = baseline_decay, entropy_weight, reward_scale
         self.hyper = {"units": units, "learning_rate": learning_rate,
                       "baseline_decay": baseline_decay, "entropy_weight": entropy_weight,
-                      "reward_scale": reward_scale, "normalize": normalize}
+                      "reward_scale": reward_scale, "normalize": normalize,
+                      "alpha_first": alpha_first}
         self.steps = 0
         self.untried = _Untried(space)
+
+    def _order(self) -> list[int]:
+        """The slots in the order the controller decides them (alpha first by default)."""
+        n_layers = len(self.slots) - 1
+        layers = list(range(n_layers))
+        return [n_layers, *layers] if self.alpha_first else [*layers, n_layers]
 
     def _run(self, decisions: list[int] | None = None):
         """One pass of the controller: samples an architecture among the untried ones
@@ -132,10 +148,11 @@ class RLController(nn.Module):
         h = c = torch.zeros(1, units)
         x = self.start
         chosen, logp, entropy = [], torch.zeros(()), torch.zeros(())
-        order = list(range(len(self.slots) - 1))
-        k = 0
-        while True:
-            slot = order[k] if k < len(order) else len(self.slots) - 1
+        alpha_slot = len(self.slots) - 1
+        layers_done = False
+        for slot in self._order():
+            if slot != alpha_slot and layers_done:
+                continue
             h, c = self.cell(x, (h, c))
             logits = self.heads[slot](h)[0]
             dist = torch.distributions.Categorical(logits=logits)
@@ -149,11 +166,8 @@ class RLController(nn.Module):
             entropy = entropy + dist.entropy()
             chosen.append((slot, a))
             x = self.embeddings[slot](torch.tensor([a]))
-            if slot == len(self.slots) - 1:
-                break
-            k += 1
-            if self.slots[slot][1][a] == 0:
-                k = len(order)
+            if slot != alpha_slot and self.slots[slot][1][a] == 0:
+                layers_done = True  # a width of 0 ends the network
         indices = [0] * len(self.slots)
         for slot, a in chosen:
             indices[slot] = a
