@@ -84,7 +84,7 @@ def main() -> None:
     parser.add_argument("--confirm-seeds", type=int, default=60)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    torch.set_num_threads(1)  # the controller's tensors are tiny: threads only add overhead
+    torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     tuning = {p.stem: json.loads(p.read_text()) for p in args.tuning}
     rows = []
     for values in itertools.product(*GRID.values()):

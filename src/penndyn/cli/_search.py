@@ -182,7 +182,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     table = json.loads(Path(path).read_text())
     import torch  # noqa: PLC0415
 
-    torch.set_num_threads(1)  # the controller's tensors are tiny: threads only add overhead
+    torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
                              tolerance=args.tolerance)
     print(f"table: {result['architectures']} architectures, {result['feasible']} within "
