@@ -104,17 +104,22 @@ def test_rl_controller_learns_the_best_architecture():
     assert np.mean(p_best) > 0.5, p_best
 
 
-def _alpha_marginal(rl, space, alpha):
-    """The policy's probability of ``alpha``, summed over every architecture with it."""
+def _marginal(rl, space, keep):
+    """The policy's probability of the architectures for which ``keep`` holds."""
     with torch.no_grad():
         return sum(float(rl._run(space.encode(a))[1].exp())
-                   for a in space.architectures() if a.alpha == alpha)
+                   for a in space.architectures() if keep(a))
+
+
+def _alpha_marginal(rl, space, alpha):
+    return _marginal(rl, space, lambda a: a.alpha == alpha)
 
 
 @pytest.mark.parametrize("alpha_first", [True, False])
 def test_rl_controller_decides_alpha_first_or_last(alpha_first):
-    """The policy is a distribution over architectures either way (it sums to 1); with
-    alpha first, alpha's probability is one softmax that does not depend on the widths."""
+    """The policy is a distribution over architectures either way (it sums to 1), and the
+    decision taken first (alpha, or the first layer) has the first head's softmax, from
+    the start token alone, as its marginal."""
     space = SearchSpace(widths=(0, 8, 16), max_layers=2, alphas=(1.0, 10.0, 100.0))
     rl = RLController(space, seed=0, alpha_first=alpha_first)
     total = sum(_alpha_marginal(rl, space, a) for a in space.alphas)
@@ -122,14 +127,15 @@ def test_rl_controller_decides_alpha_first_or_last(alpha_first):
     assert rl.settings()["alpha_first"] is alpha_first
     indices, _, _ = rl._run()
     assert space.decode(indices) in set(space.architectures())
+    first_slot = len(rl.slots) - 1 if alpha_first else 0
     with torch.no_grad():
-        x = rl.cell(rl.start)[0]
-        first = torch.softmax(rl.heads[len(rl.slots) - 1 if alpha_first else 0](x)[0], 0)
-    marginal = [_alpha_marginal(rl, space, a) for a in space.alphas]
-    if alpha_first:  # the first head is alpha's, and its softmax is the marginal
-        assert marginal == pytest.approx(first.tolist(), abs=1e-5)
-    else:  # the first head is the first layer's
-        assert len(first) == 2
+        first = torch.softmax(rl.heads[first_slot](rl.cell(rl.start)[0])[0], 0).tolist()
+    if alpha_first:
+        marginal = [_alpha_marginal(rl, space, a) for a in space.alphas]
+    else:
+        marginal = [_marginal(rl, space, lambda a, w=w: a.hidden[0] == w)
+                    for w in rl.slots[0][1]]
+    assert marginal == pytest.approx(first, abs=1e-5)
 
 
 def test_rl_controller_learns_alpha_within_a_few_dozen_trials():
