@@ -30,8 +30,9 @@ import torch
 from penndyn.nas import Architecture, SearchSpace, _searchers, compare_methods
 from penndyn.nas._searchers import RLController
 
-GRID = {"alpha_first": (True, False), "learning_rate": (0.01, 0.02, 0.05),
-        "entropy_weight": (0.03, 0.1), "baseline_decay": (0.8, 0.95)}
+GRID = {"alpha_first": (True,), "learning_rate": (0.05,),
+        "entropy_weight": (0.03, 0.1), "baseline_decay": (0.8, 0.95),
+        "incumbent_weight": (0.0, 3.0, 10.0, 30.0)}
 
 
 def with_settings(settings: dict):
@@ -82,13 +83,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--confirm", type=int, default=4)
     parser.add_argument("--confirm-seeds", type=int, default=60)
+    parser.add_argument("--grid", type=json.loads, default=GRID, metavar="JSON",
+                        help="the settings to try, {name: [values]} (default: GRID)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     tuning = {p.stem: json.loads(p.read_text()) for p in args.tuning}
     rows = []
-    for values in itertools.product(*GRID.values()):
-        settings = dict(zip(GRID, values, strict=True))
+    for values in itertools.product(*args.grid.values()):
+        settings = dict(zip(args.grid, values, strict=True))
         r = score(tuning, settings, args.seeds)
         rows.append({"settings": settings, **r})
         print(settings, {k: round(v, 2) for k, v in r["ratios"].items()},
@@ -108,7 +111,7 @@ def main() -> None:
               f"{row['geomean']:.2f}), learns p = {row['learns']:.2f}", flush=True)
     best = max(confirmed, key=lambda r: (r["geomean"], r["min"]))
     print("picked:", best["settings"], f"geomean {best['geomean']:.2f} on other seeds")
-    out = {"tuning_tables": [str(p) for p in args.tuning], "grid": GRID, "seeds": args.seeds,
+    out = {"tuning_tables": [str(p) for p in args.tuning], "grid": args.grid, "seeds": args.seeds,
            "rows": rows, "confirmed": confirmed, "best": best, "evaluation": {}}
     _searchers.METHODS["rl"] = with_settings(best["settings"])
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -46,6 +47,11 @@ def fake_child(data_path, arch, dof, friction_hidden, budget, seed, folder):
 
 def always_crash(data_path, arch, dof, friction_hidden, budget, seed, folder):
     os._exit(9)
+
+
+def split_child(data_path, arch, dof, friction_hidden, budget, seed, folder):
+    """A child whose error reports the split seed (integer part) and its own seed."""
+    return {"error_percent": 1.0 + budget["split_seed"] + 1e-3 * seed, "seconds": 0.0}
 
 
 def test_space_encodes_and_rejects_bad_spaces():
@@ -154,6 +160,30 @@ def test_rl_controller_learns_alpha_within_a_few_dozen_trials():
     assert np.mean(p) > 0.6, p
 
 
+def test_rl_controller_incumbent_term_pulls_the_widths_not_alpha():
+    """The incumbent term raises the probability of the best architecture's widths given
+    its alpha, and leaves alpha's head to REINFORCE: on a first observation (advantage
+    0) the alpha head's update is the same with and without it."""
+    space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
+    plain = RLController(space, seed=3, incumbent_weight=0.0)
+    pulled = RLController(space, seed=3, incumbent_weight=10.0)
+    first = plain.propose()
+    assert pulled.propose() == first
+    for rl in (plain, pulled):
+        rl.observe(first, 80.0)
+    alpha_slot = len(space.slots()) - 1
+    for a, b in zip(plain.heads[alpha_slot].parameters(),
+                    pulled.heads[alpha_slot].parameters(), strict=True):
+        assert torch.equal(a, b)
+    for rl in (plain, pulled):
+        rl.observe(Architecture((8,), first.alpha), 20.0)  # worse: not the incumbent
+    assert pulled.incumbent[1] == space.encode(first)
+    code = space.encode(first)
+    with torch.no_grad():
+        p_plain, p_pulled = (float(rl._run(code, True)[1].exp()) for rl in (plain, pulled))
+    assert p_pulled > 1.5 * p_plain, (p_plain, p_pulled)
+
+
 @pytest.mark.parametrize("method", ["rl", "random", "tpe"])
 def test_searchers_do_not_repeat_before_the_space_is_exhausted(method):
     space = SearchSpace(widths=(0, 8, 16, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
@@ -193,6 +223,18 @@ def test_search_journal_counts_and_caches(search_data, tmp_path):
     with pytest.raises(SearchError, match="--resume"):
         search(search_data, tmp_path / "s", constraint=c, space=SMALL_SPACE, method="random",
                trials=30, child_fn=fake_child)
+
+
+def test_every_child_of_a_search_is_validated_on_the_same_split(search_data, tmp_path):
+    """The children's initial weights differ (seed + trial) but their data split is the
+    search's (seed): errors on different splits would rank the splits' luck."""
+    c = Constraint("stm32f4", 3, 5e-3)
+    search(search_data, tmp_path / "s", constraint=c, space=SMALL_SPACE, method="random",
+           trials=6, seed=4, child_fn=split_child)
+    errors = [t["error_percent"] for t in read_journal(tmp_path / "s")]
+    assert len(errors) == 6
+    assert [round(e) for e in errors] == [5] * 6  # 1 + split seed 4
+    assert len({round(1e3 * (e - 5)) for e in errors}) == 6  # seeds 4 + trial: distinct
 
 
 def test_resume_refuses_another_searcher_version(search_data, tmp_path):
@@ -299,16 +341,34 @@ def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
         build_table(out, child_fn=fake_child, **kw)
 
 
-def test_compare_on_a_synthetic_table():
+def test_compare_on_a_synthetic_table(tmp_path, capsys):
     space = SearchSpace(widths=(0, 8, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
     entries = [{**a.to_dict(), "error_percent": 1 + abs(sum(a.hidden) - 40) / 8
                 + abs(np.log10(a.alpha) - 1), "latency_ms": 0.1 * sum(a.hidden)}
                for a in space.architectures()]
     table = {"space": {"widths": [0, 8, 32], "max_layers": 2, "alphas": [1.0, 10.0, 100.0]},
-             "deadline_ms": 5.0, "entries": entries}
+             "deadline_ms": 5.0, "target": "stm32f4", "entries": entries}
     result = compare_methods(table, ("rl", "random"), seeds=5)
     for r in result["methods"].values():
         assert r["unsolved"] == 0 and 1 <= r["median"] <= result["max_trials"]
+    assert result["random_over_rl"] == (result["methods"]["random"]["median"]
+                                        / result["methods"]["rl"]["median"])
+    # without random search, the CLI's verdict rests on random search's exact median
+    path = tmp_path / "table.json"
+    path.write_text(json.dumps(table))
+    assert main(["nas-bench", "compare", "--table", str(path), "--seeds", "3",
+                 "--methods", "rl", "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert saved["random_over_rl"] is None and "nan" not in out
+    exact = saved["random_exact_median"] / saved["methods"]["rl"]["median"]
+    assert f"exact random median / rl: {exact:.2f}" in out
+
+
+def test_bench_build_cli_rejects_a_space_without_widths(tmp_path, capsys):
+    assert main(["nas-bench", "build", "--widths", "0", "--out",
+                 str(tmp_path / "t.json")]) == 2
+    assert "no layer width" in capsys.readouterr().err and not list(tmp_path.iterdir())
 
 
 def test_search_cli_bad_input(capsys, search_data, tmp_path):

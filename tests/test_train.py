@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from penndyn import sim, train
+from penndyn import robots, sim, train
 from penndyn.errors import DataError, PenndynError
 from penndyn.models import ModelConfig, ModelConfigError, predict
 from penndyn.train import _train as train_impl
@@ -143,3 +143,14 @@ def test_refinement_trains_all_networks_after_the_two_steps(small_data, tmp_path
         two.model.gravity_net.state_dict().values(),
         three.model.gravity_net.state_dict().values(), strict=True)]
     assert any(changed)  # g is no longer frozen in the third step
+
+
+def test_split_seed_draws_the_split_apart_from_the_weights_seed():
+    data = sim.simulate(robots.load("robot-b"), sim.random_trajectories(
+        robots.load("robot-b"), 6, 1.0, "mixed", 0), 1.0, 50.0, seed=0)
+    by_split_seed = train.split_for_training(data, train.TrainConfig(seed=1, split_seed=2))
+    by_seed = train.split_for_training(data, train.TrainConfig(seed=2))
+    other = train.split_for_training(data, train.TrainConfig(seed=1))
+    ids = [[sorted(set(part.trajectory_ids.tolist())) for part in parts]
+           for parts in (by_split_seed, by_seed, other)]
+    assert ids[0] == ids[1] and ids[0] != ids[2]

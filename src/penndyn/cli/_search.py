@@ -46,6 +46,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--repeats", type=int, default=3, help="trainings per architecture "
                    "(child seeds); the table keeps their mean error")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--widths", default="0,8,32,128", help="layer widths of the table's "
+                   "space (0 ends the network; the search space's are 0,8,16,32,64,128)")
+    p.add_argument("--max-layers", type=int, default=3)
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
     p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
@@ -159,11 +162,12 @@ def _plot_search(trials: list[dict], path: Path, deadline_ms: float) -> None:
 
 
 def cmd_bench_build(args: argparse.Namespace) -> int:
-    from penndyn.nas import DEFAULT_TABLE, build_table  # noqa: PLC0415
+    from penndyn.nas import DEFAULT_TABLE, SearchSpace, build_table  # noqa: PLC0415
 
     out = args.out or DEFAULT_TABLE
+    space = SearchSpace(_numbers(args.widths, int, "widths"), args.max_layers)
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
-                        repeats=args.repeats,
+                        repeats=args.repeats, space=space,
                         progress=lambda i, n, e: print(
                             f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
                             f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))
@@ -201,10 +205,11 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     exact = result["random_exact_median"]
     print(f"  random search's exact median (no sampling noise): {exact}")
     ratio = result["random_over_rl"]
-    if ratio is not None:
+    if "rl" in result["methods"]:
         exact_ratio = exact / result["methods"]["rl"]["median"]
-        verdict = "met" if min(ratio, exact_ratio) >= 3 else "MISSED"
-        print(f"random / rl median trials: {ratio:.2f}; exact random median / rl: "
-              f"{exact_ratio:.2f} (the paper's claim, >= 3 by both: {verdict})")
+        sampled = "" if ratio is None else f"random / rl median trials: {ratio:.2f}; "
+        verdict = "met" if min(exact_ratio, ratio or exact_ratio) >= 3 else "MISSED"
+        print(f"{sampled}exact random median / rl: {exact_ratio:.2f} (the paper's claim, "
+              f">= 3{'' if ratio is None else ' by both'}: {verdict})")
     write_json(args.json, result)
     return 0

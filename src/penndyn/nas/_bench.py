@@ -1,10 +1,11 @@
 """A tabular benchmark: every architecture of a small space trained once, so that search
 methods can be compared over many seeds in seconds (NAS-Bench style).
 
-The space: up to 3 hidden layers of {8, 32, 128} and the paper's 7 alphas: all
+The default space: up to 3 hidden layers of {8, 32, 128} and the paper's 7 alphas: all
 39 x 7 = 273 architectures are trained (not a sample), each ``repeats`` times with the
 same short child budget on one robot's data; latencies come from the target's fitted
-latency model.
+latency model. Any other space can be built (``space``; ``bench_robot-f-paper.json``
+has the paper's widths up to 3 layers, 1085 architectures).
 """
 
 from __future__ import annotations
@@ -159,5 +160,5 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
             "at_goal": n_goal, "max_trials": max_trials, "seeds": seeds,
             "seed_offset": seed_offset, "methods": results,
             "random_exact_median": random_search_median(len(table["entries"]), n_goal),
-            "random_over_rl": results.get("random", {}).get("median", np.nan)
-            / results.get("rl", {}).get("median", np.nan) if "rl" in results else None}
+            "random_over_rl": results["random"]["median"] / results["rl"]["median"]
+            if "rl" in results and "random" in results else None}

@@ -44,7 +44,8 @@ def _worker_init() -> None:
 
 def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int],
                 budget: dict, seed: int, folder: str) -> dict:
-    """Train one child (in a worker); returns its validation error (%)."""
+    """Train one child (in a worker); returns its validation error (%). ``seed`` draws
+    the initial weights, and the data split too unless ``budget`` has a ``split_seed``."""
     from penndyn.data import Dataset  # noqa: PLC0415
     from penndyn.train import TrainConfig, train  # noqa: PLC0415
 
@@ -54,7 +55,8 @@ def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int]
     a = Architecture.from_dict(arch)
     tc = TrainConfig(epochs=budget["epochs"], batch_size=budget["batch_size"],
                      learning_rate=budget["learning_rate"], patience=budget["patience"],
-                     seed=seed, threads=1, checkpoint_every=10**6)
+                     seed=seed, split_seed=budget.get("split_seed"), threads=1,
+                     checkpoint_every=10**6)
     start = time.time()
     result = train(data, a.config(dof, tuple(friction_hidden)), tc, out=folder, alpha=None)
     return {"error_percent": float(result.metrics["validation_error_percent"]),
@@ -223,7 +225,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
                 "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
-                "trials": trials, "searcher": searcher.settings()}
+                "trials": trials, "searcher": searcher.settings(),
+                "child_split_seed": seed}
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "
@@ -310,8 +313,12 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
             record(trial_id, arch, "ok", err, latency, value["seconds"])
 
     in_flight = [0]
+    # every child of a search is validated on the same split (the search's seed); its
+    # initial weights come from seed + trial. With a split per trial, the search would
+    # reward the luck of the split: before this, the three searches of fig8 all found
+    # their best at trial 16, whose split was an easy one.
     child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
-                  asdict(budget), seed)
+                  {**asdict(budget), "split_seed": seed}, seed)
     if ray_address is not None:
         from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
 

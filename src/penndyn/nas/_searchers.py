@@ -13,6 +13,7 @@ candidates, so a converged TPE can still repeat; such a proposal is a cached tri
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -23,8 +24,10 @@ from penndyn.nas._space import Architecture, SearchSpace
 
 # Increased when a searcher's algorithm changes, so that a search journaled by another
 # version is not resumed as if it were the same (2: no repeats before exhaustion;
-# 3: the controller decides alpha first).
-SEARCHER_VERSION = 3
+# 3: the controller decides alpha first; 4: it is pulled towards its incumbent).
+SEARCHER_VERSION = 4
+# The controller's default incumbent weight (benchmarks/nas_tune.py; docs/nas.md).
+INCUMBENT_WEIGHT = 30.0
 
 
 class _Untried:
@@ -104,14 +107,24 @@ class RLController(nn.Module):
     The advantage is the reward minus the moving-average baseline (taken before this
     reward updates it); with ``normalize`` it is also divided by a moving standard
     deviation of the rewards, so that the step size does not depend on the reward's
-    scale (eq. 15's rewards span hundreds)."""
+    scale (eq. 15's rewards span hundreds).
+
+    ``incumbent_weight`` adds ``-weight * log p(widths of the best architecture so far
+    | its alpha)`` to each step's loss (priority-queue training, Abolafia et al. 2018,
+    with a queue of one): the width decisions are pulled towards the incumbent's, and
+    since the controller samples only untried architectures, it proposes the
+    incumbent's untried neighbours more often. Alpha is left to REINFORCE alone: pulled
+    towards the incumbent's alpha too, the controller commits to the first good alpha it
+    meets, and about half the runs stay there for tens of trials when a second alpha is
+    nearly as good (docs/nas.md). 0 gives plain REINFORCE."""
 
     name = "rl"
 
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
                  learning_rate: float = 0.05, baseline_decay: float = 0.8,
                  entropy_weight: float = 0.03, reward_scale: float = 0.01,
-                 normalize: bool = False, alpha_first: bool = True):
+                 normalize: bool = False, alpha_first: bool = True,
+                 incumbent_weight: float = INCUMBENT_WEIGHT):
         super().__init__()
         self.space = space
         self.slots = space.slots()
@@ -130,7 +143,9 @@ class RLController(nn.Module):
         self.hyper = {"units": units, "learning_rate": learning_rate,
                       "baseline_decay": baseline_decay, "entropy_weight": entropy_weight,
                       "reward_scale": reward_scale, "normalize": normalize,
-                      "alpha_first": alpha_first}
+                      "alpha_first": alpha_first, "incumbent_weight": incumbent_weight}
+        self.incumbent_weight = incumbent_weight
+        self.incumbent: tuple[float, list[int]] | None = None  # (scaled reward, decisions)
         self.steps = 0
         self.untried = _Untried(space)
 
@@ -140,10 +155,11 @@ class RLController(nn.Module):
         layers = list(range(n_layers))
         return [n_layers, *layers] if self.alpha_first else [*layers, n_layers]
 
-    def _run(self, decisions: list[int] | None = None):
+    def _run(self, decisions: list[int] | None = None, widths_only: bool = False):
         """One pass of the controller: samples an architecture among the untried ones
         (``decisions`` None) or scores ``decisions``. Returns the decision indices, their
-        log-probability under the policy, and the policy's entropy."""
+        log-probability under the policy (``widths_only``: of the width decisions alone,
+        given alpha), and the policy's entropy."""
         units = self.start.shape[1]
         h = c = torch.zeros(1, units)
         x = self.start
@@ -162,7 +178,8 @@ class RLController(nn.Module):
                 a = int(torch.multinomial(probs, 1, generator=self.generator))
             else:
                 a = decisions[slot]
-            logp = logp + dist.log_prob(torch.tensor(a))
+            if not (widths_only and slot == alpha_slot):
+                logp = logp + dist.log_prob(torch.tensor(a))
             entropy = entropy + dist.entropy()
             chosen.append((slot, a))
             x = self.embeddings[slot](torch.tensor([a]))
@@ -195,8 +212,13 @@ class RLController(nn.Module):
                 self.decay * self.variance + (1 - self.decay) * square)
             advantage /= math.sqrt(self.variance) + 1e-12
         self.baseline = self.decay * self.baseline + (1 - self.decay) * r
-        _, logp, entropy = self._run(self.space.encode(arch))
+        code = self.space.encode(arch)
+        if self.incumbent is None or r > self.incumbent[0]:
+            self.incumbent = (r, code)
+        _, logp, entropy = self._run(code)
         loss = -advantage * logp - self.entropy_weight * entropy
+        if self.incumbent_weight:
+            loss = loss - self.incumbent_weight * self._run(self.incumbent[1], True)[1]
         self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.step()
@@ -218,7 +240,7 @@ class RLController(nn.Module):
         tensors["untried"] = torch.from_numpy(self.untried.open.astype(np.uint8))
         baseline = None if self.baseline is None else float(self.baseline)
         meta = {"baseline": repr(baseline), "variance": repr(float(self.variance)),
-                "steps": str(self.steps)}
+                "steps": str(self.steps), "incumbent": json.dumps(self.incumbent)}
         return tensors, meta
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], meta: dict[str, str]
@@ -236,6 +258,8 @@ class RLController(nn.Module):
         baseline = meta["baseline"]
         self.baseline = None if baseline == "None" else float(baseline)
         self.variance, self.steps = float(meta["variance"]), int(meta["steps"])
+        incumbent = json.loads(meta.get("incumbent", "null"))
+        self.incumbent = None if incumbent is None else (incumbent[0], list(incumbent[1]))
 
 
 class TPESearch:

@@ -61,6 +61,7 @@ class TrainConfig:
     min_static: int = 100
     split: tuple[float, float, float] = (0.7, 0.15, 0.15)
     seed: int = 0
+    split_seed: int | None = None  # the train/validation/test split's seed; None: seed
     threads: int = 2
     checkpoint_every: int = 10
     compile: bool = False
@@ -117,7 +118,11 @@ def split_for_training(data: Dataset, config: TrainConfig) -> tuple[Dataset, Dat
         if span <= 0:
             raise DataError("data set too short to split")
         data = data.segment(span / 10 * 1.0000001)
-    return data.split(config.split, seed=config.seed)
+    return data.split(config.split, seed=_split_seed(config))
+
+
+def _split_seed(config: TrainConfig) -> int:
+    return config.seed if config.split_seed is None else config.split_seed
 
 
 def train(
@@ -248,7 +253,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         folder.save_model(model, out_dir, {
             "train": _train_dict(config),
             "data": {"samples": len(data), "dof": data.dof,
-                     "robot": data.metadata.get("robot"), "split_seed": config.seed},
+                     "robot": data.metadata.get("robot"), "split_seed": _split_seed(config)},
         })
         folder.write_json(out_dir / folder.METRICS, metrics)
         for name in folder.RUN_FILES:
