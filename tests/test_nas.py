@@ -280,6 +280,29 @@ def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkey
     assert [t["status"] for t in r.trials] == ["failed"] * 3
 
 
+def test_a_pool_broken_between_trials_is_rebuilt(search_data, tmp_path, monkeypatch):
+    """A worker can die after the last wait and before the next submit: the submit then
+    raises BrokenProcessPool, and the search rebuilds the pool and goes on."""
+    from penndyn.nas import _run  # noqa: PLC0415
+
+    calls = []
+
+    class FlakyPool(_run.ProcessPoolExecutor):
+        def submit(self, *args, **kwargs):
+            calls.append(1)
+            if len(calls) == 5:
+                raise BrokenProcessPool("a worker died")
+            return super().submit(*args, **kwargs)
+
+    monkeypatch.setattr(_run, "ProcessPoolExecutor", FlakyPool)
+    c = Constraint("stm32f4", 3, 5e-3)
+    search(search_data, tmp_path / "a", constraint=c, space=SMALL_SPACE, method="random",
+           trials=8, workers=2, child_fn=fake_child)
+    journal = read_journal(tmp_path / "a")
+    assert len(journal) == 8 and all(t["status"] == "ok" for t in journal)
+    assert len(calls) > 8  # the refused trial was submitted again
+
+
 def test_search_resumes_after_a_kill(search_data, tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "30",

@@ -7,7 +7,7 @@ import math
 import os
 import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
@@ -152,8 +152,12 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
     pending: dict[Any, tuple[int, Architecture, float, int]] = {}
 
     def submit(trial_id, arch, latency, attempt):
-        fut = pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden, budget,
-                          seed + trial_id, str(children / f"{trial_id:05d}"))
+        try:
+            fut = pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden,
+                              budget, seed + trial_id, str(children / f"{trial_id:05d}"))
+        except BrokenProcessPool as exc:  # a worker died since the last wait: the pool
+            fut = Future()  # is rebuilt below, and this trial handled as one that ran
+            fut.set_exception(exc)
         pending[fut] = (trial_id, arch, latency, attempt)
         in_flight[0] = len(pending)
 
