@@ -364,6 +364,33 @@ def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
         build_table(out, child_fn=fake_child, **kw)
 
 
+def test_a_table_build_skips_the_deadline_and_reuses_a_smaller_table(tmp_path):
+    kw = dict(robot="robot-a", workers=1, repeats=1, deadline_ms=0.115, child_fn=fake_child)
+    small = SearchSpace(widths=(0, 8), max_layers=2, alphas=(1.0, 10.0))
+    first = build_table(tmp_path / "small.json", space=small, **kw)
+    assert all(e["trained"] for e in first["entries"])  # 8 and 8x8: within 0.115 ms
+    for e in first["entries"]:
+        e["error_runs"] = [42.0]  # so that a retrained run would show
+    seen = []
+    big = build_table(tmp_path / "big.json", space=SMALL_SPACE, reuse=first,
+                      progress=lambda i, n, e: seen.append(tuple(e["hidden"])), **kw)
+    assert seen == [(16,), (16,)]  # only the new architectures within the deadline
+    assert big["reused_runs"] == 4
+    by_arch = {tuple(e["hidden"]): e for e in big["entries"] if e["alpha"] == 1.0}
+    assert by_arch[(8,)]["error_runs"] == [42.0] and by_arch[(8, 8)]["error_percent"] == 42.0
+    for hidden in ((8, 16), (16, 8), (16, 16)):
+        e = by_arch[hidden]
+        assert e["latency_ms"] > 0.115 and not e["trained"] and e["error_percent"] is None
+    result = compare_methods(big, ("random",), seeds=3)
+    assert result["feasible"] == 6 and result["best_error_percent"] == 2.0  # 16, alpha 10
+    with pytest.raises(SearchError, match="seed"):
+        build_table(tmp_path / "other.json", space=SMALL_SPACE, reuse=first,
+                    **{**kw, "seed": 1})
+    every = build_table(tmp_path / "every.json", space=SMALL_SPACE, train_over_deadline=True,
+                        **kw)
+    assert all(e["trained"] and e["error_percent"] > 0 for e in every["entries"])
+
+
 def test_compare_on_a_synthetic_table(tmp_path, capsys):
     space = SearchSpace(widths=(0, 8, 32), max_layers=2, alphas=(1.0, 10.0, 100.0))
     entries = [{**a.to_dict(), "error_percent": 1 + abs(sum(a.hidden) - 40) / 8
@@ -386,12 +413,20 @@ def test_compare_on_a_synthetic_table(tmp_path, capsys):
     assert saved["random_over_rl"] is None and "nan" not in out
     exact = saved["random_exact_median"] / saved["methods"]["rl"]["median"]
     assert f"exact random median / rl: {exact:.2f}" in out
+    for bad, says in ((["--seeds", "0"], "seeds must be"),
+                      (["--max-trials", "0"], "max_trials must be"),
+                      (["--tolerance", "-0.1"], "tolerance must be")):
+        assert main(["nas-bench", "compare", "--table", str(path), *bad]) == 2
+        assert says in capsys.readouterr().err
 
 
 def test_bench_build_cli_rejects_a_space_without_widths(tmp_path, capsys):
     assert main(["nas-bench", "build", "--widths", "0", "--out",
                  str(tmp_path / "t.json")]) == 2
     assert "no layer width" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    assert main(["nas-bench", "build", "--reuse", str(tmp_path / "missing.json"), "--out",
+                 str(tmp_path / "t.json")]) == 2
+    assert "not a readable table" in capsys.readouterr().err and not list(tmp_path.iterdir())
 
 
 def test_search_cli_bad_input(capsys, search_data, tmp_path):

@@ -49,12 +49,19 @@ def add_parsers(sub) -> None:
     p.add_argument("--widths", default="0,8,32,128", help="layer widths of the table's "
                    "space (0 ends the network; the search space's are 0,8,16,32,64,128)")
     p.add_argument("--max-layers", type=int, default=3)
+    p.add_argument("--reuse", type=Path, metavar="TABLE", help="take the runs of this table "
+                   "(same robot, seed, repeats and child budget; a smaller space) instead "
+                   "of training them again")
+    p.add_argument("--train-over-deadline", action="store_true", help="train the "
+                   "architectures over the deadline too (a search never does)")
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
     p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
     p.add_argument("--seeds", type=int, default=30)
     p.add_argument("--tolerance", type=float, default=0.05, help="relative, to the best error")
     p.add_argument("--methods", default="rl,random,tpe")
+    p.add_argument("--max-trials", type=int, help="a run not at the goal after this many "
+                   "trials counts as unsolved (default: 3 x the table's architectures)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_bench_compare)
 
@@ -166,13 +173,23 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
 
     out = args.out or DEFAULT_TABLE
     space = SearchSpace(_numbers(args.widths, int, "widths"), args.max_layers)
+    reuse = None
+    if args.reuse is not None:
+        try:
+            reuse = json.loads(Path(args.reuse).read_text())
+        except (OSError, ValueError) as err:
+            raise PenndynError(f"--reuse {args.reuse}: not a readable table ({err})") from None
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
-                        repeats=args.repeats, space=space,
+                        repeats=args.repeats, space=space, reuse=reuse,
+                        train_over_deadline=args.train_over_deadline,
                         progress=lambda i, n, e: print(
                             f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
                             f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))
-    print(f"\n{len(table['entries'])} architectures trained {args.repeats} times in "
-          f"{table['seconds']:.0f} s; "
+    entries = table["entries"]
+    trained = sum(e["trained"] for e in entries)
+    print(f"\n{len(entries)} architectures, {trained} trained {args.repeats} times "
+          f"({len(entries) - trained} over the deadline not trained; "
+          f"{table['reused_runs']} runs reused) in {table['seconds']:.0f} s; "
           f"written to {out}")
     return 0
 
@@ -188,7 +205,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
-                             tolerance=args.tolerance)
+                             tolerance=args.tolerance, max_trials=args.max_trials)
     print(f"table: {result['architectures']} architectures, {result['feasible']} within "
           f"{table['deadline_ms']:g} ms on {table['target']}; best error "
           f"{result['best_error_percent']:.3f} %, goal <= {result['goal_error_percent']:.3f} % "

@@ -4,8 +4,13 @@ methods can be compared over many seeds in seconds (NAS-Bench style).
 The default space: up to 3 hidden layers of {8, 32, 128} and the paper's 7 alphas: all
 39 x 7 = 273 architectures are trained (not a sample), each ``repeats`` times with the
 same short child budget on one robot's data; latencies come from the target's fitted
-latency model. Any other space can be built (``space``; ``bench_robot-f-paper.json``
-has the paper's widths up to 3 layers, 1085 architectures).
+latency model. Any other space can be built (``space``): ``bench_robot-f-paper.json``
+has the paper's widths up to 3 layers (1085 architectures) and
+``bench_robot-f-paper4.json`` the paper's whole space, up to 4 layers (5460).
+
+Architectures over the deadline are not trained unless asked (``train_over_deadline``):
+a search never trains them, so their entries hold ``error_percent: null``. A larger
+space can reuse the runs of a table built with the same settings (``reuse``).
 """
 
 from __future__ import annotations
@@ -37,13 +42,18 @@ DEFAULT_TABLE = Path(__file__).with_name("bench_robot-friction.json")
 def build_table(out: str | Path, robot: str = "robot-friction", target: str = "stm32f4",
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
                 budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
-                progress=None, space: SearchSpace = BENCH_SPACE, child_fn=train_child) -> dict:
-    """Train every architecture of ``space`` ``repeats`` times (child seeds
-    ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
+                progress=None, space: SearchSpace = BENCH_SPACE, child_fn=train_child,
+                reuse: dict | None = None, train_over_deadline: bool = False) -> dict:
+    """Train every architecture of ``space`` within the deadline ``repeats`` times (child
+    seeds ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
 
     An entry's ``error_percent`` is the mean over the repeats (``error_runs`` holds each),
-    so that the table ranks architectures rather than lucky initialisations. Finished
-    runs go to a journal beside ``out``: a build killed midway resumes where it stopped.
+    so that the table ranks architectures rather than lucky initialisations; entries over
+    the deadline hold ``None`` (``trained: false``) unless ``train_over_deadline``.
+    Finished runs go to a journal beside ``out``: a build killed midway resumes where it
+    stopped. ``reuse``: a table built with the same robot, target, deadline, seed, child
+    budget, alphas and repeats (any widths and depth); its runs of architectures in
+    ``space`` are taken, not trained again (the runs are deterministic).
     """
     if repeats < 1 or workers < 1:
         raise SearchError("repeats and workers must be >= 1")
@@ -52,7 +62,8 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
     work.mkdir(parents=True, exist_ok=True)
     data_path = work / "data.npz"
     settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
-                "budget": asdict(budget), "space": asdict(space)}
+                "budget": asdict(budget), "space": asdict(space),
+                "train_over_deadline": train_over_deadline}
     settings = json.loads(json.dumps(settings))  # as it reads back
     settings_path = work / "settings.json"
     if settings_path.exists() and json.loads(settings_path.read_text()) != settings:
@@ -66,12 +77,20 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
     archs = space.architectures()
+    over = {a: constraint.latency(a) > deadline_ms / 1e3 for a in archs}
+    trained = [a for a in archs if train_over_deadline or not over[a]]
     journal = work / "runs.jsonl"
     done: dict[tuple[Architecture, int], dict] = {}
     for record in read_journal_file(journal):
         done[(Architecture.from_dict(record), record["repeat"])] = record
-    todo = [(a, k) for k in range(repeats) for a in archs if (a, k) not in done]
-    total = len(archs) * repeats
+    if reuse is not None:
+        for record in _reusable_runs(reuse, settings, repeats, set(trained)):
+            key = (Architecture.from_dict(record), record["repeat"])
+            if key not in done:
+                append_line(journal, record)
+                done[key] = record
+    todo = [(a, k) for k in range(repeats) for a in trained if (a, k) not in done]
+    total = len(trained) * repeats
     # wall time of a resumed build: the journaled runs' training time over the workers
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
@@ -90,18 +109,43 @@ def build_table(out: str | Path, robot: str = "robot-friction", target: str = "s
             if progress:
                 progress(len(done), total, record)
     entries = []
+    trained_set = set(trained)
     for a in archs:
-        runs = [done[(a, k)] for k in range(repeats)]
+        runs = [done[(a, k)] for k in range(repeats)] if a in trained_set else []
         errors = [run["error_percent"] for run in runs]
-        entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)),
+        entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)) if runs else None,
                         "error_runs": errors, "latency_ms": 1e3 * constraint.latency(a),
-                        "train_seconds": float(sum(run["train_seconds"] for run in runs))})
+                        "train_seconds": float(sum(run["train_seconds"] for run in runs)),
+                        "trained": bool(runs)})
     entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
-    table = {**settings, "int8": False, "repeats": repeats,
+    reused = sum(bool(run.get("reused")) for run in done.values())
+    table = {**settings, "int8": False, "repeats": repeats, "reused_runs": reused,
              "samples": samples, "seconds": time.time() - start, "entries": entries}
     atomic_write_text(out, json.dumps(table, indent=1) + "\n")
     shutil.rmtree(work, ignore_errors=True)
     return table
+
+
+def _reusable_runs(table: dict, settings: dict, repeats: int,
+                   wanted: set[Architecture]) -> list[dict]:
+    """The runs of ``table`` that a build with ``settings`` would make itself."""
+    keys = ("robot", "target", "deadline_ms", "seed", "budget")
+    differ = [k for k in keys if table.get(k) != settings[k]]
+    if table.get("space", {}).get("alphas") != settings["space"]["alphas"]:
+        differ.append("alphas")
+    if table.get("repeats", 1) != repeats:
+        differ.append("repeats")
+    if differ:
+        raise SearchError(f"cannot reuse a table built with other {', '.join(differ)}")
+    runs = []
+    for e in table["entries"]:
+        a = Architecture.from_dict(e)
+        if a not in wanted or not e.get("error_runs"):
+            continue
+        seconds = e["train_seconds"] / len(e["error_runs"])
+        runs += [{**a.to_dict(), "repeat": k, "error_percent": err, "train_seconds": seconds,
+                  "reused": True} for k, err in enumerate(e["error_runs"])]
+    return runs
 
 
 def _lookup(table: dict) -> dict[Architecture, dict]:
@@ -126,6 +170,13 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
     ``tolerance``, relative) over ``seeds`` runs (seeds ``seed_offset`` onwards): median
     and interquartile range. ``random_exact_median`` is random search's median without
     sampling noise (:func:`random_search_median`)."""
+    if seeds < 1:
+        raise SearchError(f"seeds must be >= 1, got {seeds}")
+    if not tolerance >= 0:
+        raise SearchError(f"tolerance must be >= 0 (relative to the best error), got "
+                          f"{tolerance}")
+    if max_trials is not None and max_trials < 1:
+        raise SearchError(f"max_trials must be >= 1, got {max_trials}")
     space = SearchSpace(**{k: tuple(v) if isinstance(v, list) else v
                            for k, v in table["space"].items()})
     lookup = _lookup(table)
