@@ -408,7 +408,9 @@ def test_compare_on_a_synthetic_table(tmp_path, capsys):
     path.write_text(json.dumps(table))
     assert main(["nas-bench", "compare", "--table", str(path), "--seeds", "3",
                  "--methods", "rl", "--json", str(tmp_path / "r.json")]) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "rl: 3/3 runs" in captured.err  # progress
     saved = json.loads((tmp_path / "r.json").read_text())
     assert saved["random_over_rl"] is None and "nan" not in out
     exact = saved["random_exact_median"] / saved["methods"]["rl"]["median"]

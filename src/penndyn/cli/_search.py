@@ -38,17 +38,18 @@ def add_parsers(sub) -> None:
 
     bench = sub.add_parser("nas-bench", help="the tabular search benchmark")
     bsub = bench.add_subparsers(title="nas-bench commands", metavar="COMMAND")
-    p = bsub.add_parser("build", help="train every architecture of the benchmark space once")
+    p = bsub.add_parser("build", help="train every architecture of a space within the "
+                        "deadline (default: the search space, as the shipped default table)")
     p.add_argument("--out", type=Path, help="table file (default: the one penndyn ships)")
-    p.add_argument("--robot", default="robot-friction", help="the robot whose data the "
+    p.add_argument("--robot", default="robot-f", help="the robot whose data the "
                    "children learn")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=3, help="trainings per architecture "
+    p.add_argument("--repeats", type=int, default=1, help="trainings per architecture "
                    "(child seeds); the table keeps their mean error")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--widths", default="0,8,32,128", help="layer widths of the table's "
-                   "space (0 ends the network; the search space's are 0,8,16,32,64,128)")
-    p.add_argument("--max-layers", type=int, default=3)
+    p.add_argument("--widths", default="0,8,16,32,64,128", help="layer widths of the "
+                   "table's space (0 ends the network; the reduced tables': 0,8,32,128)")
+    p.add_argument("--max-layers", type=int, default=4)
     p.add_argument("--reuse", type=Path, metavar="TABLE", help="take the runs of this table "
                    "(same robot, seed, repeats and child budget; a smaller space) instead "
                    "of training them again")
@@ -205,7 +206,11 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
-                             tolerance=args.tolerance, max_trials=args.max_trials)
+                             tolerance=args.tolerance, max_trials=args.max_trials,
+                             progress=lambda m, i, n, t: print(
+                                 f"\r{m}: {i}/{n} runs (last: {t} trials)  ", end="",
+                                 file=sys.stderr, flush=True))
+    print(file=sys.stderr)
     print(f"table: {result['architectures']} architectures, {result['feasible']} within "
           f"{table['deadline_ms']:g} ms on {table['target']}; best error "
           f"{result['best_error_percent']:.3f} %, goal <= {result['goal_error_percent']:.3f} % "

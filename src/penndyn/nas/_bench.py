@@ -1,12 +1,13 @@
-"""A tabular benchmark: every architecture of a small space trained once, so that search
+"""A tabular benchmark: every architecture of a space trained once, so that search
 methods can be compared over many seeds in seconds (NAS-Bench style).
 
-The default space: up to 3 hidden layers of {8, 32, 128} and the paper's 7 alphas: all
-39 x 7 = 273 architectures are trained (not a sample), each ``repeats`` times with the
-same short child budget on one robot's data; latencies come from the target's fitted
-latency model. Any other space can be built (``space``): ``bench_robot-f-paper.json``
-has the paper's widths up to 3 layers (1085 architectures) and
-``bench_robot-f-paper4.json`` the paper's whole space, up to 4 layers (5460).
+The default table, ``bench_robot-f-paper4.json``, is the search space itself: up to 4
+hidden layers of {8, 16, 32, 64, 128} and the paper's 7 alphas, 5460 architectures; the
+5222 within the deadline are trained once each (not a sample) with the same short child
+budget on one robot's data; latencies come from the target's fitted latency model.
+Any other space can be built (``space``): the reduced tables (up to 3 layers of
+{8, 32, 128}: 273 architectures, each trained 3 times) and ``bench_robot-f-paper.json``
+(the paper's widths up to 3 layers, 1085 architectures) ship too.
 
 Architectures over the deadline are not trained unless asked (``train_over_deadline``):
 a search never trains them, so their entries hold ``error_percent: null``. A larger
@@ -33,13 +34,15 @@ from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journa
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
-BENCH_SPACE = SearchSpace(widths=(0, 8, 32, 128), max_layers=3)
+BENCH_SPACE = SearchSpace()  # the search space: the paper's widths, depths and alphas
+REDUCED_SPACE = SearchSpace(widths=(0, 8, 32, 128), max_layers=3)
 BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
-BENCH_REPEATS = 3
-DEFAULT_TABLE = Path(__file__).with_name("bench_robot-friction.json")
+BENCH_REPEATS = 1
+BENCH_ROBOT = "robot-f"
+DEFAULT_TABLE = Path(__file__).with_name("bench_robot-f-paper4.json")
 
 
-def build_table(out: str | Path, robot: str = "robot-friction", target: str = "stm32f4",
+def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f4",
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
                 budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
                 progress=None, space: SearchSpace = BENCH_SPACE, child_fn=train_child,
@@ -165,11 +168,12 @@ def random_search_median(architectures: int, at_goal: int) -> int:
 
 def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 30,
                     tolerance: float = 0.05, max_trials: int | None = None,
-                    lam: float = 10.0, seed_offset: int = 0) -> dict:
+                    lam: float = 10.0, seed_offset: int = 0, progress=None) -> dict:
     """Trials each method needs to reach the table's best feasible error (within
     ``tolerance``, relative) over ``seeds`` runs (seeds ``seed_offset`` onwards): median
     and interquartile range. ``random_exact_median`` is random search's median without
-    sampling noise (:func:`random_search_median`)."""
+    sampling noise (:func:`random_search_median`). ``progress(method, done, seeds,
+    trials)`` is called after each run."""
     if seeds < 1:
         raise SearchError(f"seeds must be >= 1, got {seeds}")
     if not tolerance >= 0:
@@ -202,6 +206,8 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
                     needed = trial
                     break
             counts.append(needed)
+            if progress:
+                progress(method, len(counts), seeds, needed)
         c = np.array(counts, float)
         results[method] = {"median": float(np.median(c)), "q25": float(np.percentile(c, 25)),
                            "q75": float(np.percentile(c, 75)),
