@@ -35,7 +35,6 @@ from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 BENCH_SPACE = SearchSpace()  # the search space: the paper's widths, depths and alphas
-REDUCED_SPACE = SearchSpace(widths=(0, 8, 32, 128), max_layers=3)
 BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
 BENCH_REPEATS = 1
 BENCH_ROBOT = "robot-f"
