@@ -79,19 +79,20 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
     archs = space.architectures()
-    over = {a: constraint.latency(a) > deadline_ms / 1e3 for a in archs}
-    trained = [a for a in archs if train_over_deadline or not over[a]]
+    latency = {a: constraint.latency(a) for a in archs}
+    trained = {a for a in archs if train_over_deadline or latency[a] <= deadline_ms / 1e3}
     journal = work / "runs.jsonl"
     done: dict[tuple[Architecture, int], dict] = {}
     for record in read_journal_file(journal):
         done[(Architecture.from_dict(record), record["repeat"])] = record
     if reuse is not None:
-        for record in _reusable_runs(reuse, settings, repeats, set(trained)):
+        for record in _reusable_runs(reuse, settings, repeats, trained):
             key = (Architecture.from_dict(record), record["repeat"])
             if key not in done:
                 append_line(journal, record)
                 done[key] = record
-    todo = [(a, k) for k in range(repeats) for a in trained if (a, k) not in done]
+    todo = [(a, k) for k in range(repeats) for a in archs
+            if a in trained and (a, k) not in done]
     total = len(trained) * repeats
     # wall time of a resumed build: the journaled runs' training time over the workers
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
@@ -111,12 +112,11 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
             if progress:
                 progress(len(done), total, record)
     entries = []
-    trained_set = set(trained)
     for a in archs:
-        runs = [done[(a, k)] for k in range(repeats)] if a in trained_set else []
+        runs = [done[(a, k)] for k in range(repeats)] if a in trained else []
         errors = [run["error_percent"] for run in runs]
         entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)) if runs else None,
-                        "error_runs": errors, "latency_ms": 1e3 * constraint.latency(a),
+                        "error_runs": errors, "latency_ms": 1e3 * latency[a],
                         "train_seconds": float(sum(run["train_seconds"] for run in runs)),
                         "trained": bool(runs)})
     entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
