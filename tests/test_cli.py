@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -66,6 +67,9 @@ def test_run_writes_a_report(capsys, tmp_path):
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["training"]["kind"] == "tspenn"
     assert set(summary["evaluation"]["mae"]) == {"tau_m", "H_qdd", "c", "g", "f"}
+    per_joint = summary["evaluation"]["torque_error_percent_per_joint"]
+    assert len(per_joint) == 3 and summary["evaluation"]["worst_joint"] in (0, 1, 2)
+    assert "| joint | torque error % |" in report and "worst joint" in out
 
 
 def test_train_evaluate_control(capsys, tmp_path):
@@ -87,6 +91,7 @@ def test_train_evaluate_control(capsys, tmp_path):
     assert status == 2 and "already holds a trained model" in err
     status, out, _ = run(capsys, "evaluate", str(model), str(data))
     assert status == 0 and "torque error" in out and "MAE" in out
+    assert "per joint (%)" in out and "worst joint" in out
     status, out, _ = run(capsys, "control", str(model), "--robot", "robot-friction",
                          "--seconds", "2")
     assert status == 0 and "PD alone" in out
@@ -98,6 +103,21 @@ def test_train_evaluate_control(capsys, tmp_path):
     status, _, err = run(capsys, "train", str(data), "--model", "lnn", "--alpha", "big",
                          "--out", str(tmp_path / "x"))
     assert status == 2 and "--alpha takes" in err
+    status, _, err = run(capsys, "train", str(data), "--model", "lnn", "--alpha", "nan",
+                         "--out", str(tmp_path / "x"))
+    assert status == 2 and "--alpha must be finite" in err
+    # a joint that carries no torque: the per-joint scale cannot be chosen (one line, exit 2)
+    d = Dataset.load(data)
+    tau = d.tau_m.copy()
+    tau[:, 2] = 0.0
+    dead = tmp_path / "dead.npz"
+    dataclasses.replace(d, tau_m=tau).save(dead)
+    status, _, err = run(capsys, "train", str(dead), "--model", "penn", "--epochs", "1",
+                         "--out", str(tmp_path / "y"))
+    assert status == 2 and "joint(s) 2 is all zero" in err and len(err.strip().splitlines()) == 1
+    status, out, _ = run(capsys, "train", str(dead), "--model", "penn", "--epochs", "1",
+                         "--hidden", "8", "--alpha", "scalar", "--out", str(tmp_path / "y"))
+    assert status == 0 and "auto scalar" in out and "test error per joint" in out
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text("{not json")

@@ -36,6 +36,10 @@ CONFIGS = [
     ModelConfig("tspenn", 7, (24, 16), gravity_hidden=(16,), friction_hidden=(8, 8),
                 alpha=10.0),
     ModelConfig("penn", 5, (16, 16), friction_hidden=(8,), activation="softplus", alpha=2.0),
+    # per-joint scaling (k spans 1000x, as on the UR5) and input normalization
+    ModelConfig("tspenn", 4, (24, 16), gravity_hidden=(16,), friction_hidden=(8,), alpha=3.0,
+                joint_scale=(0.05, 0.3, 2.0, 33.0), q_mean=(0.1, -0.2, 0.0, 0.4),
+                q_std=(1.2, 1.5, 1.4, 1.3), qd_std=(1.5, 1.2, 2.0, 1.4), mass_input_std=0.6),
 ]
 
 
@@ -81,7 +85,8 @@ def test_fixed_point_requantization_is_within_one_step():
 
 
 # -- quantization accuracy ------------------------------------------------------------------
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
+                         + ("-scaled" if c.joint_scale else ""))
 def test_int8_torque_is_close_to_float(config):
     model, _ = random_model(config, seed=2)
     q, qd, qdd = states(config.dof, 2000)
@@ -105,7 +110,8 @@ def test_quantize_rejects_nonfinite_weights_and_bad_calibration():
 
 
 # -- host C -----------------------------------------------------------------------------------
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
+                         + ("-scaled" if c.joint_scale else ""))
 def test_float32_c_matches_float64_model(config):
     model, _ = random_model(config, seed=3)
     q, qd, qdd = states(config.dof, 200)
@@ -115,7 +121,8 @@ def test_float32_c_matches_float64_model(config):
     assert np.max(per_sample) < 1e-5, np.max(per_sample)
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}")
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
+                         + ("-scaled" if c.joint_scale else ""))
 def test_int8_c_is_bit_exact_with_numpy_reference(config):
     model, _ = random_model(config, seed=4)
     q, qd, qdd = states(config.dof, 1000, seed=5)

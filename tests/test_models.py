@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,14 @@ from penndyn.models import (
 )
 
 MAKERS = {"lnn": LNN, "penn": PENN, "tspenn": TSPENN}
+
+
+def scaling(dof):
+    """Per-joint scaling spanning 1000x and input normalization (what alpha="auto" picks)."""
+    k = np.geomspace(0.03, 30.0, dof) if dof > 1 else np.array([4.0])
+    return dict(joint_scale=tuple(k), q_mean=tuple(np.linspace(-0.3, 0.5, dof)),
+                q_std=tuple(np.linspace(0.4, 2.0, dof)), qd_std=tuple(np.linspace(2.0, 0.5, dof)),
+                mass_input_std=0.7)
 
 
 def autograd_torque(model, q, qd, qdd):
@@ -38,15 +48,20 @@ def autograd_torque(model, q, qd, qdd):
 @pytest.mark.parametrize("kind", list(MAKERS))
 @pytest.mark.parametrize("dof", [1, 3, 7])
 @pytest.mark.parametrize("activation", ["tanh", "softplus"])
-def test_torque_matches_float64_autograd(kind, dof, activation):
+@pytest.mark.parametrize("scaled", [False, True], ids=["alpha", "per-joint"])
+def test_torque_matches_float64_autograd(kind, dof, activation, scaled):
     torch.manual_seed(dof)
-    model = MAKERS[kind](dof, hidden=(32, 32), alpha=7.0, activation=activation).double()
+    extra = scaling(dof) if scaled else {}
+    model = MAKERS[kind](dof, hidden=(32, 32), alpha=7.0, activation=activation,
+                         **extra).double()
     gen = torch.Generator().manual_seed(1)
     q, qd, qdd = (torch.randn(12, dof, generator=gen, dtype=torch.float64) for _ in range(3))
     fast = model.torque(q, qd, qdd)
     ref = autograd_torque(model, q, qd, qdd) / 1.0
     rel = ((fast - ref).abs().max() / ref.abs().max()).item()
-    assert rel < 1e-10
+    # k spanning 1000x scales joints' terms by up to 1e6 against each other: float64
+    # round-off (1e-16) then shows at ~1e-10 of the largest torque
+    assert rel < (1e-9 if scaled else 1e-10)
     lat = model.latents(q, qd, qdd)
     total = lat["inertia"] + lat["coriolis"] + lat["gravity"] - lat["friction"]
     assert torch.allclose(total, fast, rtol=1e-12, atol=1e-14)
@@ -89,15 +104,48 @@ def test_alpha_scales_outputs_only():
 
 
 @pytest.mark.parametrize("kind", list(MAKERS))
-def test_numpy_snapshot_matches_torch(kind):
+@pytest.mark.parametrize("scaled", [False, True], ids=["alpha", "per-joint"])
+def test_numpy_snapshot_matches_torch(kind, scaled):
     torch.manual_seed(3)
-    model = MAKERS[kind](3, alpha=40.0)
+    model = MAKERS[kind](3, alpha=40.0, **(scaling(3) if scaled else {}))
     fast = NumpyTorque(model)
     rng = np.random.default_rng(0)
     x = [rng.normal(size=(9, 3)) for _ in range(3)]
     ref = model.double().torque(*(torch.tensor(v) for v in x)).detach().numpy()
     assert np.max(np.abs(fast(*x) - ref)) / np.abs(ref).max() < 1e-12
     assert np.allclose(fast(x[0][0], x[1][0], x[2][0]), ref[0], rtol=1e-12)
+
+
+def test_per_joint_scale_is_a_change_of_coordinates():
+    """With k, the model is the unscaled one in coordinates q' = q / k: tau = tau' / (alpha k),
+    H = H' / (alpha k k^T), g = g' / (alpha k), f = f' / (alpha k)."""
+    torch.manual_seed(5)
+    k = torch.tensor([0.25, 1.5, 8.0], dtype=torch.float64)  # exact in float32
+    scaled = TSPENN(3, hidden=(16,), alpha=3.0, joint_scale=tuple(k.tolist())).double()
+    plain = TSPENN(3, hidden=(16,), alpha=1.0).double()
+    plain.load_state_dict(scaled.state_dict())
+    x = [torch.randn(6, 3, dtype=torch.float64) for _ in range(3)]
+    v = [t / k for t in x]
+    assert torch.allclose(scaled.torque(*x), plain.torque(*v) / (3.0 * k), rtol=1e-12)
+    assert torch.allclose(scaled.mass_matrix(x[0]),
+                          plain.mass_matrix(v[0]) / (3.0 * k[:, None] * k[None, :]), rtol=1e-12)
+    assert torch.allclose(scaled.gravity(x[0]), plain.gravity(v[0]) / (3.0 * k), rtol=1e-12)
+    assert torch.allclose(scaled.friction(x[1]), plain.friction(v[1]) / (3.0 * k), rtol=1e-12)
+
+
+def test_per_joint_config_is_checked():
+    with pytest.raises(ModelConfigError, match="one value per joint"):
+        ModelConfig("penn", 3, joint_scale=(1.0, 2.0))
+    with pytest.raises(ModelConfigError, match="> 0"):
+        ModelConfig("penn", 2, joint_scale=(1.0, -2.0))
+    with pytest.raises(ModelConfigError, match="finite"):
+        ModelConfig("penn", 2, qd_std=(1.0, float("nan")))
+    with pytest.raises(ModelConfigError, match="go together"):
+        ModelConfig("penn", 2, q_mean=(0.0, 0.0))
+    with pytest.raises(ModelConfigError, match="list of numbers"):
+        ModelConfig("penn", 2, joint_scale="ab")
+    c = ModelConfig("tspenn", 2, **scaling(2))
+    assert ModelConfig.from_dict(json.loads(c.to_json())) == c
 
 
 def test_predict_returns_float64_latents():

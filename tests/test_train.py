@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -35,8 +36,12 @@ def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
     assert names == ["config.json", "metrics.json", "train_log.jsonl", "weights.safetensors"]
     metrics = json.loads((out / "metrics.json").read_text())
     train_split = train.split_for_training(small_data, FAST)[0]
-    assert metrics["alpha"] == train.choose_alpha(train_split.tau_m)
-    assert metrics["alpha_source"].startswith("auto")
+    scaling = train.choose_joint_scaling(train_split)
+    assert metrics["alpha"] == scaling.alpha
+    assert metrics["joint_scale"] == list(scaling.joint_scale)
+    assert metrics["alpha_source"].startswith("auto per joint")
+    assert len(metrics["test_error_percent_per_joint"]) == 3
+    assert metrics["test_worst_joint"] == int(np.argmax(metrics["test_error_percent_per_joint"]))
     assert metrics["epochs_run"] == {"gravity": 4, "dynamics": 6}
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["phase"] for r in log] == ["gravity"] * 4 + ["dynamics"] * 6
@@ -44,6 +49,51 @@ def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
     x = (small_data.q[:20], small_data.qd[:20], small_data.qdd[:20])
     assert np.array_equal(predict(loaded, *x)["total"], predict(result.model, *x)["total"])
     assert json.loads((out / "config.json").read_text())["model"]["alpha"] == metrics["alpha"]
+    assert loaded.config == result.model.config  # the scaling and normalization round-trip
+
+
+def test_joint_scaling_gives_every_joint_the_same_virtual_torque(small_data):
+    split = train.split_for_training(small_data, FAST)[0]
+    s = train.choose_joint_scaling(split, exponent=1.0)
+    rms = np.sqrt(np.mean(split.tau_m**2, axis=0))
+    virtual = s.alpha * np.array(s.joint_scale) * rms
+    # every joint's virtual torque has the target RMS (up to the 3-4 digit rounding)
+    assert np.allclose(virtual, train.ALPHA_TARGET_RMS, rtol=5e-3)
+    assert np.exp(np.mean(np.log(s.joint_scale))) == pytest.approx(1.0, rel=5e-3)
+    # the default evens out half of the spread on a log scale; 0 is the scalar alpha
+    half = train.choose_joint_scaling(split)
+    assert np.allclose(half.joint_scale, np.sqrt(s.joint_scale), rtol=5e-3)
+    assert half.alpha == s.alpha
+    assert train.choose_joint_scaling(split, exponent=0.0).joint_scale == (1.0,) * 3
+    with pytest.raises(PenndynError, match="exponent"):
+        train.choose_joint_scaling(split, exponent=2.0)
+    assert np.allclose(s.q_mean, split.q.mean(axis=0), rtol=1e-5, atol=1e-9)
+    assert np.allclose(s.qd_std, np.sqrt(np.mean(split.qd**2, axis=0)), rtol=1e-3)
+    # equal torques on every joint: k = 1, alpha is the paper's scalar alpha
+    flat = dataclasses.replace(split, tau_m=np.full_like(split.tau_m, 2.0))
+    same = train.choose_joint_scaling(flat)
+    assert same.joint_scale == (1.0,) * 3 and same.alpha == 5.0
+
+
+def test_a_joint_without_torque_cannot_be_scaled(small_data):
+    tau = small_data.tau_m.copy()
+    tau[:, 1] = 0.0
+    dead = dataclasses.replace(small_data, tau_m=tau)
+    with pytest.raises(DataError, match=r"joint\(s\) 1 is all zero.*--alpha"):
+        train.choose_joint_scaling(dead)
+    # the scalar alpha still trains it
+    result = train.train(dead, ModelConfig("penn", 3, **SMALL), FAST, alpha="scalar")
+    assert result.model.config.joint_scale is None
+
+
+def test_scalar_alpha_keeps_the_paper_scaling(small_data):
+    result = train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, alpha="scalar")
+    split = train.split_for_training(small_data, FAST)[0]
+    assert result.metrics["alpha"] == train.choose_alpha(split.tau_m)
+    c = result.model.config
+    assert (c.joint_scale, c.q_mean, c.qd_std, c.mass_input_std) == (None, None, None, None)
+    with pytest.raises(PenndynError, match="alpha takes"):
+        train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, alpha="per-joint")
 
 
 def test_two_step_training_freezes_gravity(small_data):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -22,7 +23,10 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("train", help="train an LNN, PENN or TS-PENN on a data set")
     p.add_argument("data", type=Path, help="data set (.npz)")
     p.add_argument("--model", required=True, choices=["lnn", "penn", "tspenn"])
-    p.add_argument("--alpha", default="auto", help="torque scaling: auto or a number")
+    p.add_argument("--alpha", default="auto",
+                   help="torque scaling: auto (per joint, chosen from the data, with input "
+                   "normalization), scalar (the paper's one alpha, chosen from the data) or "
+                   "a number (that scalar alpha)")
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
     p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
     p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")
@@ -85,6 +89,13 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
     return widths
 
 
+def _per_joint(errors: list[float]) -> str:
+    """Per-joint errors (%) on one line, the worst one named."""
+    worst = max(range(len(errors)), key=errors.__getitem__)
+    return (" ".join(f"{e:.3g}" for e in errors)
+            + f"; worst joint {worst} at {errors[worst]:.3g} %")
+
+
 def write_json(path: Path | None, payload: Any) -> None:
     """Write ``payload`` to ``path`` as JSON (atomically) when a path is given."""
     if path is not None:
@@ -106,11 +117,14 @@ def cmd_train(args: argparse.Namespace) -> int:
                                "another --out")
         shutil.rmtree(args.out)
     alpha: float | str = args.alpha
-    if alpha != "auto":
+    if alpha not in ("auto", "scalar"):
         try:
             alpha = float(alpha)
         except ValueError:
-            raise PenndynError(f"--alpha takes 'auto' or a number, got {args.alpha!r}") from None
+            raise PenndynError(f"--alpha takes auto, scalar or a number, got {args.alpha!r}"
+                               ) from None
+        if not (math.isfinite(alpha) and alpha > 0):
+            raise PenndynError(f"--alpha must be finite and > 0, got {args.alpha!r}")
     config = ModelConfig(
         args.model, data.dof, _widths(args.hidden or DEFAULT_HIDDEN[args.model]),
         gravity_hidden=_widths(args.gravity_hidden),
@@ -128,6 +142,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"{args.out}: {m['kind']} alpha {m['alpha']:g} ({m['alpha_source']}), "
           f"validation error {m['validation_error_percent']:.3f} %, test error "
           f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
+    print("  test error per joint (%): " + _per_joint(m["test_error_percent_per_joint"]))
     write_json(args.json, m)
     return 0
 
@@ -139,8 +154,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     data = Dataset.load(args.data)
     result = evaluate(model, data)
     print(f"{args.model} on {args.data} ({result['samples']} samples): torque error "
-          f"{result['torque_error_percent']:.3f} % (per joint "
-          + ", ".join(f"{e:.3f}" for e in result["torque_error_percent_per_joint"]) + ")")
+          f"{result['torque_error_percent']:.3f} %")
+    print("  per joint (%): " + _per_joint(result["torque_error_percent_per_joint"]))
     print("  MAE (N m): " + "  ".join(f"{k} {v:.4g}" for k, v in result["mae"].items()))
     write_json(args.json, result)
     return 0
@@ -246,6 +261,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     atomic_write_text(out / "report.md", _run_report(robot, data, report))
     print(f"torque error on unseen motion {scores['torque_error_percent']:.3f} %; MAE (N m): "
           + "  ".join(f"{k} {v:.4g}" for k, v in scores["mae"].items()))
+    print("  per joint (%): " + _per_joint(scores["torque_error_percent_per_joint"]))
     _print_tracking(tracking)
     say(f"report: {out / 'report.md'}")
     write_json(args.json, report)
@@ -270,7 +286,12 @@ def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
         f"(100 ||tau_hat - tau_m|| / ||tau_m||); trained in {m['train_seconds']:.0f} s.",
         "",
         f"On {e['samples']} samples of unseen motion: torque error "
-        f"{e['torque_error_percent']:.3f} %.",
+        f"{e['torque_error_percent']:.3f} %; worst joint {e['worst_joint']}.",
+        "",
+        "| joint | torque error % | RMS tau_m (N m) |",
+        "|---|---|---|",
+        *[f"| {j} | {err:.3f} | {rms:.4g} |" for j, (err, rms) in enumerate(zip(
+            e["torque_error_percent_per_joint"], e["rms_tau_m_per_joint"], strict=True))],
         "",
         "| term | MAE (N m) |",
         "|---|---|",

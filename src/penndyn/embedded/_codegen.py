@@ -101,9 +101,14 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
     macs = 0
     n_layers = len(net.weights)
     cols0 = _pad4(net.weights[0].shape[1])
+    xi, dxi = f"{x}[i]", f"{dx}[i]"
+    if net.input_gain is not None:  # the input normalization, in float32 before int8
+        ng = e.array("float", f"{name}_NG", net.input_gain)
+        no = e.array("float", f"{name}_NO", net.input_offset)
+        xi, dxi = f"{x}[i] * {ng}[i] + {no}[i]", f"{dx}[i] * {ng}[i]"
     body.append(f"    for (int i = 0; i < {cols0}; ++i) {{ pd_x[i] = i < {net.widths[0]} ? "
-                f"pd_quant({x}[i], {_fmt_float(1.0 / net.input_scale)}) : 0;"
-                + (f" pd_dx[i] = i < {net.widths[0]} ? pd_quant({dx}[i], "
+                f"pd_quant({xi}, {_fmt_float(1.0 / net.input_scale)}) : 0;"
+                + (f" pd_dx[i] = i < {net.widths[0]} ? pd_quant({dxi}, "
                    f"{_fmt_float(1.0 / net.tangent_input_scale)}) : 0;" if dx else "")
                 + " }")
     for li in range(n_layers):
@@ -164,8 +169,9 @@ def _int8_reverse(e: _Emitter, name: str, net: QuantNet, body: list[str], bar: s
                     f"{_pad4(w.shape[0])}, {rm}, {rs}, pd_x);")
         body.append(f"    pd_mv_i8({WTl}, 0, {w.shape[1]}, {_pad4(w.shape[0])}, pd_x, pd_acc);")
         macs += w.size
+    gain = "" if net.input_gain is None else f" * {name}_NG[i]"
     body.append(f"    for (int i = 0; i < {net.widths[0]}; ++i) {grad}[i] = (float)pd_acc[i] * "
-                f"{_fmt_float(net.reverse_dequant)};")
+                f"{_fmt_float(net.reverse_dequant)}{gain};")
     return macs
 
 
@@ -178,23 +184,26 @@ def generate_int8(qm: QuantizedModel) -> Sources:
     widest = max(max(_pad4(w) for w in net.widths) for net in nets)
     hidden_widths = [w.shape[0] for w in qm.mass.weights[:-1]]
     mass_out = qm.mass.weights[-1].shape[0]
-    macs = _int8_net(e, "M", qm.mass, body, "q", "qd", "pd_out", "pd_dout", m)
-    body.append(f"    pd_assemble({n}, pd_out, pd_dout, qd, qdd, "
+    q, qd, qdd, out_scale, scale_buffers = _joint_scaling(
+        e, body, n, qm.joint_input_scale, qm.torque_output_scale, 1.0 / qm.alpha)
+    macs = _int8_net(e, "M", qm.mass, body, q, qd, "pd_out", "pd_dout", m)
+    body.append(f"    pd_assemble({n}, pd_out, pd_dout, {qd}, {qdd}, "
                 f"{_fmt_float(qm.diagonal_shift)}, {_fmt_float(qm.diagonal_epsilon)}, pd_L, "
                 "pd_Ld, pd_sd, pd_ihq, pd_bar);")
     macs += _int8_reverse(e, "M", qm.mass, body, "pd_bar", "pd_grad")
     if qm.gravity is not None:
-        macs += _int8_net(e, "G", qm.gravity, body, "q", None, "pd_g", None, 0)
+        macs += _int8_net(e, "G", qm.gravity, body, q, None, "pd_g", None, 0)
         g = "pd_g"
     else:
         g = f"(pd_out + {m})"
     f_term = ""
     if qm.friction is not None:
-        macs += _int8_net(e, "F", qm.friction, body, "qd", None, "pd_f", None, 0)
+        macs += _int8_net(e, "F", qm.friction, body, qd, None, "pd_f", None, 0)
         f_term = " - pd_f[i]"
     body.append(f"    for (int i = 0; i < {n}; ++i) tau[i] = (((pd_ihq[i] - pd_grad[i]) + "
-                f"{g}[i]){f_term}) * {_fmt_float(1.0 / qm.alpha)};")
+                f"{g}[i]){f_term}) * {out_scale};")
     buffers = [
+        *scale_buffers,
         f"static int8_t pd_x[{widest}], pd_dx[{widest}];",
         f"static int32_t pd_acc[{widest}], pd_accd[{widest}];",
         f"static int16_t pd_slope[{len(hidden_widths)}][{max(hidden_widths)}];",
@@ -207,8 +216,23 @@ def generate_int8(qm: QuantizedModel) -> Sources:
 
 # -- float32 --------------------------------------------------------------------------------
 def _float_layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
-    return [(layer.weight.detach().double().numpy(), layer.bias.detach().double().numpy())
-            for layer in net.layers]
+    return [(w.numpy(), b.numpy()) for w, b in net.folded_layers()]
+
+
+def _joint_scaling(e: _Emitter, body: list[str], n: int, input_scale, output_scale,
+                   inv_alpha: float) -> tuple[str, str, str, str, list[str]]:
+    """Names of the (virtual) q, qd, qdd the networks see, the torque's output factor
+    and the buffers: with a per-joint scale, q' = q * PD_JSCALE, tau = tau' * PD_TSCALE;
+    else the
+    inputs as they are and the scalar 1 / alpha."""
+    if input_scale is None:
+        return "q", "qd", "qdd", _fmt_float(inv_alpha), []
+    js = e.array("float", "PD_JSCALE", np.asarray(input_scale, np.float32))
+    e.array("float", "PD_TSCALE", np.asarray(output_scale, np.float32))
+    body.append(f"    for (int i = 0; i < {n}; ++i) {{ pd_vq[i] = q[i] * {js}[i]; "
+                f"pd_vqd[i] = qd[i] * {js}[i]; pd_vqdd[i] = qdd[i] * {js}[i]; }}")
+    return "pd_vq", "pd_vqd", "pd_vqdd", "PD_TSCALE[i]", [
+        f"static float pd_vq[{n}], pd_vqd[{n}], pd_vqdd[{n}];"]
 
 
 def _float_net(e: _Emitter, name: str, layers, softplus: bool, body: list[str], x: str,
@@ -248,8 +272,12 @@ def generate_float(model) -> Sources:
     for w, b in mass:
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
             raise ValueError("non-finite weights")
-    macs = _float_net(e, "M", mass, softplus, body, "q", "qd", "pd_out", "pd_dout")
-    body.append(f"    pd_assemble({n}, pd_out, pd_dout, qd, qdd, "
+    scaled = model.scaled
+    q, qd, qdd, out_scale, scale_buffers = _joint_scaling(
+        e, body, n, model.joint_input_scale().numpy() if scaled else None,
+        model.torque_output_scale().numpy() if scaled else None, 1.0 / c.alpha)
+    macs = _float_net(e, "M", mass, softplus, body, q, qd, "pd_out", "pd_dout")
+    body.append(f"    pd_assemble({n}, pd_out, pd_dout, {qd}, {qdd}, "
                 f"{_fmt_float(c.diagonal_shift)}, {_fmt_float(c.diagonal_epsilon)}, pd_L, "
                 "pd_Ld, pd_sd, pd_ihq, pd_bar);")
     # reverse: zbar = W_last[:m]^T bar; then zbar = W_l^T (zbar * slope_l)
@@ -262,24 +290,25 @@ def generate_float(model) -> Sources:
         macs += rows * cols
     body.append(f"    for (int i = 0; i < {n}; ++i) pd_grad[i] = pd_fa[i];")
     if model.gravity_net is not None:
-        macs += _float_net(e, "G", _float_layers(model.gravity_net), softplus, body, "q", None,
+        macs += _float_net(e, "G", _float_layers(model.gravity_net), softplus, body, q, None,
                            "pd_g", None)
         g = "pd_g"
     else:
         g = f"(pd_out + {m})"
     f_term = ""
     if model.friction_net is not None:
-        macs += _float_net(e, "F", _float_layers(model.friction_net), softplus, body, "qd",
+        macs += _float_net(e, "F", _float_layers(model.friction_net), softplus, body, qd,
                            None, "pd_f", None)
         f_term = " - pd_f[i]"
     body.append(f"    for (int i = 0; i < {n}; ++i) tau[i] = (((pd_ihq[i] - pd_grad[i]) + "
-                f"{g}[i]){f_term}) * {_fmt_float(1.0 / c.alpha)};")
+                f"{g}[i]){f_term}) * {out_scale};")
     nets = [model.mass_net] + [x for x in (model.gravity_net, model.friction_net) if x]
     widest = max(max(max(layer.in_features, layer.out_features) for layer in net.layers)
                  for net in nets)
     hidden = list(c.hidden)
     mass_out = model.mass_net.layers[-1].out_features
     buffers = [
+        *scale_buffers,
         f"static float pd_fa[{widest}], pd_fd[{widest}], pd_fz[{widest}], pd_fe[{widest}];",
         f"static float pd_fs[{len(hidden)}][{max(hidden)}];",
         f"static float pd_out[{mass_out}], pd_dout[{mass_out}], pd_grad[{n}];",

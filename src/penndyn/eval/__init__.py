@@ -31,18 +31,21 @@ LATENT_PAIRS = {
 
 
 def evaluate(model: LagrangianModel, data: Dataset) -> dict[str, Any]:
-    """Torque error (%) overall and per joint, and latent MAEs (N m) when known."""
+    """Torque error (%) overall, per joint and the worst joint (each joint's error is
+    relative to that joint's own torque), and latent MAEs (N m) when known."""
     if data.dof != model.config.dof:
         raise DataError(
             f"the data set has {data.dof} joints but the model has {model.config.dof}"
         )
     pred = predict(model, data.q, data.qd, data.qdd)
+    per_joint = [torque_error_percent(pred["total"][:, j], data.tau_m[:, j])
+                 for j in range(data.dof)]
     result: dict[str, Any] = {
         "samples": len(data),
         "torque_error_percent": torque_error_percent(pred["total"], data.tau_m),
-        "torque_error_percent_per_joint": [
-            torque_error_percent(pred["total"][:, j], data.tau_m[:, j]) for j in range(data.dof)
-        ],
+        "torque_error_percent_per_joint": per_joint,
+        "worst_joint": int(np.argmax(per_joint)),
+        "rms_tau_m_per_joint": np.sqrt(np.mean(np.square(data.tau_m), axis=0)).tolist(),
         "mae": {"tau_m": mean_absolute_error(pred["total"], data.tau_m)},
     }
     if data.has_latents:

@@ -10,6 +10,8 @@ from typing import Any
 from penndyn.errors import PenndynError
 
 KINDS = ("lnn", "penn", "tspenn")
+#: Configuration fields that hold one number per joint.
+PER_JOINT = ("joint_scale", "q_mean", "q_std", "qd_std")
 ACTIVATIONS = ("softplus", "tanh")
 
 
@@ -31,6 +33,20 @@ class ModelConfig:
     friction_hidden: hidden widths of the friction network (penn and tspenn).
     activation: ``softplus`` or ``tanh`` (smooth: the torque needs second derivatives).
     alpha: torque scaling factor; the networks model the virtual robot alpha * tau.
+    joint_scale: per-joint change of generalized coordinates k (dimensionless, one per
+        joint; None: all ones). The networks model the robot in the coordinates
+        q' = q / k, where tau' = alpha k tau, H' = alpha K H K, g' = alpha k g and
+        f' = alpha k f (K = diag(k)): an exact change of variables, so every network
+        still models a rigid body, and a joint with small torques is scaled up to the
+        others' size.
+    q_mean, q_std: per-joint mean (rad) and spread (rad) of q; the gravity network sees
+        (q - q_mean) / q_std. None: it sees q' as it is.
+    mass_input_std: one spread (virtual rad) for the mass network's input, which sees
+        (q' - q_mean / k) / mass_input_std: centred per joint, but one gain for every
+        joint, so that the network's sensitivity to each virtual coordinate starts in
+        proportion (a per-joint gain would amplify the kinetic-energy gradient, and so
+        c', along the joints that k scales up). None: q' as it is.
+    qd_std: per-joint spread of qd (rad/s); the friction network sees qd / qd_std.
     diagonal_shift, diagonal_epsilon: diag(L) = softplus(raw + shift) + epsilon, in
         virtual units.
     """
@@ -42,6 +58,11 @@ class ModelConfig:
     friction_hidden: tuple[int, ...] | None = None
     activation: str = "tanh"
     alpha: float = 1.0
+    joint_scale: tuple[float, ...] | None = None
+    q_mean: tuple[float, ...] | None = None
+    q_std: tuple[float, ...] | None = None
+    qd_std: tuple[float, ...] | None = None
+    mass_input_std: float | None = None
     diagonal_shift: float = 0.0
     diagonal_epsilon: float = 1e-4
 
@@ -50,6 +71,14 @@ class ModelConfig:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, tuple(int(v) for v in value))
+        for name in PER_JOINT:
+            value = getattr(self, name)
+            if value is not None:
+                try:
+                    object.__setattr__(self, name, tuple(float(v) for v in value))
+                except (TypeError, ValueError):
+                    raise ModelConfigError(
+                        f"{name} must be a list of numbers, got {value!r}") from None
         if self.kind not in KINDS:
             raise ModelConfigError(f"unknown model kind {self.kind!r}; use one of {KINDS}")
         if self.dof < 1:
@@ -60,6 +89,26 @@ class ModelConfig:
             )
         if not (math.isfinite(self.alpha) and self.alpha > 0):
             raise ModelConfigError(f"alpha must be finite and > 0, got {self.alpha}")
+        for name in PER_JOINT:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if len(value) != self.dof:
+                raise ModelConfigError(
+                    f"{name} needs one value per joint ({self.dof}), got {len(value)}")
+            if not all(math.isfinite(v) for v in value):
+                raise ModelConfigError(f"{name} must be finite, got {list(value)}")
+            if name != "q_mean" and not all(v > 0 for v in value):
+                raise ModelConfigError(f"{name} must be > 0 on every joint, got {list(value)}")
+        if (self.q_mean is None) != (self.q_std is None):
+            raise ModelConfigError("q_mean and q_std go together: give both or neither")
+        if self.mass_input_std is not None:
+            if not (isinstance(self.mass_input_std, int | float)
+                    and math.isfinite(self.mass_input_std) and self.mass_input_std > 0):
+                raise ModelConfigError(
+                    f"mass_input_std must be a number > 0, got {self.mass_input_std!r}")
+            if self.q_mean is None:
+                raise ModelConfigError("mass_input_std needs q_mean (the centre)")
         if self.diagonal_epsilon <= 0:
             raise ModelConfigError("diagonal_epsilon must be > 0 so that H stays definite")
         widths = [*self.hidden, *(self.gravity_hidden or ()), *(self.friction_hidden or ())]
@@ -76,6 +125,11 @@ class ModelConfig:
 
     def with_alpha(self, alpha: float) -> ModelConfig:
         return replace(self, alpha=float(alpha))
+
+    @property
+    def per_joint_scaled(self) -> bool:
+        """Whether the torque scale differs between joints (``joint_scale`` not all 1)."""
+        return self.joint_scale is not None and any(k != 1.0 for k in self.joint_scale)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

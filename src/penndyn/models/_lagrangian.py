@@ -11,7 +11,12 @@ v = L^T qd, d/dq (1/2 qd^T H qd) is the input gradient of T = 1/2 |v|^2, whose
 cotangent with respect to L is qd v^T (lower triangle): one reverse pass. So one torque
 costs three network passes whatever the DoF, and dH/dq (B, n, n, n) is never formed.
 
-The networks model the virtual robot ``alpha * tau``; outputs are divided by alpha.
+The networks model a virtual robot: the torque scaled by ``alpha`` and, per joint, a
+change of generalized coordinates q = k q' (``joint_scale``), under which
+tau' = alpha k tau, H' = alpha K H K, g' = alpha k g, f' = alpha k f. The inputs are
+mapped to q' = q / k (and qd, qdd alike), the three passes run in the virtual
+coordinates, and the outputs are divided by alpha k. With k = 1 this is the paper's
+scalar alpha.
 """
 
 from __future__ import annotations
@@ -39,15 +44,27 @@ class LagrangianModel(nn.Module):
         n = config.dof
         self.n_entries = n * (n + 1) // 2
         shared_g = config.kind in ("lnn", "penn")
+        k = torch.ones(n, dtype=torch.float64) if config.joint_scale is None else \
+            torch.tensor(config.joint_scale, dtype=torch.float64)
+        q_norm = _normalization(k, config.q_mean, config.q_std)
+        qd_norm = _normalization(k, None, config.qd_std)
+        mass_norm = (None, None)
+        if config.mass_input_std is not None:  # one gain for all joints, in virtual units
+            mass_norm = _normalization(k, config.q_mean, (k * config.mass_input_std).tolist())
         self.mass_net = MLP(n, config.hidden, self.n_entries + (n if shared_g else 0),
-                            config.activation)
+                            config.activation, *mass_norm)
+        if shared_g:  # g comes out of the mass network
+            q_norm = mass_norm
         self.gravity_net = (
-            MLP(n, config.gravity_hidden, n, config.activation) if config.gravity_hidden else None
+            MLP(n, config.gravity_hidden, n, config.activation, *q_norm)
+            if config.gravity_hidden else None
         )
         self.friction_net = (
-            MLP(n, config.friction_hidden, n, config.activation)
+            MLP(n, config.friction_hidden, n, config.activation, *qd_norm)
             if config.friction_hidden else None
         )
+        self.scaled = config.per_joint_scaled
+        self.register_buffer("_k", k.float(), persistent=False)
         # Scatter matrix: L_flat (B, n*n) = entries (B, m) @ P, entries = [diag, lower].
         rows, cols = torch.tril_indices(n, n, -1)
         flat = torch.cat([torch.arange(n) * (n + 1), rows * n + cols])
@@ -76,9 +93,20 @@ class LagrangianModel(nn.Module):
             return torch.zeros_like(qd)
         return self.friction_net(qd)
 
+    def _to_virtual(self, *states: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """q, qd or qdd in the virtual coordinates (divided by k)."""
+        return tuple(x / self._k for x in states) if self.scaled else states
+
+    def _to_real(self, virtual: torch.Tensor) -> torch.Tensor:
+        """A virtual torque (B, n) in N m: divided by alpha k."""
+        if self.scaled:
+            return virtual / self._alpha / self._k
+        return virtual / self._alpha
+
     def _virtual_terms(self, q, qd, qdd):
-        """(H qdd, c, g, f) of the virtual robot, each (B, n)."""
+        """(H qdd, c, g, f) of the virtual robot, each (B, n), from real q, qd, qdd."""
         n = self.config.dof
+        q, qd, qdd = self._to_virtual(q, qd, qdd)
         out, out_dot, slopes = self.mass_net.forward_tangent(q, qd)
         m = self.n_entries
         L, ddiag = self._cholesky(out[:, :m])
@@ -103,36 +131,64 @@ class LagrangianModel(nn.Module):
     # -- public API ------------------------------------------------------------------------
     def torque(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Motor torque tau_m = H qdd + c + g - f (N m)."""
-        return self.virtual_torque(q, qd, qdd) / self._alpha
+        return self._to_real(self.virtual_torque(q, qd, qdd))
 
     def virtual_torque(self, q, qd, qdd) -> torch.Tensor:
-        """alpha * tau_m, what the networks are trained on."""
+        """alpha k tau_m, what the networks are trained on (q, qd, qdd real)."""
         inertia, coriolis, gravity, friction = self._virtual_terms(q, qd, qdd)
         return inertia + coriolis + gravity - friction
 
     def latents(self, q, qd, qdd) -> dict[str, torch.Tensor]:
         """inertia (H qdd), coriolis (c), gravity (g), friction (estimate of tau_f) and
         total (tau_m), each (B, n) in N m."""
-        terms = [t / self._alpha for t in self._virtual_terms(q, qd, qdd)]
+        terms = [self._to_real(t) for t in self._virtual_terms(q, qd, qdd)]
         total = terms[0] + terms[1] + terms[2] - terms[3]
         return dict(zip(LATENT_NAMES, (*terms, total), strict=True))
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """H(q) (kg m^2), (B, n, n), symmetric positive definite."""
+        (q,) = self._to_virtual(q)
         L, _ = self._cholesky(self.mass_net(q)[:, : self.n_entries])
-        return L @ L.transpose(1, 2) / self._alpha
+        h = L @ L.transpose(1, 2)
+        if self.scaled:  # H = H' / (alpha k_i k_j)
+            return h / self._alpha / (self._k.unsqueeze(1) * self._k.unsqueeze(0))
+        return h / self._alpha
 
     def gravity(self, q: torch.Tensor) -> torch.Tensor:
         """g(q) (N m)."""
-        out = None if self.gravity_net is not None else self.mass_net(q)
-        return self._virtual_gravity(q, out) / self._alpha
+        (q,) = self._to_virtual(q)
+        return self._to_real(self.virtual_gravity(q))
+
+    def virtual_gravity(self, q_virtual: torch.Tensor) -> torch.Tensor:
+        """g' = alpha k g at virtual positions q' = q / k, what TS-PENN's step 1 fits."""
+        out = None if self.gravity_net is not None else self.mass_net(q_virtual)
+        return self._virtual_gravity(q_virtual, out)
 
     def friction(self, qd: torch.Tensor) -> torch.Tensor:
         """The friction estimate f(qd) of tau_f (N m); zero for LNN."""
-        return self._virtual_friction(qd) / self._alpha
+        (qd,) = self._to_virtual(qd)
+        return self._to_real(self._virtual_friction(qd))
+
+    # -- what export needs -----------------------------------------------------------------
+    def joint_input_scale(self) -> torch.Tensor:
+        """1 / k (n,), float64: q' = q * this, and qd, qdd alike."""
+        return 1.0 / self._k.double()
+
+    def torque_output_scale(self) -> torch.Tensor:
+        """1 / (alpha k) (n,), float64: tau = tau' * this."""
+        return 1.0 / (float(self._alpha) * self._k.double())
 
     def extra_repr(self) -> str:
         return f"kind={self.config.kind}, dof={self.config.dof}, alpha={self.config.alpha:g}"
+
+
+def _normalization(k: torch.Tensor, mean, std) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """(gain, offset) that map a virtual input x' = x / k to (x - mean) / std."""
+    if std is None:
+        return None, None
+    std = torch.tensor(std, dtype=torch.float64)
+    mean = torch.zeros_like(std) if mean is None else torch.tensor(mean, dtype=torch.float64)
+    return k / std, -mean / std
 
 
 def build(config: ModelConfig) -> LagrangianModel:

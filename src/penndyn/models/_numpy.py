@@ -13,12 +13,10 @@ from penndyn.models._lagrangian import LagrangianModel
 
 
 def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(W^T, b) per layer, W^T stored contiguous so that ``x @ W^T`` is one BLAS call."""
-    return [
-        (np.ascontiguousarray(layer.weight.detach().double().numpy().T),
-         layer.bias.detach().double().numpy().copy())
-        for layer in net.layers
-    ]
+    """(W^T, b) per layer (input normalization folded in), W^T stored contiguous so that
+    ``x @ W^T`` is one BLAS call."""
+    return [(np.ascontiguousarray(w.numpy().T), b.numpy().copy())
+            for w, b in net.folded_layers()]
 
 
 def _softplus(a: np.ndarray) -> np.ndarray:
@@ -35,6 +33,9 @@ class NumpyTorque:
         c = model.config
         self.dof = c.dof
         self.alpha = float(c.alpha)
+        self.scaled = model.scaled  # per-joint scale: q' = q * in_scale, tau = tau' * out_scale
+        self.in_scale = model.joint_input_scale().numpy()
+        self.out_scale = model.torque_output_scale().numpy()
         self.shift = float(c.diagonal_shift)
         self.epsilon = float(c.diagonal_epsilon)
         self.tanh = c.activation == "tanh"
@@ -63,6 +64,8 @@ class NumpyTorque:
         # One path for (n,) and (B, n): a single state stays 1-D, so the products below
         # are plain matrix-vector products (the controller's case, where overhead rules).
         q, qd, qdd = (np.asarray(v, dtype=np.float64) for v in (q, qd, qdd))
+        if self.scaled:
+            q, qd, qdd = q * self.in_scale, qd * self.in_scale, qdd * self.in_scale
         n, m = self.dof, self.m
         x, dx, slopes = q, qd, []
         for wt, b in self.mass[:-1]:
@@ -94,4 +97,4 @@ class NumpyTorque:
         tau = inertia + h_dot_qd - z + g
         if self.friction is not None:
             tau -= self._mlp(self.friction, qd)
-        return tau / self.alpha
+        return tau * self.out_scale if self.scaled else tau / self.alpha

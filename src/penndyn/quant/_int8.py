@@ -113,6 +113,10 @@ class QuantNet:
     reverse_rows: int = 0  # outputs that get a cotangent (the L entries)
     reverse_quant: np.ndarray | None = None  # float32 (rows,): s_w / s_u of the last layer
     reverse_dequant: float | None = None  # real value of one step of the input gradient
+    #: float32 (in,): the input normalization, x * input_gain + input_offset before the
+    #: int8 input (tangents: dx * input_gain; the input gradient is multiplied by the gain)
+    input_gain: np.ndarray | None = None
+    input_offset: np.ndarray | None = None
 
     @property
     def widths(self) -> list[int]:
@@ -132,6 +136,10 @@ class QuantizedModel:
     gravity: QuantNet | None
     friction: QuantNet | None
     calibration_samples: int = 0
+    #: Per-joint scaling (None: the scalar alpha): q' = q * joint_input_scale (float32)
+    #: before the networks, tau = tau' * torque_output_scale (float32) after them.
+    joint_input_scale: np.ndarray | None = None
+    torque_output_scale: np.ndarray | None = None
 
     @property
     def n_entries(self) -> int:
@@ -156,6 +164,18 @@ def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
             for layer in net.layers]
 
 
+def _normalization(net) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The network's input normalization (gain, offset) in float32, or (None, None).
+
+    It stays a float32 step before the int8 input (not folded into the first layer): one
+    int8 scale for an input whose joints span very different ranges (q' = q / k) would
+    leave the small ones a few levels."""
+    if not net.normalized:
+        return None, None
+    return (net.input_gain.detach().double().numpy().astype(F),
+            net.input_offset.detach().double().numpy().astype(F))
+
+
 def _tables(activation: str, act_scale: float, out_scale: float) -> tuple[np.ndarray, ...]:
     x = act_scale * (np.arange(TABLE_SIZE) * 256.0 - 32768.0)
     z, s = _act(activation, x)
@@ -164,10 +184,16 @@ def _tables(activation: str, act_scale: float, out_scale: float) -> tuple[np.nda
     return value, slope
 
 
-def _quantize_net(layers, activation: str, x: np.ndarray, dx: np.ndarray | None = None,
+def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = None,
                   out_bar=None, reverse_rows: int = 0) -> QuantNet:
     """Quantize one MLP from float64 calibration passes on inputs ``x`` (and tangents
     ``dx``; ``out_bar(out, dout)`` gives the output cotangents for the reverse pass)."""
+    layers = _layers(net)
+    gain, offset = _normalization(net)
+    if gain is not None:  # calibrate on what the int8 input will hold
+        x = (x.astype(F) * gain + offset).astype(np.float64)
+        if dx is not None:
+            dx = (dx.astype(F) * gain).astype(np.float64)
     for w, b in layers:
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
             raise QuantizationError("the model has non-finite weights; it cannot be exported")
@@ -238,6 +264,7 @@ def _quantize_net(layers, activation: str, x: np.ndarray, dx: np.ndarray | None 
         reverse_quant=(sw[-1][:reverse_rows] / u_scales[-1]).astype(F)
         if out_bar is not None else None,
         reverse_dequant=u_scales[0] if out_bar is not None else None,
+        input_gain=gain, input_offset=offset,
     )
 
 
@@ -262,6 +289,12 @@ def quantize(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None = None
         pick = np.random.default_rng(seed).choice(len(q), samples, replace=False)
         q, qd = q[pick], qd[pick]
     n, m = c.dof, model.n_entries
+    input_scale = output_scale = None
+    if model.scaled:  # calibrate in the virtual coordinates the networks see
+        input_scale = model.joint_input_scale().numpy().astype(F)
+        output_scale = model.torque_output_scale().numpy().astype(F)
+        q = (q.astype(F) * input_scale).astype(np.float64)
+        qd = (qd.astype(F) * input_scale).astype(np.float64)
 
     def mass_bar(out, dout):
         raw = out[:, :n] + c.diagonal_shift
@@ -275,13 +308,14 @@ def quantize(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None = None
         lower = qd[:, rows] * v[:, cols]
         return np.concatenate([diag, lower], axis=1)
 
-    mass = _quantize_net(_layers(model.mass_net), c.activation, q, qd, mass_bar, m)
+    mass = _quantize_net(model.mass_net, c.activation, q, qd, mass_bar, m)
     gravity = (None if model.gravity_net is None
-               else _quantize_net(_layers(model.gravity_net), c.activation, q))
+               else _quantize_net(model.gravity_net, c.activation, q))
     friction = (None if model.friction_net is None
-                else _quantize_net(_layers(model.friction_net), c.activation, qd))
+                else _quantize_net(model.friction_net, c.activation, qd))
     return QuantizedModel(n, c.kind, float(c.alpha), float(c.diagonal_shift),
-                          float(c.diagonal_epsilon), mass, gravity, friction, len(q))
+                          float(c.diagonal_epsilon), mass, gravity, friction, len(q),
+                          input_scale, output_scale)
 
 
 # -- the integer reference ------------------------------------------------------------------
@@ -294,6 +328,9 @@ def _hidden_forward(layer: HiddenLayer, acc: np.ndarray) -> tuple[np.ndarray, np
 
 def _net_forward(net: QuantNet, x: np.ndarray, dx: np.ndarray | None = None):
     """Float32 outputs (and tangents) of an int8 network, plus the slopes."""
+    if net.input_gain is not None:
+        x = x * net.input_gain + net.input_offset
+        dx = None if dx is None else dx * net.input_gain
     h = fm.quantize(x, F(1.0 / net.input_scale))
     dh = None if dx is None else fm.quantize(dx, F(1.0 / net.tangent_input_scale))
     slopes = []
@@ -321,7 +358,8 @@ def _net_input_gradient(net: QuantNet, slopes, out_bar: np.ndarray) -> np.ndarra
         t = (acc * slopes[li] + 16384) >> 15
         u = np.clip(requantize(t, layer.rev_mult, layer.rev_shift), -127, 127)
         acc = u @ net.weights[li].astype(np.int64)
-    return acc.astype(F) * F(net.reverse_dequant)
+    grad = acc.astype(F) * F(net.reverse_dequant)
+    return grad if net.input_gain is None else grad * net.input_gain
 
 
 def _sum_products(pairs) -> np.ndarray:
@@ -336,6 +374,8 @@ def _sum_products(pairs) -> np.ndarray:
 def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
     """tau_m (N m), float32 (B, n), exactly as the generated int8 C computes it."""
     q, qd, qdd = (np.atleast_2d(np.asarray(v, F)) for v in (q, qd, qdd))
+    if qm.joint_input_scale is not None:  # the C: q'[i] = q[i] * PD_JSCALE[i]
+        q, qd, qdd = (x * qm.joint_input_scale for x in (q, qd, qdd))
     n, m = qm.dof, qm.n_entries
     out, dout, slopes = _net_forward(qm.mass, q, qd)
     rows, cols = np.tril_indices(n, -1)
@@ -372,5 +412,6 @@ def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
         t = ((inertia[i] + h_dot_qd[i]) - grad[:, i]) + g[:, i]
         if f is not None:
             t = t - f[:, i]
-        tau.append(t * inv_alpha)
+        tau.append(t * (inv_alpha if qm.torque_output_scale is None
+                         else qm.torque_output_scale[i]))
     return np.stack(tau, axis=1)

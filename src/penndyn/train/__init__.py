@@ -9,20 +9,26 @@
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._train import (
     ALPHA_TARGET_RMS,
+    JOINT_SCALE_EXPONENT,
+    JointScaling,
     TrainConfig,
     TrainingDiverged,
     TrainResult,
     choose_alpha,
+    choose_joint_scaling,
     split_for_training,
     train,
 )
 
 __all__ = [
     "ALPHA_TARGET_RMS",
+    "JOINT_SCALE_EXPONENT",
+    "JointScaling",
     "TrainConfig",
     "TrainResult",
     "TrainingDiverged",
     "choose_alpha",
+    "choose_joint_scaling",
     "load_model",
     "save_model",
     "split_for_training",

@@ -7,7 +7,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,10 @@ from penndyn.train import _folder as folder
 
 #: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
 ALPHA_TARGET_RMS = 10.0
+#: How far alpha="auto" evens out the joints' torque scales (see choose_joint_scaling).
+#: On a UR5 log (PENN 4x64, 300 epochs, held-out motion) the exponents 0, 0.5 and 1 gave
+#: 0.43, 0.45 and 1.09 % aggregate and 60, 32 and 26 % on the wrist (docs/models.md).
+JOINT_SCALE_EXPONENT = 0.5
 
 
 class TrainingDiverged(PenndynError):
@@ -105,6 +109,63 @@ def choose_alpha(tau_m: np.ndarray) -> float:
     return float(f"{alpha:.2g}")
 
 
+@dataclass(frozen=True)
+class JointScaling:
+    """The data-chosen scaling of ``alpha="auto"``: alpha, the per-joint change of
+    coordinates k and the networks' input normalization (see ``ModelConfig``)."""
+
+    alpha: float
+    joint_scale: tuple[float, ...]
+    q_mean: tuple[float, ...]
+    q_std: tuple[float, ...]
+    qd_std: tuple[float, ...]
+    mass_input_std: float
+
+    def apply(self, config: ModelConfig) -> ModelConfig:
+        return replace(config, alpha=self.alpha, joint_scale=self.joint_scale,
+                       q_mean=self.q_mean, q_std=self.q_std, qd_std=self.qd_std,
+                       mass_input_std=self.mass_input_std)
+
+
+def choose_joint_scaling(data: Dataset, exponent: float = JOINT_SCALE_EXPONENT
+                         ) -> JointScaling:
+    """Per-joint scaling from the data: alpha = ALPHA_TARGET_RMS / G (N m) and
+    k_j = (G / RMS(tau_j)) ** exponent, with G the geometric mean over the joints of
+    RMS(tau_j); the geometric mean of k is 1.
+
+    exponent 1 gives every joint's virtual torque alpha k_j tau_j the RMS
+    ALPHA_TARGET_RMS, so one unweighted MSE weights every joint alike; 0 is the paper's
+    scalar alpha; the default 0.5 closes half of the gap on a log scale (joints whose
+    torques differ 1000x are scaled to differ 32x). Equal RMS on every joint gives k = 1
+    whatever the exponent. The gravity network sees (q - mean) / std per joint, the
+    friction network qd / RMS(qd) per joint, the mass network q' centred per joint and
+    divided by one spread, the geometric mean of the std of q' = q / k.
+    """
+    if not (math.isfinite(exponent) and 0.0 <= exponent <= 1.0):
+        raise PenndynError(f"the joint-scale exponent must be in [0, 1], got {exponent}")
+    tau = np.asarray(data.tau_m, np.float64)
+    rms = np.sqrt(np.mean(np.square(tau), axis=0))
+    dead = np.flatnonzero(~(rms > 1e-9 * max(float(rms.max()), 1e-300)))
+    if dead.size:
+        raise DataError(
+            f"tau_m of joint(s) {', '.join(str(j) for j in dead)} is all zero in the training "
+            "data: no torque scale can be chosen for them; give --alpha a number (one scalar "
+            "scale) or record motion that loads every joint"
+        )
+    geo = float(np.exp(np.mean(np.log(rms))))
+    alpha = float(f"{ALPHA_TARGET_RMS / geo:.3g}")
+    k = tuple(float(f"{v:.4g}") for v in (geo / rms) ** exponent)
+
+    def spread(x: np.ndarray) -> tuple[float, ...]:
+        return tuple(float(f"{v:.4g}") if v > 1e-6 else 1.0 for v in x)
+
+    q, qd = np.asarray(data.q, np.float64), np.asarray(data.qd, np.float64)
+    q_std = spread(q.std(axis=0))
+    mass_std = float(f"{np.exp(np.mean(np.log(np.divide(q_std, k)))):.4g}")
+    return JointScaling(alpha, k, tuple(float(f"{v:.6g}") for v in q.mean(axis=0)),
+                        q_std, spread(np.sqrt(np.mean(qd * qd, axis=0))), mass_std)
+
+
 def _tensors(data: Dataset, dtype) -> tuple[torch.Tensor, ...]:
     return tuple(torch.tensor(np.array(a), dtype=dtype)
                  for a in (data.q, data.qd, data.qdd, data.tau_m))
@@ -136,9 +197,11 @@ def train(
 ) -> TrainResult:
     """Train a model on ``data`` and write the model folder to ``out`` (if given).
 
-    alpha: ``"auto"`` (choose from the training split's tau_m, see ``choose_alpha``),
-    a number, or ``None`` to keep ``model_config.alpha``. ``resume`` continues from the
-    checkpoint in ``out``.
+    alpha: ``"auto"`` (per-joint scaling and input normalization chosen from the
+    training split, see ``choose_joint_scaling``), ``"scalar"`` (the paper's one alpha,
+    chosen from the training split's tau_m, see ``choose_alpha``), a number (that scalar
+    alpha), or ``None`` to keep ``model_config``'s scaling. ``resume`` continues from
+    the checkpoint in ``out``.
     """
     if data.dof != model_config.dof:
         raise DataError(
@@ -149,8 +212,13 @@ def train(
     train_set, val_set, test_set = split_for_training(data, config)
     alpha_source = "config"
     if alpha == "auto":
+        model_config = choose_joint_scaling(train_set).apply(model_config)
+        alpha_source = f"auto per joint: {ALPHA_TARGET_RMS:g} N m / RMS(tau_j)"
+    elif alpha == "scalar":
         model_config = model_config.with_alpha(choose_alpha(train_set.tau_m))
-        alpha_source = f"auto: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
+        alpha_source = f"auto scalar: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
+    elif isinstance(alpha, str):
+        raise PenndynError(f"alpha takes 'auto', 'scalar', a number or None, got {alpha!r}")
     elif alpha is not None:
         model_config = model_config.with_alpha(float(alpha))
         alpha_source = "given"
@@ -241,8 +309,9 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         "alpha": alpha,
         "alpha_source": alpha_source,
         "samples": {"train": len(train_set), "validation": len(val_set), "test": len(test_set)},
-        "validation_error_percent": _error(model, val_set),
-        "test_error_percent": _error(model, test_set),
+        "joint_scale": list(model_config.joint_scale) if model_config.joint_scale else None,
+        **_errors(model, val_set, "validation"),
+        **_errors(model, test_set, "test"),
         "train_seconds": train_seconds,
         "compile_seconds": compile_seconds,
         "epochs_run": {ph["name"]: sum(1 for r in log if r["phase"] == ph["name"])
@@ -261,9 +330,13 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
     return TrainResult(model, metrics, out_dir, log)
 
 
-def _error(model: LagrangianModel, data: Dataset) -> float:
+def _errors(model: LagrangianModel, data: Dataset, name: str) -> dict[str, Any]:
+    """The torque error (%) on ``data`` overall, per joint and the worst joint."""
     pred = predict(model, data.q, data.qd, data.qdd)["total"]
-    return torque_error_percent(pred, data.tau_m)
+    per_joint = [torque_error_percent(pred[:, j], data.tau_m[:, j]) for j in range(data.dof)]
+    return {f"{name}_error_percent": torque_error_percent(pred, data.tau_m),
+            f"{name}_error_percent_per_joint": per_joint,
+            f"{name}_worst_joint": int(np.argmax(per_joint))}
 
 
 def _train_dict(config: TrainConfig) -> dict[str, Any]:
@@ -275,7 +348,8 @@ def _train_dict(config: TrainConfig) -> dict[str, Any]:
 def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
     if target == "gravity":
         def gravity_loss(q, qd, qdd, tau):
-            return torch.mean(torch.square(model.gravity_net(q) - tau))
+            (qv,) = model._to_virtual(q)
+            return torch.mean(torch.square(model.gravity_net(qv) - tau))
         return gravity_loss
     torque = model.virtual_torque
     if compiled:
@@ -292,12 +366,13 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
     if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
         for p in model.gravity_net.parameters():
             p.requires_grad_(phase["name"] != "dynamics")
+    torque_scale = _virtual_torque_scale(model, dtype)
     q, qd, qdd, tau = _tensors(phase["train"], dtype)
-    tau = tau * alpha
+    tau = tau * torque_scale
     val = None
     if phase["val"] is not None:
         vq, vqd, vqdd, vtau = _tensors(phase["val"], dtype)
-        val = (vq, vqd, vqdd, vtau * alpha)
+        val = (vq, vqd, vqdd, vtau * torque_scale)
     params = phase["params"]
     lr_start = phase.get("learning_rate", config.learning_rate)
     lr_end = min(config.final_learning_rate, lr_start)
@@ -322,7 +397,7 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
     anchor = None
     if phase.get("anchor") is not None:  # step 1's loss on the static samples stays on
         aq, _, _, atau = _tensors(phase["anchor"], dtype)
-        anchor = (aq, atau * alpha, _loss_fn(model, "gravity", False))
+        anchor = (aq, atau * torque_scale, _loss_fn(model, "gravity", False))
     n = q.shape[0]
     bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase['name']})",
                disable=not progress, leave=False, unit="epoch")
@@ -380,6 +455,13 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir
         _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config,
                           p_index + 1, 0, math.inf, -1, 0, fresh_optimizer=True)
     return compile_seconds
+
+
+def _virtual_torque_scale(model: LagrangianModel, dtype) -> torch.Tensor | float:
+    """alpha k (n,) with a per-joint scale, else alpha: tau' = this * tau (N m)."""
+    if model.scaled:
+        return (1.0 / model.torque_output_scale()).to(dtype)
+    return model.config.alpha
 
 
 def _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir):
