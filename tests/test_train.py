@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,7 +34,8 @@ def weights(model):
 
 def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
     out = tmp_path / "m"
-    result = train.train(small_data, ModelConfig("tspenn", 3, **SMALL), FAST, out=out)
+    result = train.train(small_data, ModelConfig("tspenn", 3, **SMALL), FAST, out=out,
+                         alpha="per-joint")
     names = sorted(p.name for p in out.iterdir())
     assert names == ["config.json", "metrics.json", "train_log.jsonl", "weights.safetensors"]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -39,7 +43,7 @@ def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
     scaling = train.choose_joint_scaling(train_split)
     assert metrics["alpha"] == scaling.alpha
     assert metrics["joint_scale"] == list(scaling.joint_scale)
-    assert metrics["alpha_source"].startswith("auto per joint")
+    assert metrics["alpha_source"].startswith("per joint")
     assert len(metrics["test_error_percent_per_joint"]) == 3
     assert metrics["test_worst_joint"] == int(np.argmax(metrics["test_error_percent_per_joint"]))
     assert metrics["epochs_run"] == {"gravity": 4, "dynamics": 6}
@@ -79,21 +83,21 @@ def test_a_joint_without_torque_cannot_be_scaled(small_data):
     tau = small_data.tau_m.copy()
     tau[:, 1] = 0.0
     dead = dataclasses.replace(small_data, tau_m=tau)
-    with pytest.raises(DataError, match=r"joint\(s\) 1 is all zero.*--alpha"):
+    with pytest.raises(DataError, match=r"joint\(s\) 1 is all zero.*--alpha auto"):
         train.choose_joint_scaling(dead)
     # the scalar alpha still trains it
-    result = train.train(dead, ModelConfig("penn", 3, **SMALL), FAST, alpha="scalar")
+    result = train.train(dead, ModelConfig("penn", 3, **SMALL), FAST)
     assert result.model.config.joint_scale is None
 
 
-def test_scalar_alpha_keeps_the_paper_scaling(small_data):
-    result = train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, alpha="scalar")
+def test_default_alpha_is_the_paper_scalar(small_data):
+    result = train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST)
     split = train.split_for_training(small_data, FAST)[0]
     assert result.metrics["alpha"] == train.choose_alpha(split.tau_m)
     c = result.model.config
     assert (c.joint_scale, c.q_mean, c.qd_std, c.mass_input_std) == (None, None, None, None)
     with pytest.raises(PenndynError, match="alpha takes"):
-        train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, alpha="per-joint")
+        train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, alpha="per joint")
 
 
 def test_two_step_training_freezes_gravity(small_data):
@@ -204,3 +208,18 @@ def test_split_seed_draws_the_split_apart_from_the_weights_seed():
     ids = [[sorted(set(part.trajectory_ids.tolist())) for part in parts]
            for parts in (by_split_seed, by_seed, other)]
     assert ids[0] == ids[1] and ids[0] != ids[2]
+
+
+def test_arms_benchmark_quick_reports_every_joint(tmp_path):
+    out = tmp_path / "arms.json"
+    script = Path(__file__).parents[1] / "benchmarks" / "bench_arms.py"
+    subprocess.run([sys.executable, str(script), "--quick", "--arms", "robot-5dof",
+                    "--threads", "1", "--json", str(out)], check=True, capture_output=True)
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["alpha"] for r in rows] == ["auto", "per-joint"]
+    for r in rows:
+        assert len(r["error_percent_per_joint"]) == 5
+        assert r["worst_joint"] == int(np.argmax(r["error_percent_per_joint"]))
+        assert r["meets_bar"] == (r["error_percent"] <= 1 and
+                                  max(r["error_percent_per_joint"]) <= 3)
+    assert rows[0]["joint_scale"] is None and len(rows[1]["joint_scale"]) == 5

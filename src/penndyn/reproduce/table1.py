@@ -47,7 +47,7 @@ def reproduce_table1(
         magnitude = robots.magnitudes(robots.load(name)).mass_matrix
         lnn = train(data, ModelConfig("lnn", 3), config, alpha=1.0)
         bar.update()
-        auto = train(data, ModelConfig("penn", 3), config, alpha="scalar")
+        auto = train(data, ModelConfig("penn", 3), config, alpha="auto")
         bar.update()
         sweep = {}
         for alpha in alphas:

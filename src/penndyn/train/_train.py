@@ -23,9 +23,8 @@ from penndyn.train import _folder as folder
 
 #: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
 ALPHA_TARGET_RMS = 10.0
-#: How far alpha="auto" evens out the joints' torque scales (see choose_joint_scaling).
-#: On a UR5 log (PENN 4x64, 300 epochs, held-out motion) the exponents 0, 0.5 and 1 gave
-#: 0.43, 0.45 and 1.09 % aggregate and 60, 32 and 26 % on the wrist (docs/models.md).
+#: How far alpha="per-joint" evens out the joints' torque scales (see choose_joint_scaling;
+#: the measurements behind 0.5 are in docs/models.md).
 JOINT_SCALE_EXPONENT = 0.5
 
 
@@ -111,7 +110,7 @@ def choose_alpha(tau_m: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class JointScaling:
-    """The data-chosen scaling of ``alpha="auto"``: alpha, the per-joint change of
+    """The data-chosen scaling of ``alpha="per-joint"``: alpha, the per-joint change of
     coordinates k and the networks' input normalization (see ``ModelConfig``)."""
 
     alpha: float
@@ -149,8 +148,8 @@ def choose_joint_scaling(data: Dataset, exponent: float = JOINT_SCALE_EXPONENT
     if dead.size:
         raise DataError(
             f"tau_m of joint(s) {', '.join(str(j) for j in dead)} is all zero in the training "
-            "data: no torque scale can be chosen for them; give --alpha a number (one scalar "
-            "scale) or record motion that loads every joint"
+            "data: no torque scale can be chosen for them; use --alpha auto or a number (one "
+            "scalar scale) or record motion that loads every joint"
         )
     geo = float(np.exp(np.mean(np.log(rms))))
     alpha = float(f"{ALPHA_TARGET_RMS / geo:.3g}")
@@ -197,9 +196,9 @@ def train(
 ) -> TrainResult:
     """Train a model on ``data`` and write the model folder to ``out`` (if given).
 
-    alpha: ``"auto"`` (per-joint scaling and input normalization chosen from the
-    training split, see ``choose_joint_scaling``), ``"scalar"`` (the paper's one alpha,
-    chosen from the training split's tau_m, see ``choose_alpha``), a number (that scalar
+    alpha: ``"auto"`` (the paper's one alpha, chosen from the training split's tau_m,
+    see ``choose_alpha``), ``"per-joint"`` (per-joint scaling and input normalization
+    chosen from the training split, see ``choose_joint_scaling``), a number (that scalar
     alpha), or ``None`` to keep ``model_config``'s scaling. ``resume`` continues from
     the checkpoint in ``out``.
     """
@@ -211,14 +210,15 @@ def train(
     out_dir = None if out is None else Path(out)
     train_set, val_set, test_set = split_for_training(data, config)
     alpha_source = "config"
-    if alpha == "auto":
+    if alpha == "per-joint":
         model_config = choose_joint_scaling(train_set).apply(model_config)
-        alpha_source = f"auto per joint: {ALPHA_TARGET_RMS:g} N m / RMS(tau_j)"
-    elif alpha == "scalar":
+        alpha_source = (f"per joint: {ALPHA_TARGET_RMS:g} N m / G, k = (G / RMS(tau_j))^"
+                        f"{JOINT_SCALE_EXPONENT:g}")
+    elif alpha == "auto":
         model_config = model_config.with_alpha(choose_alpha(train_set.tau_m))
-        alpha_source = f"auto scalar: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
+        alpha_source = f"auto: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
     elif isinstance(alpha, str):
-        raise PenndynError(f"alpha takes 'auto', 'scalar', a number or None, got {alpha!r}")
+        raise PenndynError(f"alpha takes 'auto', 'per-joint', a number or None, got {alpha!r}")
     elif alpha is not None:
         model_config = model_config.with_alpha(float(alpha))
         alpha_source = "given"
