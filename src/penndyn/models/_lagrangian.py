@@ -93,7 +93,7 @@ class LagrangianModel(nn.Module):
             return torch.zeros_like(qd)
         return self.friction_net(qd)
 
-    def _to_virtual(self, *states: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def to_virtual(self, *states: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """q, qd or qdd in the virtual coordinates (divided by k)."""
         return tuple(x / self._k for x in states) if self.scaled else states
 
@@ -106,7 +106,7 @@ class LagrangianModel(nn.Module):
     def _virtual_terms(self, q, qd, qdd):
         """(H qdd, c, g, f) of the virtual robot, each (B, n), from real q, qd, qdd."""
         n = self.config.dof
-        q, qd, qdd = self._to_virtual(q, qd, qdd)
+        q, qd, qdd = self.to_virtual(q, qd, qdd)
         out, out_dot, slopes = self.mass_net.forward_tangent(q, qd)
         m = self.n_entries
         L, ddiag = self._cholesky(out[:, :m])
@@ -147,7 +147,7 @@ class LagrangianModel(nn.Module):
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """H(q) (kg m^2), (B, n, n), symmetric positive definite."""
-        (q,) = self._to_virtual(q)
+        (q,) = self.to_virtual(q)
         L, _ = self._cholesky(self.mass_net(q)[:, : self.n_entries])
         h = L @ L.transpose(1, 2)
         if self.scaled:  # H = H' / (alpha k_i k_j)
@@ -156,7 +156,7 @@ class LagrangianModel(nn.Module):
 
     def gravity(self, q: torch.Tensor) -> torch.Tensor:
         """g(q) (N m)."""
-        (q,) = self._to_virtual(q)
+        (q,) = self.to_virtual(q)
         return self._to_real(self.virtual_gravity(q))
 
     def virtual_gravity(self, q_virtual: torch.Tensor) -> torch.Tensor:
@@ -166,7 +166,7 @@ class LagrangianModel(nn.Module):
 
     def friction(self, qd: torch.Tensor) -> torch.Tensor:
         """The friction estimate f(qd) of tau_f (N m); zero for LNN."""
-        (qd,) = self._to_virtual(qd)
+        (qd,) = self.to_virtual(qd)
         return self._to_real(self._virtual_friction(qd))
 
     # -- what export needs -----------------------------------------------------------------

@@ -348,7 +348,7 @@ def _train_dict(config: TrainConfig) -> dict[str, Any]:
 def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
     if target == "gravity":
         def gravity_loss(q, qd, qdd, tau):
-            (qv,) = model._to_virtual(q)
+            (qv,) = model.to_virtual(q)
             return torch.mean(torch.square(model.gravity_net(qv) - tau))
         return gravity_loss
     torque = model.virtual_torque
