@@ -300,7 +300,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         first_epoch = start_epoch if p_index == start_phase else 0
         ph_state = state if (state is not None and p_index == start_phase) else None
         compile_seconds += _run_phase(model, phase, p_index, first_epoch, ph_state, config,
-                                      alpha, out_dir, log, progress, model_config)
+                                      out_dir, log, progress, model_config)
         state = None
     train_seconds = time.perf_counter() - started
     model.eval()
@@ -348,8 +348,7 @@ def _train_dict(config: TrainConfig) -> dict[str, Any]:
 def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
     if target == "gravity":
         def gravity_loss(q, qd, qdd, tau):
-            (qv,) = model.to_virtual(q)
-            return torch.mean(torch.square(model.gravity_net(qv) - tau))
+            return torch.mean(torch.square(model.virtual_gravity(*model.to_virtual(q)) - tau))
         return gravity_loss
     torque = model.virtual_torque
     if compiled:
@@ -360,7 +359,7 @@ def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
     return torque_loss
 
 
-def _run_phase(model, phase, p_index, first_epoch, state, config, alpha, out_dir, log,
+def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
                progress, model_config) -> float:
     dtype = next(model.parameters()).dtype
     if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
