@@ -40,7 +40,27 @@ CONFIGS = [
     ModelConfig("tspenn", 4, (24, 16), gravity_hidden=(16,), friction_hidden=(8,), alpha=3.0,
                 joint_scale=(0.05, 0.3, 2.0, 33.0), q_mean=(0.1, -0.2, 0.0, 0.4),
                 q_std=(1.2, 1.5, 1.4, 1.3), qd_std=(1.5, 1.2, 2.0, 1.4), mass_input_std=0.6),
+    # the structured friction head, alone and beside the network (with per-joint scaling)
+    ModelConfig("penn", 3, (16, 16), friction_head="structured", alpha=5.0),
+    ModelConfig("tspenn", 4, (16, 16), gravity_hidden=(8,), friction_hidden=(8,), alpha=3.0,
+                friction_head="structured+network", joint_scale=(0.2, 1.0, 3.0, 9.0)),
 ]
+CONFIG_IDS = [f"{c.kind}-{c.dof}-{c.activation}" + ("-scaled" if c.joint_scale else "")
+              + ("-" + c.friction_head if c.friction_head != "network" else "")
+              for c in CONFIGS]
+
+
+def model_for(config, seed):
+    """A random model whose structured friction head (if any) is random too, with a
+    Coulomb step over a few hundredths of a rad/s that the test states cross."""
+    model, calib = random_model(config, seed=seed)
+    if model.friction_head is not None:
+        gen = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            for p in model.friction_head.parameters():
+                p.add_(0.5 * torch.randn(p.shape, generator=gen))
+            model.friction_head.log_coulomb_velocity.fill_(float(np.log(0.03)))
+    return model, calib
 
 
 def states(dof, count=64, seed=1):
@@ -85,10 +105,9 @@ def test_fixed_point_requantization_is_within_one_step():
 
 
 # -- quantization accuracy ------------------------------------------------------------------
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
-                         + ("-scaled" if c.joint_scale else ""))
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_int8_torque_is_close_to_float(config):
-    model, _ = random_model(config, seed=2)
+    model, _ = model_for(config, seed=2)
     q, qd, qdd = states(config.dof, 2000)
     qm = quantize(model, q, qd)
     ref = float64_torque(model, q[:300], qd[:300], qdd[:300])
@@ -110,10 +129,9 @@ def test_quantize_rejects_nonfinite_weights_and_bad_calibration():
 
 
 # -- host C -----------------------------------------------------------------------------------
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
-                         + ("-scaled" if c.joint_scale else ""))
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_float32_c_matches_float64_model(config):
-    model, _ = random_model(config, seed=3)
+    model, _ = model_for(config, seed=3)
     q, qd, qdd = states(config.dof, 200)
     ref = float64_torque(model, q, qd, qdd)
     got = HostTorque(generate(model), config.dof)(q, qd, qdd).astype(np.float64)
@@ -121,10 +139,9 @@ def test_float32_c_matches_float64_model(config):
     assert np.max(per_sample) < 1e-5, np.max(per_sample)
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.kind}-{c.dof}-{c.activation}"
-                         + ("-scaled" if c.joint_scale else ""))
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_int8_c_is_bit_exact_with_numpy_reference(config):
-    model, _ = random_model(config, seed=4)
+    model, _ = model_for(config, seed=4)
     q, qd, qdd = states(config.dof, 1000, seed=5)
     qm = quantize(model, q, qd)
     sources = generate(model, True, (q, qd))

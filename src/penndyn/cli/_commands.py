@@ -81,7 +81,12 @@ def _simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--move", type=float, default=1.5, help="via points: seconds per move")
     p.add_argument("--via-step", type=float, help="via points as a random walk with steps "
                    "of at most this (rad): short moves, many static poses")
-    p.add_argument("--friction", help="viscous friction beta (N m s/rad): one value or per joint")
+    p.add_argument(
+        "--friction", metavar="SPEC",
+        help="the joints' friction: viscous beta (N m s/rad), one value or per joint "
+        "('2.5,2.5,1.5'), or KEY=VALUES items: 'viscous=2.5 coulomb=0.4 stribeck=0.2 "
+        "vc=0.01 vs=0.1' (Coulomb and Stribeck in N m, speeds in rad/s; "
+        "coulomb_negative=... for an asymmetric law)")
     p.add_argument(
         "--noise", default="", metavar="KEY=STD,...",
         help="Gaussian measurement noise, e.g. q=1e-4,qd=1e-3,qdd=0.05,tau_m=0.01 (SI units)",
@@ -118,8 +123,7 @@ def _noise(text: str) -> sim.Noise:
 
 
 def _simulate_from_args(args: argparse.Namespace, progress: bool) -> Dataset:
-    friction = None if args.friction is None else _floats(args.friction, "--friction")
-    robot = robots.load(args.robot, friction)
+    robot = robots.load(args.robot, args.friction)
     refs = sim.random_trajectories(robot, args.trajectories, args.seconds, args.kind, args.seed,
                                    hold=args.hold, move=args.move, step=args.via_step)
     return sim.simulate(
@@ -147,6 +151,7 @@ def cmd_robots(args: argparse.Namespace) -> int:
             "table1_magnitude": target,
             "ratio_to_table1": None if target is None else mag.mass_matrix / target,
             "friction": robot.friction_coefficients.tolist(),
+            "friction_law": robot.friction_law.to_dict(),
             "description": robot.description,
         })
     if args.json:

@@ -15,6 +15,7 @@ from penndyn import robots, sim, train
 from penndyn._io import atomic_write_text
 from penndyn.data import Dataset, plot_dataset
 from penndyn.errors import PenndynError
+from penndyn.models import FRICTION_HEADS
 
 DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,64,64"}
 
@@ -30,6 +31,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
     p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
     p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")
+    p.add_argument("--friction-head", default="network", choices=list(FRICTION_HEADS),
+                   help="penn, tspenn: what models friction: the network f(qd) (the "
+                   "paper's), the structured head (viscous, Coulomb, Stribeck per joint, "
+                   "which keeps dry friction's step at rest) or both")
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
     p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
     p.add_argument("--static-epochs", type=int, default=train.TrainConfig.static_epochs)
@@ -53,6 +58,23 @@ def add_parsers(sub) -> None:
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics here")
     p.set_defaults(handler=cmd_train)
 
+    p = sub.add_parser("baseline", help="what a user would pick instead, on the same data and "
+                       "split as train: least-squares identification (the robot's URDF) or a "
+                       "black-box MLP")
+    p.add_argument("data", type=Path, help="data set (.npz)")
+    p.add_argument("--method", required=True, choices=["least-squares", "mlp"])
+    p.add_argument("--robot", help="least-squares: the robot (preset, real arm or URDF) whose "
+                   "kinematics the regressor uses; default: the data set's robot")
+    p.add_argument("--coulomb-velocity", type=float, default=0.01,
+                   help="least-squares: the Coulomb column is tanh(qd / this) (rad/s)")
+    p.add_argument("--hidden", help="mlp: hidden widths (default: as many parameters as "
+                   "penndyn train's PENN)")
+    p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", type=Path, metavar="FILE")
+    p.set_defaults(handler=cmd_baseline)
+
     p = sub.add_parser("evaluate", help="torque error and latent errors of a model on data")
     p.add_argument("model", type=Path, help="model folder")
     p.add_argument("data", type=Path, help="data set (.npz)")
@@ -68,9 +90,15 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9"])
+    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9", "arms"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
-    p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g")
+    p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
+                   "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
+    p.add_argument("--methods", help="arms: a subset of tspenn, penn, mlp, least-squares")
+    p.add_argument("--splits", help="arms: extrapolation splits, a subset of speed, "
+                   "workspace ('none': held-out motion only)")
+    p.add_argument("--friction-head", default="network", choices=list(FRICTION_HEADS),
+                   help="arms: the PENNs' friction model")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=2, help="fig8/fig9: parallel children")
@@ -107,6 +135,47 @@ def progress() -> bool:
     return sys.stderr.isatty()
 
 
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from penndyn.models import ModelConfig, build  # noqa: PLC0415
+
+    data = Dataset.load(args.data)
+    tc = train.TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads)
+    train_set, val_set, test_set = train.split_for_training(data, tc)
+    info: dict[str, Any] = {"method": args.method, "train_samples": len(train_set),
+                            "test_samples": len(test_set)}
+    if args.method == "least-squares":
+        name = args.robot or data.metadata.get("robot")
+        if not name:
+            raise PenndynError("least squares needs the robot's kinematics: --robot NAME|URDF")
+        model = train.fit_least_squares(robots.load(name), train_set, args.coulomb_velocity,
+                                        seed=args.seed)
+        info["base_parameters"] = model.parameters
+        info["fit_seconds"] = model.fit_seconds
+    else:
+        widths = _widths(args.hidden)
+        if widths is None:
+            penn = build(ModelConfig("penn", data.dof, _widths(DEFAULT_HIDDEN["penn"])))
+            widths = train.mlp_hidden_for(train.parameter_count(penn), data.dof)
+        if any(w < 1 for w in widths) or not widths:
+            raise PenndynError(f"--hidden widths must be >= 1, got {args.hidden!r}")
+        model = train.train_mlp(train_set, val_set, widths, epochs=args.epochs, seed=args.seed,
+                                threads=args.threads)
+        info.update(hidden=list(widths), parameters=train.parameter_count(model),
+                    fit_seconds=model.fit_seconds)
+    scores = train.baseline_errors(model, test_set)
+    scores.pop("predictions")
+    info.update(scores)
+    print(f"{args.method} on {args.data} (fitted on {len(train_set)} samples in "
+          f"{info['fit_seconds']:.1f} s): test torque error {info['torque_error_percent']:.3f} %")
+    print("  per joint (%): " + _per_joint(info["torque_error_percent_per_joint"]))
+    if args.method == "least-squares":
+        friction = {k: v for k, v in model.parameters.items()
+                    if k.endswith((".viscous", ".coulomb"))}
+        print("  friction: " + ", ".join(f"{k} {v:.4g}" for k, v in friction.items()))
+    write_json(args.json, info)
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from penndyn.models import ModelConfig  # noqa: PLC0415
 
@@ -129,6 +198,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.model, data.dof, _widths(args.hidden or DEFAULT_HIDDEN[args.model]),
         gravity_hidden=_widths(args.gravity_hidden),
         friction_hidden=_widths(args.friction_hidden), activation=args.activation,
+        friction_head=args.friction_head,
     )
     tc = train.TrainConfig(
         epochs=args.epochs, static_epochs=args.static_epochs,
@@ -187,6 +257,7 @@ def _print_tracking(result: dict[str, Any]) -> None:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from penndyn.reproduce import (  # noqa: PLC0415
+        reproduce_arms,
         reproduce_fig5,
         reproduce_fig6,
         reproduce_fig8,
@@ -205,6 +276,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     elif stem == "fig8":
         payload = reproduce_fig8(out, args.quick, seed=args.seed, workers=args.workers,
                                  progress=True)
+    elif args.what == "arms":
+        from penndyn.reproduce.arms import ARMS, METHODS, SPLITS  # noqa: PLC0415
+
+        splits = (() if args.splits == "none" else
+                  tuple(args.splits.split(",")) if args.splits else SPLITS)
+        payload = reproduce_arms(
+            out, args.quick, tuple(args.robots.split(",")) if args.robots else ARMS,
+            tuple(args.methods.split(",")) if args.methods else METHODS, splits,
+            seed=args.seed, threads=args.threads, friction_head=args.friction_head,
+            progress=progress())
     elif args.what == "fig6":
         payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
                                  threads=args.threads)

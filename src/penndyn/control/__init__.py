@@ -22,8 +22,8 @@ def model_dynamics(model: LagrangianModel) -> InverseDynamics:
 
 def true_dynamics(robot: Robot) -> InverseDynamics:
     """The exact inverse dynamics, friction included (the best any model can do)."""
-    beta = robot.friction_coefficients
-    return lambda q, qd, a: robot._rnea(robot._pool, q, qd, a) + beta * qd  # noqa: SLF001
+    friction = robot.friction_law.torque
+    return lambda q, qd, a: robot._rnea(robot._pool, q, qd, a) - friction(qd)  # noqa: SLF001
 
 
 def pd_dynamics(robot: Robot) -> InverseDynamics:

@@ -200,6 +200,9 @@ def generate_int8(qm: QuantizedModel) -> Sources:
     if qm.friction is not None:
         macs += _int8_net(e, "F", qm.friction, body, qd, None, "pd_f", None, 0)
         f_term = " - pd_f[i]"
+    if qm.friction_head is not None:
+        _friction_head(e, body, n, qm.friction_head, qd, qm.friction is not None)
+        f_term = " - pd_f[i]"
     body.append(f"    for (int i = 0; i < {n}; ++i) tau[i] = (((pd_ihq[i] - pd_grad[i]) + "
                 f"{g}[i]){f_term}) * {out_scale};")
     buffers = [
@@ -208,7 +211,8 @@ def generate_int8(qm: QuantizedModel) -> Sources:
         f"static int32_t pd_acc[{widest}], pd_accd[{widest}];",
         f"static int16_t pd_slope[{len(hidden_widths)}][{max(hidden_widths)}];",
         f"static float pd_out[{mass_out}], pd_dout[{m}], pd_grad[{n}];",
-        *_latent_buffers(n, qm.gravity is not None, qm.friction is not None),
+        *_latent_buffers(n, qm.gravity is not None,
+                         qm.friction is not None or qm.friction_head is not None),
         f"static float pd_L[{n * n}], pd_Ld[{n * n}], pd_sd[{n}], pd_ihq[{n}], pd_bar[{m}];",
     ]
     return _sources(qm.dof, e, buffers, body, widest, True, macs)
@@ -300,6 +304,10 @@ def generate_float(model) -> Sources:
         macs += _float_net(e, "F", _float_layers(model.friction_net), softplus, body, qd,
                            None, "pd_f", None)
         f_term = " - pd_f[i]"
+    if model.friction_head is not None:
+        constants = {k: v.numpy() for k, v in model.friction_head.virtual_constants().items()}
+        _friction_head(e, body, n, constants, qd, model.friction_net is not None)
+        f_term = " - pd_f[i]"
     body.append(f"    for (int i = 0; i < {n}; ++i) tau[i] = (((pd_ihq[i] - pd_grad[i]) + "
                 f"{g}[i]){f_term}) * {out_scale};")
     nets = [model.mass_net] + [x for x in (model.gravity_net, model.friction_net) if x]
@@ -312,10 +320,23 @@ def generate_float(model) -> Sources:
         f"static float pd_fa[{widest}], pd_fd[{widest}], pd_fz[{widest}], pd_fe[{widest}];",
         f"static float pd_fs[{len(hidden)}][{max(hidden)}];",
         f"static float pd_out[{mass_out}], pd_dout[{mass_out}], pd_grad[{n}];",
-        *_latent_buffers(n, model.gravity_net is not None, model.friction_net is not None),
+        *_latent_buffers(n, model.gravity_net is not None,
+                         model.friction_net is not None or model.friction_head is not None),
         f"static float pd_L[{n * n}], pd_Ld[{n * n}], pd_sd[{n}], pd_ihq[{n}], pd_bar[{m}];",
     ]
     return _sources(n, e, buffers, body, _pad4(widest), False, macs)
+
+
+#: The order of the structured friction head's constants in its C array.
+HEAD_CONSTANTS = ("fv", "fc", "fa", "fs", "ivc", "ivs")
+
+
+def _friction_head(e: _Emitter, body: list[str], n: int, constants, qd: str,
+                   accumulate: bool) -> None:
+    """The structured friction head into pd_f (added to the network's output if any)."""
+    values = np.concatenate([np.asarray(constants[k], np.float32) for k in HEAD_CONSTANTS])
+    name = e.array("float", "FH_C", values)
+    body.append(f"    pd_friction_head({n}, {qd}, {name}, {int(accumulate)}, pd_f);")
 
 
 def _latent_buffers(n: int, gravity: bool, friction: bool) -> list[str]:

@@ -42,6 +42,8 @@ def architecture_cost(config: ModelConfig) -> tuple[int, int]:
             w = [n, *extra, n]
             macs += sum(a * b for a, b in zip(w[:-1], w[1:], strict=True))
             neurons += sum(extra)
+    if config.friction_head != "network":  # the structured head: a tanh and an exp per joint
+        neurons += 2 * n
     return macs, neurons
 
 

@@ -8,7 +8,14 @@
 torch.Size([8, 3])
 """
 
-from penndyn.models._config import ACTIVATIONS, KINDS, ModelConfig, ModelConfigError
+from penndyn.models._config import (
+    ACTIVATIONS,
+    FRICTION_HEADS,
+    KINDS,
+    ModelConfig,
+    ModelConfigError,
+)
+from penndyn.models._friction import FrictionHead
 from penndyn.models._lagrangian import (
     LATENT_NAMES,
     LNN,
@@ -22,6 +29,8 @@ from penndyn.models._predict import predict
 
 __all__ = [
     "ACTIVATIONS",
+    "FRICTION_HEADS",
+    "FrictionHead",
     "KINDS",
     "LATENT_NAMES",
     "LNN",

@@ -13,6 +13,9 @@ KINDS = ("lnn", "penn", "tspenn")
 #: Configuration fields that hold one number per joint.
 PER_JOINT = ("joint_scale", "q_mean", "q_std", "qd_std")
 ACTIVATIONS = ("softplus", "tanh")
+#: What models the friction of penn and tspenn: the paper's network f(qd), the
+#: structured head (viscous, Coulomb, Stribeck per joint), or both summed.
+FRICTION_HEADS = ("network", "structured", "structured+network")
 
 
 class ModelConfigError(PenndynError):
@@ -31,6 +34,10 @@ class ModelConfig:
         and penn).
     gravity_hidden: hidden widths of the gravity network (tspenn only).
     friction_hidden: hidden widths of the friction network (penn and tspenn).
+    friction_head: ``network`` (the paper's MLP f(qd)), ``structured`` (per joint
+        -(Fv qd + (Fc + Fa s + Fs exp(-(qd/vs)^2)) s), s = tanh(qd/vc), with learned
+        coefficients: it keeps dry friction's sign change at rest) or
+        ``structured+network`` (the two summed: the head's step, the network's rest).
     activation: ``softplus`` or ``tanh`` (smooth: the torque needs second derivatives).
     alpha: torque scaling factor; the networks model the virtual robot alpha * tau.
     joint_scale: per-joint change of generalized coordinates k (dimensionless, one per
@@ -56,6 +63,7 @@ class ModelConfig:
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     gravity_hidden: tuple[int, ...] | None = None
     friction_hidden: tuple[int, ...] | None = None
+    friction_head: str = "network"
     activation: str = "tanh"
     alpha: float = 1.0
     joint_scale: tuple[float, ...] | None = None
@@ -118,7 +126,17 @@ class ModelConfig:
             raise ModelConfigError("lnn has neither a friction nor a separate gravity network")
         if self.kind == "penn" and self.gravity_hidden:
             raise ModelConfigError("penn shares one network for L and g; use tspenn")
-        if self.kind in ("penn", "tspenn") and not self.friction_hidden:
+        if self.friction_head not in FRICTION_HEADS:
+            raise ModelConfigError(
+                f"unknown friction_head {self.friction_head!r}; use one of {FRICTION_HEADS}")
+        if self.kind == "lnn" and self.friction_head != "network":
+            raise ModelConfigError("lnn has no friction model; use penn or tspenn")
+        if self.friction_head == "structured":
+            if self.friction_hidden:
+                raise ModelConfigError(
+                    "friction_head 'structured' has no friction network: drop "
+                    "friction_hidden or use 'structured+network'")
+        elif self.kind in ("penn", "tspenn") and not self.friction_hidden:
             object.__setattr__(self, "friction_hidden", (32, 32, 32))
         if self.kind == "tspenn" and not self.gravity_hidden:
             object.__setattr__(self, "gravity_hidden", (32, 32, 32, 32))

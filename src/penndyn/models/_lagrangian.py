@@ -26,6 +26,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from penndyn.models._config import ModelConfig
+from penndyn.models._friction import FrictionHead
 from penndyn.models._mlp import MLP
 
 LATENT_NAMES = ("inertia", "coriolis", "gravity", "friction", "total")
@@ -63,6 +64,8 @@ class LagrangianModel(nn.Module):
             MLP(n, config.friction_hidden, n, config.activation, *qd_norm)
             if config.friction_hidden else None
         )
+        self.friction_head = (FrictionHead(n, k) if config.friction_head != "network"
+                              else None)
         self.scaled = config.per_joint_scaled
         self.register_buffer("_k", k.float(), persistent=False)
         # Scatter matrix: L_flat (B, n*n) = entries (B, m) @ P, entries = [diag, lower].
@@ -89,9 +92,23 @@ class LagrangianModel(nn.Module):
         return mass_out[:, self.n_entries:]
 
     def _virtual_friction(self, qd: torch.Tensor) -> torch.Tensor:
-        if self.friction_net is None:
-            return torch.zeros_like(qd)
-        return self.friction_net(qd)
+        f = None if self.friction_net is None else self.friction_net(qd)
+        if self.friction_head is not None:
+            h = self.friction_head(qd)
+            f = h if f is None else f + h
+        return torch.zeros_like(qd) if f is None else f
+
+    def friction_parameters(self) -> list[nn.Parameter]:
+        """The parameters of f: the friction network's and the structured head's."""
+        return [*(self.friction_net.parameters() if self.friction_net is not None else ()),
+                *(self.friction_head.parameters() if self.friction_head is not None else ())]
+
+    def friction_law(self) -> dict[str, list[float]] | None:
+        """The structured head's friction law in SI units (see ``FrictionHead.physical``);
+        None without a head."""
+        if self.friction_head is None:
+            return None
+        return self.friction_head.physical(self.torque_output_scale())
 
     def to_virtual(self, *states: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """q, qd or qdd in the virtual coordinates (divided by k)."""

@@ -23,6 +23,14 @@ def _softplus(a: np.ndarray) -> np.ndarray:
     return np.logaddexp(0.0, a)
 
 
+def friction_head(c: dict[str, np.ndarray], qd: np.ndarray) -> np.ndarray:
+    """The structured friction head on virtual speeds qd' with the constants of
+    ``FrictionHead.virtual_constants``: -(fv qd' + (fc + fa s + fs e) s)."""
+    s = np.tanh(qd * c["ivc"])
+    x = qd * c["ivs"]
+    return -(c["fv"] * qd + (c["fc"] + c["fa"] * s + c["fs"] * np.exp(-(x * x))) * s)
+
+
 class NumpyTorque:
     """Callable ``(q, qd, qdd) -> tau_m`` (N m) in float64 from a snapshot of ``model``.
 
@@ -42,6 +50,8 @@ class NumpyTorque:
         self.mass = _layers(model.mass_net)
         self.gravity = None if model.gravity_net is None else _layers(model.gravity_net)
         self.friction = None if model.friction_net is None else _layers(model.friction_net)
+        self.head = (None if model.friction_head is None else
+                     {k: v.numpy() for k, v in model.friction_head.virtual_constants().items()})
         self.m = model.n_entries
         n = c.dof
         rows, cols = np.tril_indices(n, -1)
@@ -97,4 +107,6 @@ class NumpyTorque:
         tau = inertia + h_dot_qd - z + g
         if self.friction is not None:
             tau -= self._mlp(self.friction, qd)
+        if self.head is not None:
+            tau -= friction_head(self.head, qd)
         return tau * self.out_scale if self.scaled else tau / self.alpha

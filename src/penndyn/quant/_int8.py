@@ -140,6 +140,9 @@ class QuantizedModel:
     #: before the networks, tau = tau' * torque_output_scale (float32) after them.
     joint_input_scale: np.ndarray | None = None
     torque_output_scale: np.ndarray | None = None
+    #: The structured friction head's constants (float32, on virtual speeds; see
+    #: ``FrictionHead.virtual_constants``), computed in float32 beside the int8 nets.
+    friction_head: dict[str, np.ndarray] | None = None
 
     @property
     def n_entries(self) -> int:
@@ -313,9 +316,11 @@ def quantize(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None = None
                else _quantize_net(model.gravity_net, c.activation, q))
     friction = (None if model.friction_net is None
                 else _quantize_net(model.friction_net, c.activation, qd))
+    head = (None if model.friction_head is None else
+            {k: v.numpy().astype(F) for k, v in model.friction_head.virtual_constants().items()})
     return QuantizedModel(n, c.kind, float(c.alpha), float(c.diagonal_shift),
                           float(c.diagonal_epsilon), mass, gravity, friction, len(q),
-                          input_scale, output_scale)
+                          input_scale, output_scale, head)
 
 
 # -- the integer reference ------------------------------------------------------------------
@@ -371,6 +376,15 @@ def _sum_products(pairs) -> np.ndarray:
     return total
 
 
+def friction_head_f32(c: dict[str, np.ndarray], qd: np.ndarray) -> np.ndarray:
+    """The structured friction head in float32, operation for operation as the C's
+    ``pd_friction_head``."""
+    s = fm.tanh(qd * c["ivc"])
+    x = qd * c["ivs"]
+    dry = (c["fc"] + c["fa"] * s) + c["fs"] * fm.exp(-(x * x))
+    return -((c["fv"] * qd) + dry * s)
+
+
 def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
     """tau_m (N m), float32 (B, n), exactly as the generated int8 C computes it."""
     q, qd, qdd = (np.atleast_2d(np.asarray(v, F)) for v in (q, qd, qdd))
@@ -406,6 +420,9 @@ def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
     else:
         g = _net_forward(qm.gravity, q)[0]
     f = _net_forward(qm.friction, qd)[0] if qm.friction is not None else None
+    if qm.friction_head is not None:
+        h = friction_head_f32(qm.friction_head, qd)
+        f = h if f is None else f + h
     inv_alpha = F(1.0 / qm.alpha)
     tau = []
     for i in range(n):

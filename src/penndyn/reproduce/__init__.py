@@ -1,8 +1,16 @@
-"""Reproductions of the paper's figures: ``penndyn reproduce table1|fig5|fig6|fig8|fig9``."""
+"""Reproductions of the paper's figures (``penndyn reproduce table1|fig5|fig6|fig8|fig9``)
+and the benchmark of real arms (``penndyn reproduce arms``)."""
 
+from penndyn.reproduce.arms import reproduce_arms
 from penndyn.reproduce.fig5 import reproduce_fig5
 from penndyn.reproduce.fig6 import reproduce_fig6
 from penndyn.reproduce.fig8 import reproduce_fig8
 from penndyn.reproduce.table1 import reproduce_table1
 
-__all__ = ["reproduce_fig5", "reproduce_fig6", "reproduce_fig8", "reproduce_table1"]
+__all__ = [
+    "reproduce_arms",
+    "reproduce_fig5",
+    "reproduce_fig6",
+    "reproduce_fig8",
+    "reproduce_table1",
+]

@@ -21,6 +21,7 @@ from penndyn.robots._build import (
     real_robots_available,
     serial_arm,
 )
+from penndyn.robots._friction import JointFriction
 from penndyn.robots._presets import (
     DEFAULT_ROBOT,
     PRESETS,
@@ -33,6 +34,7 @@ from penndyn.robots._robot import Robot
 
 __all__ = [
     "DEFAULT_ROBOT",
+    "JointFriction",
     "PRESETS",
     "REAL_ROBOTS",
     "TABLE1_MAGNITUDES",
@@ -56,21 +58,30 @@ def known_names() -> list[str]:
 
 
 def load(
-    name: str | os.PathLike[str], friction: float | Sequence[float] | None = None
+    name: str | os.PathLike[str],
+    friction: float | Sequence[float] | JointFriction | str | None = None,
 ) -> Robot:
     """A robot by preset name (``robot-a`` ... ``robot-g``, ``robot-friction``,
+    ``robot-coulomb``,
     ``robot-5dof``, ``robot-7dof``), real arm (``panda``, ``ur5``) or URDF path.
 
-    ``friction`` overrides the viscous friction coefficients beta (N m s/rad).
+    ``friction`` overrides the robot's friction: a ``JointFriction`` law, viscous
+    coefficients beta (N m s/rad), or a specification as ``JointFriction.parse`` reads
+    it (``"viscous=1 coulomb=0.3,0.3,0.1"``).
     """
     key = os.fspath(name)
     if key in PRESETS:
         robot = PRESETS[key]()
+    elif key in REAL_ROBOTS:
+        robot = load_real(key)
+    elif key.lower().endswith(".urdf") or Path(key).is_file():
+        robot = from_urdf(key)
+    else:
+        robot = None
+    if robot is not None:
+        if isinstance(friction, str):
+            friction = JointFriction.parse(friction, robot.dof)
         return robot if friction is None else robot.with_friction(friction)
-    if key in REAL_ROBOTS:
-        return load_real(key, friction)
-    if key.lower().endswith(".urdf") or Path(key).is_file():
-        return from_urdf(key, friction)
     raise RobotError(
         f"unknown robot {key!r}; known: {', '.join(known_names())}, or a path to a .urdf file"
     )

@@ -12,6 +12,7 @@ import numpy as np
 import pinocchio as pin
 
 from penndyn.errors import RobotError
+from penndyn.robots._friction import JointFriction
 from penndyn.robots._robot import Robot
 
 _JOINTS = {"x": pin.JointModelRX, "y": pin.JointModelRY, "z": pin.JointModelRZ}
@@ -35,7 +36,7 @@ def serial_arm(
     axes: str | None = None,
     lower: Sequence[float] | None = None,
     upper: Sequence[float] | None = None,
-    friction: float | Sequence[float] = 0.0,
+    friction: float | Sequence[float] | JointFriction = 0.0,
     armature: float | Sequence[float] = 0.0,
     max_velocity: float = 10.0,
     max_effort: float = 1.0e4,
@@ -55,7 +56,8 @@ def serial_arm(
         axes: rotation axes, a string of x, y, z of length dof.
         lower, upper: joint position limits (rad); by default +-pi for z joints and
             +-2 rad for the others.
-        friction: viscous friction coefficients beta (N m s/rad), scalar or per joint.
+        friction: a ``JointFriction`` law, or viscous friction coefficients beta
+            (N m s/rad), scalar or per joint.
         armature: reflected rotor inertia of each joint's motor (kg m^2), added to the
             diagonal of H(q) (Pinocchio's ``model.armature``).
         max_velocity, max_effort: limits stored in the model (rad/s, N m).
@@ -80,7 +82,9 @@ def serial_arm(
     hi = -default_lo if upper is None else np.asarray(upper, dtype=float)
     if lo.shape != (n,) or hi.shape != (n,) or np.any(lo >= hi):
         raise RobotError(f"joint limits must be {n} pairs with lower < upper, got {lo}, {hi}")
-    beta = np.broadcast_to(np.asarray(friction, dtype=float), (n,))
+    law = (friction if isinstance(friction, JointFriction)
+           else JointFriction.make(n, viscous=friction))
+    beta = np.array(law.viscous)
     rotor = np.broadcast_to(np.asarray(armature, dtype=float), (n,))
     if not np.all(np.isfinite(rotor)) or np.any(rotor < 0):
         raise RobotError(f"armature must be finite and >= 0, got {rotor}")
@@ -107,12 +111,12 @@ def serial_arm(
         placement = pin.SE3(np.eye(3), np.array([0.0, 0.0, lengths_a[i]]))
     model.damping = beta.copy()
     model.armature = rotor.copy()
-    return Robot(name, model, beta, description)
+    return Robot(name, model, law, description)
 
 
 def from_urdf(
     path: str | os.PathLike[str],
-    friction: float | Sequence[float] | None = None,
+    friction: float | Sequence[float] | JointFriction | None = None,
     locked_joints: Sequence[str] = (),
     name: str | None = None,
 ) -> Robot:
@@ -120,7 +124,8 @@ def from_urdf(
 
     Args:
         path: the URDF file.
-        friction: viscous friction beta (N m s/rad); by default the joints' URDF
+        friction: a ``JointFriction`` law or viscous friction beta (N m s/rad); by
+            default viscous friction with the joints' URDF
             ``<dynamics damping=...>`` values.
         locked_joints: names of joints to lock at their neutral position (for example a
             gripper's fingers), removing them from the model.
@@ -139,7 +144,7 @@ def from_urdf(
 
 def _finish(
     model: pin.Model,
-    friction: float | Sequence[float] | None,
+    friction: float | Sequence[float] | JointFriction | None,
     locked_joints: Sequence[str],
     name: str,
     source: str,
@@ -154,15 +159,19 @@ def _finish(
         model = pin.buildReducedModel(model, ids, pin.neutral(model))
     if model.nv == 0:
         raise RobotError(f"{source} has no moving joints")
-    beta = np.array(model.damping) if friction is None else np.asarray(friction, dtype=float)
-    if beta.ndim not in (0, 1) or (beta.ndim == 1 and beta.size != model.nv):
-        raise RobotError(
-            f"friction must be a scalar or {model.nv} values for {name}, got {beta.size}"
-        )
+    if isinstance(friction, JointFriction):
+        law: JointFriction | np.ndarray = friction
+    else:
+        beta = np.array(model.damping) if friction is None else np.asarray(friction, dtype=float)
+        if beta.ndim not in (0, 1) or (beta.ndim == 1 and beta.size != model.nv):
+            raise RobotError(
+                f"friction must be a scalar or {model.nv} values for {name}, got {beta.size}"
+            )
+        law = np.broadcast_to(beta, (model.nv,)).copy()
     lo, hi = np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit)
     if model.nq == model.nv and (np.any(~np.isfinite(lo)) or np.any(~np.isfinite(hi))):
         raise RobotError(f"{source}: every joint needs finite position limits")
-    return Robot(name, model, np.broadcast_to(beta, (model.nv,)).copy(), f"from {source}")
+    return Robot(name, model, law, f"from {source}")
 
 
 #: Real arms from the optional ``example-robot-data-loaders`` package: name -> (loader
@@ -178,7 +187,9 @@ def real_robots_available() -> bool:
     return importlib.util.find_spec("example_robot_data") is not None
 
 
-def load_real(name: str, friction: float | Sequence[float] | None = None) -> Robot:
+def load_real(
+    name: str, friction: float | Sequence[float] | JointFriction | None = None
+) -> Robot:
     """Load a real arm (``panda``: Franka Panda, 7 arm joints; ``ur5``) offline.
 
     Needs the optional extra ``pip install 'penndyn[robots]'``.

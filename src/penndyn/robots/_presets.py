@@ -1,4 +1,5 @@
-"""Built-in robots: the paper's seven 3-DoF arms, a friction arm, 5- and 7-DoF arms.
+"""Built-in robots: the paper's seven 3-DoF arms, two friction arms (viscous; viscous,
+Coulomb and Stribeck), 5- and 7-DoF arms.
 
 Table I presets (``robot-a`` ... ``robot-g``). ``robot-a`` is the paper's arm: link
 lengths 0.1 m, link masses 0.175, 0.15, 0.125 kg (radius 0.025 m; the paper gives no
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from penndyn.robots._build import serial_arm
+from penndyn.robots._friction import JointFriction
 from penndyn.robots._robot import Robot
 
 #: The paper's Table I row "magnitude" (mean |H_ij|) for robot-a ... robot-g.
@@ -107,6 +109,24 @@ def _robot_friction() -> Robot:
     )
 
 
+#: robot-coulomb's friction law: robot-friction's viscous terms plus Coulomb friction of
+#: 3-4 % of each joint's peak torque in its default data (16, 24, 9 N m), Stribeck
+#: friction half as large again at rest, smoothed over 5 mrad/s.
+COULOMB_FRICTION = JointFriction.make(
+    3, viscous=(2.5, 2.5, 1.5), coulomb=(0.6, 0.8, 0.3), stribeck=(0.3, 0.4, 0.15),
+    coulomb_velocity=0.005, stribeck_velocity=0.1,
+)
+
+
+def _robot_coulomb() -> Robot:
+    arm = _robot_friction()
+    return Robot(
+        "robot-coulomb", arm.model, COULOMB_FRICTION,
+        description="robot-friction with Coulomb and Stribeck friction beside the viscous: "
+        "dry friction of 3-4 % of the peak torque, a sign change at rest",
+    )
+
+
 def _robot_5dof() -> Robot:
     return serial_arm(
         "robot-5dof",
@@ -136,6 +156,7 @@ def _robot_7dof() -> Robot:
 PRESETS: dict[str, Callable[[], Robot]] = {
     **{name: _table1(name) for name in TABLE1_MAGNITUDES},
     "robot-friction": _robot_friction,
+    "robot-coulomb": _robot_coulomb,
     "robot-5dof": _robot_5dof,
     "robot-7dof": _robot_7dof,
 }

@@ -1,4 +1,4 @@
-"""The ``Robot`` type: a Pinocchio model plus viscous friction, with batched ground truth."""
+"""The ``Robot`` type: a Pinocchio model plus a joint friction law, with batched ground truth."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import numpy as np
 import pinocchio as pin
 
 from penndyn.errors import DataError, RobotError
+from penndyn.robots._friction import JointFriction
 
 
 def as_states(x: object, dof: int, name: str) -> tuple[np.ndarray, bool]:
@@ -31,7 +32,7 @@ def as_states(x: object, dof: int, name: str) -> tuple[np.ndarray, bool]:
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """A rigid-body arm with viscous joint friction: the ground truth of penndyn.
+    """A rigid-body arm with joint friction: the ground truth of penndyn.
 
     ``model`` is the Pinocchio model (constants), usable directly by anyone who wants
     to check a number. Every method takes batches of shape (B, dof) (a single state of
@@ -39,13 +40,14 @@ class Robot:
     q in rad, qd in rad/s, qdd in rad/s^2, torques in N m.
 
     The equation of motion is ``tau_m + tau_f = H(q) qdd + c(q, qd) + g(q)`` with the
-    friction torque ``tau_f = -beta * qd`` acting on the joints and ``tau_m`` the motor
-    torque.
+    friction torque ``tau_f`` acting on the joints (``friction_law``: viscous, Coulomb
+    and Stribeck terms; an array of viscous coefficients beta (N m s/rad) is accepted
+    and means ``tau_f = -beta * qd``) and ``tau_m`` the motor torque.
     """
 
     name: str
     model: pin.Model
-    friction_coefficients: np.ndarray
+    friction_law: JointFriction
     description: str = ""
     _pool: pin.ModelPool = field(init=False, repr=False)
     _pool_no_gravity: pin.ModelPool = field(init=False, repr=False)
@@ -61,19 +63,22 @@ class Robot:
             )
         if model.nv == 0:
             raise RobotError(f"robot {self.name!r} has no moving joints")
-        beta = np.asarray(self.friction_coefficients, dtype=np.float64)
-        if beta.ndim > 1 or beta.size not in (1, model.nv):
+        law = self.friction_law
+        if not isinstance(law, JointFriction):
+            beta = np.asarray(law, dtype=np.float64)
+            if beta.ndim > 1 or beta.size not in (1, model.nv):
+                raise RobotError(
+                    f"friction of {self.name!r} needs one value or {model.nv} (one per joint), "
+                    f"got {beta.size}"
+                )
+            try:
+                law = JointFriction.make(model.nv, viscous=beta)
+            except RobotError as exc:
+                raise RobotError(f"{self.name!r}: {exc}") from None
+        elif law.dof != model.nv:
             raise RobotError(
-                f"friction of {self.name!r} needs one value or {model.nv} (one per joint), "
-                f"got {beta.size}"
-            )
-        beta = np.broadcast_to(beta.reshape(-1), (model.nv,)).copy()
-        if not np.all(np.isfinite(beta)) or np.any(beta < 0):
-            raise RobotError(
-                f"friction coefficients of {self.name!r} must be finite and >= 0, got {beta}"
-            )
-        beta.setflags(write=False)
-        object.__setattr__(self, "friction_coefficients", beta)
+                f"friction law of {self.name!r} has {law.dof} joints, the robot {model.nv}")
+        object.__setattr__(self, "friction_law", law)
         no_gravity = pin.Model(model)
         no_gravity.gravity = pin.Motion.Zero()
         object.__setattr__(self, "_pool", pin.ModelPool(model, 1))
@@ -101,9 +106,19 @@ class Robot:
         """Names of the moving joints, base to tip."""
         return [str(self.model.names[i]) for i in range(1, self.model.njoints)]
 
-    def with_friction(self, friction: float | np.ndarray) -> Robot:
-        """The same robot with other viscous friction coefficients beta (N m s/rad)."""
-        return Robot(self.name, self.model, np.asarray(friction, float), self.description)
+    @property
+    def friction_coefficients(self) -> np.ndarray:
+        """The viscous friction coefficients beta (N m s/rad), one per joint."""
+        beta = np.array(self.friction_law.viscous, dtype=np.float64)
+        beta.setflags(write=False)
+        return beta
+
+    def with_friction(self, friction: float | np.ndarray | JointFriction) -> Robot:
+        """The same robot with another friction law (or viscous coefficients beta,
+        N m s/rad)."""
+        if not isinstance(friction, JointFriction):
+            friction = np.asarray(friction, float)
+        return Robot(self.name, self.model, friction, self.description)
 
     # -- ground truth, batched over rows --------------------------------------------
     def rigid_body_torque(self, q: object, qd: object, qdd: object) -> np.ndarray:
@@ -144,9 +159,9 @@ class Robot:
         return _out(self._rnea(self._pool_no_gravity, q2, np.zeros_like(q2), qdd2), single)
 
     def friction(self, qd: object) -> np.ndarray:
-        """Viscous friction torque on the joints, tau_f = -beta * qd (N m)."""
+        """Friction torque on the joints, tau_f(qd) (N m) by ``friction_law``."""
         qd2, single = as_states(qd, self.dof, "qd")
-        return _out(-self.friction_coefficients * qd2, single)
+        return _out(self.friction_law.torque(qd2), single)
 
     def inverse_dynamics(self, q: object, qd: object, qdd: object) -> np.ndarray:
         """Motor torque tau_m (N m) that produces qdd, friction included: rnea - tau_f."""
@@ -154,7 +169,7 @@ class Robot:
         qd2, _ = as_states(qd, self.dof, "qd")
         qdd2, _ = as_states(qdd, self.dof, "qdd")
         _same_batch(q2, qd2, qdd2)
-        tau = self._rnea(self._pool, q2, qd2, qdd2) + self.friction_coefficients * qd2
+        tau = self._rnea(self._pool, q2, qd2, qdd2) - self.friction_law.torque(qd2)
         return _out(tau, single)
 
     def forward_dynamics(self, q: object, qd: object, tau_m: object) -> np.ndarray:
@@ -163,7 +178,7 @@ class Robot:
         qd2, _ = as_states(qd, self.dof, "qd")
         tau2, _ = as_states(tau_m, self.dof, "tau_m")
         _same_batch(q2, qd2, tau2)
-        return _out(self._aba(q2, qd2, tau2 - self.friction_coefficients * qd2), single)
+        return _out(self._aba(q2, qd2, tau2 + self.friction_law.torque(qd2)), single)
 
     # -- raw batched kernels (no validation; arrays (B, dof), float64) ---------------
     def _rnea(self, pool: pin.ModelPool, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):

@@ -168,6 +168,7 @@ def simulate(
         "seconds_per_trajectory": seconds,
         "trajectories": len(trajectories),
         "friction_coefficients": robot.friction_coefficients.tolist(),
+        "friction": robot.friction_law.to_dict(),
         "generator": {
             "simulator": "penndyn.sim.simulate",
             "controller": "computed torque (no friction model)",
@@ -195,7 +196,7 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
     k, n = len(group), robot.dof
     refs0 = [tr.evaluate(np.zeros(1)) for tr in group]
     x0 = np.concatenate([np.concatenate([r[0][0], r[1][0]]) for r in refs0])
-    beta = robot.friction_coefficients
+    friction = robot.friction_law.torque
     q_ref = np.empty((k, n))
     qd_ref = np.empty((k, n))
     qdd_ref = np.empty((k, n))
@@ -208,7 +209,7 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
         for i, tr in enumerate(group):
             q_ref[i], qd_ref[i], qdd_ref[i] = (a[0] for a in tr.evaluate(tt))
         tau = computed_torque(model, gains, q, qd, q_ref, qd_ref, qdd_ref)
-        qdd = robot._aba(q, qd, tau - beta * qd)  # noqa: SLF001
+        qdd = robot._aba(q, qd, tau + friction(qd))  # noqa: SLF001
         if t - shown[0] > 0.05:
             bar.update(round((t - shown[0]) * k, 3))
             shown[0] = t
@@ -235,7 +236,7 @@ def _labels(robot, model, gains, t, q, qd, ref, trajectory_id):
     q = np.ascontiguousarray(q)
     qd = np.ascontiguousarray(qd)
     tau_m = computed_torque(model, gains, q, qd, *ref)
-    tau_f = -robot.friction_coefficients * qd
+    tau_f = robot.friction_law.torque(qd)
     qdd = robot._aba(q, qd, tau_m + tau_f)  # noqa: SLF001
     zeros = np.zeros_like(q)
     g = robot._rnea(robot._pool, q, zeros, zeros)  # noqa: SLF001

@@ -6,6 +6,16 @@
 >>> model = train.load_model("model/")                                     # doctest: +SKIP
 """
 
+from penndyn.train._baselines import (
+    LeastSquaresModel,
+    MLPModel,
+    baseline_errors,
+    fit_least_squares,
+    mlp_hidden_for,
+    parameter_count,
+    parameter_names,
+    train_mlp,
+)
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._train import (
     ALPHA_TARGET_RMS,
@@ -24,13 +34,21 @@ __all__ = [
     "ALPHA_TARGET_RMS",
     "JOINT_SCALE_EXPONENT",
     "JointScaling",
+    "LeastSquaresModel",
+    "MLPModel",
     "TrainConfig",
     "TrainResult",
     "TrainingDiverged",
+    "baseline_errors",
     "choose_alpha",
     "choose_joint_scaling",
+    "fit_least_squares",
     "load_model",
+    "mlp_hidden_for",
+    "parameter_count",
+    "parameter_names",
     "save_model",
     "split_for_training",
     "train",
+    "train_mlp",
 ]

@@ -269,7 +269,7 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str
          "train": train_set.select(static), "val": gravity_val, "epochs": config.static_epochs,
          "target": "gravity"},
         {"name": "dynamics",
-         "params": [*model.mass_net.parameters(), *model.friction_net.parameters()],
+         "params": [*model.mass_net.parameters(), *model.friction_parameters()],
          "train": train_set, "val": val_set, "epochs": config.epochs, "target": "torque"},
         {"name": "refine", "params": list(model.parameters()), "train": train_set,
          "val": val_set, "epochs": config.refine_epochs, "target": "torque",

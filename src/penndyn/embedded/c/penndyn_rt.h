@@ -324,6 +324,20 @@ static void pd_act_f(int softplus, const float *a, int rows, float *z, float *sl
     }
 }
 
+/* ---- the structured friction head (float32, both modes) ------------------------------
+ * f[i] = -(fv qd + (fc + fa s + fs exp(-(qd ivs)^2)) s), s = tanh(qd ivc), on the virtual
+ * speeds qd; c holds fv, fc, fa, fs, ivc, ivs (n each). accumulate: add to f. */
+static void pd_friction_head(int n, const float *qd, PD_ROM float *c, int accumulate,
+                             float *f) {
+    for (int i = 0; i < n; ++i) {
+        float s = pd_tanh(qd[i] * c[4 * n + i]);
+        float x = qd[i] * c[5 * n + i];
+        float dry = (c[n + i] + c[2 * n + i] * s) + c[3 * n + i] * pd_exp(-(x * x));
+        float h = -((c[i] * qd[i]) + dry * s);
+        f[i] = accumulate ? f[i] + h : h;
+    }
+}
+
 /* ---- the Lagrangian assembly (float32, both modes) -----------------------------------
  * From the mass network's raw outputs `out` and their derivative along qd `dout`:
  * H qdd + H_dot qd into `inertia_hdq` and the reverse-pass seed `bar` (d T / d raw). */
