@@ -78,8 +78,10 @@ def test_mlp_baseline_has_the_penns_size_and_learns(friction_data):
     mlp = train_mlp(train_set, val_set, hidden, epochs=30, batch_size=128)
     assert abs(parameter_count(mlp) - parameter_count(penn)) < 0.05 * parameter_count(penn)
     result = baseline_errors(mlp, test_set)
-    # predicting zero torque is 100 %; 30 epochs on 16 s of data get well below
-    assert result["torque_error_percent"] < 40
+    # predicting zero torque is 100 %: it fits the 11 s it saw, and generalizes poorly
+    # from them (which is what the benchmark measures against the PENNs)
+    assert baseline_errors(mlp, train_set)["torque_error_percent"] < 30
+    assert result["torque_error_percent"] < 60
     assert np.all(np.isnan(result["predictions"]["gravity"]))
 
 

@@ -3,6 +3,7 @@ models' structured friction head against it."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -162,5 +163,9 @@ def test_friction_head_configuration_is_checked():
         ModelConfig("penn", 3, friction_hidden=(8,), friction_head="structured")
     with pytest.raises(ModelConfigError, match="unknown friction_head"):
         ModelConfig("penn", 3, friction_head="lugre")
-    old = ModelConfig.from_dict({"kind": "penn", "dof": 3})  # an old config.json
+    # a config.json written before the head: penn and tspenn always named their network
+    old = ModelConfig.from_dict({"kind": "penn", "dof": 3, "friction_hidden": [32, 32, 32]})
     assert old.friction_head == "network" and build(old).friction_head is None
+    new = ModelConfig("tspenn", 3)
+    assert new.friction_head == "structured" and build(new).friction_net is None
+    assert ModelConfig.from_dict(json.loads(new.to_json())) == new

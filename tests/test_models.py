@@ -121,8 +121,11 @@ def test_per_joint_scale_is_a_change_of_coordinates():
     H = H' / (alpha k k^T), g = g' / (alpha k), f = f' / (alpha k)."""
     torch.manual_seed(5)
     k = torch.tensor([0.25, 1.5, 8.0], dtype=torch.float64)  # exact in float32
-    scaled = TSPENN(3, hidden=(16,), alpha=3.0, joint_scale=tuple(k.tolist())).double()
-    plain = TSPENN(3, hidden=(16,), alpha=1.0).double()
+    # the friction network (the structured head works on the real speed, in rad/s: its
+    # scaling is checked in test_friction.py)
+    scaled = TSPENN(3, hidden=(16,), friction_hidden=(8, 8), alpha=3.0,
+                    joint_scale=tuple(k.tolist())).double()
+    plain = TSPENN(3, hidden=(16,), friction_hidden=(8, 8), alpha=1.0).double()
     plain.load_state_dict(scaled.state_dict())
     x = [torch.randn(6, 3, dtype=torch.float64) for _ in range(3)]
     v = [t / k for t in x]
@@ -157,7 +160,11 @@ def test_predict_returns_float64_latents():
 
 def test_config_round_trip_and_errors():
     cfg = ModelConfig("tspenn", 5, (64, 64), alpha=400.0)
-    assert cfg.gravity_hidden == (32, 32, 32, 32) and cfg.friction_hidden == (32, 32, 32)
+    assert cfg.gravity_hidden == (32, 32, 32, 32) and cfg.friction_hidden is None
+    assert cfg.friction_head == "structured"
+    net = ModelConfig("penn", 5, friction_head="network")
+    assert net.friction_hidden == (32, 32, 32)
+    assert ModelConfig("penn", 5, friction_hidden=(8,)).friction_head == "network"
     import json
 
     assert ModelConfig.from_dict(json.loads(cfg.to_json())) == cfg

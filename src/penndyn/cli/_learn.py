@@ -31,10 +31,11 @@ def add_parsers(sub) -> None:
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
     p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
     p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")
-    p.add_argument("--friction-head", default="network", choices=list(FRICTION_HEADS),
-                   help="penn, tspenn: what models friction: the network f(qd) (the "
-                   "paper's), the structured head (viscous, Coulomb, Stribeck per joint, "
-                   "which keeps dry friction's step at rest) or both")
+    p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
+                   help="penn, tspenn: what models friction: the structured head (viscous, "
+                   "Coulomb, Stribeck per joint, which keeps dry friction's step at rest; "
+                   "the default), the paper's network f(qd) (the default when "
+                   "--friction-hidden is given) or both")
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
     p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
     p.add_argument("--static-epochs", type=int, default=train.TrainConfig.static_epochs)
@@ -97,8 +98,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--methods", help="arms: a subset of tspenn, penn, mlp, least-squares")
     p.add_argument("--splits", help="arms: extrapolation splits, a subset of speed, "
                    "workspace ('none': held-out motion only)")
-    p.add_argument("--friction-head", default="network", choices=list(FRICTION_HEADS),
-                   help="arms: the PENNs' friction model")
+    p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
+                   help="arms: the PENNs' friction model (default: penndyn train's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=2, help="fig8/fig9: parallel children")

@@ -38,6 +38,10 @@ class ModelConfig:
         -(Fv qd + (Fc + Fa s + Fs exp(-(qd/vs)^2)) s), s = tanh(qd/vc), with learned
         coefficients: it keeps dry friction's sign change at rest) or
         ``structured+network`` (the two summed: the head's step, the network's rest).
+        None (the default) chooses: ``structured`` for penn and tspenn unless
+        ``friction_hidden`` is given, then ``network`` (so configurations written
+        before the head existed, which all name their friction network, load as they
+        were); ``network`` for lnn, which has no friction model.
     activation: ``softplus`` or ``tanh`` (smooth: the torque needs second derivatives).
     alpha: torque scaling factor; the networks model the virtual robot alpha * tau.
     joint_scale: per-joint change of generalized coordinates k (dimensionless, one per
@@ -63,7 +67,7 @@ class ModelConfig:
     hidden: tuple[int, ...] = (64, 64, 64, 64)
     gravity_hidden: tuple[int, ...] | None = None
     friction_hidden: tuple[int, ...] | None = None
-    friction_head: str = "network"
+    friction_head: str | None = None
     activation: str = "tanh"
     alpha: float = 1.0
     joint_scale: tuple[float, ...] | None = None
@@ -126,6 +130,10 @@ class ModelConfig:
             raise ModelConfigError("lnn has neither a friction nor a separate gravity network")
         if self.kind == "penn" and self.gravity_hidden:
             raise ModelConfigError("penn shares one network for L and g; use tspenn")
+        if self.friction_head is None:
+            head = ("structured" if self.kind != "lnn" and not self.friction_hidden
+                    else "network")
+            object.__setattr__(self, "friction_head", head)
         if self.friction_head not in FRICTION_HEADS:
             raise ModelConfigError(
                 f"unknown friction_head {self.friction_head!r}; use one of {FRICTION_HEADS}")

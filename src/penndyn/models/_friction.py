@@ -48,17 +48,19 @@ class FrictionHead(nn.Module):
         self.raw_stribeck_velocity = full(math.log(ratio / (1 - ratio)))
         self.register_buffer("_k", joint_scale.float(), persistent=False)
 
-    def coefficients(self) -> dict[str, torch.Tensor]:
-        """Fv, Fc, Fa, Fs (virtual units) and vc, vs (rad/s), each (dof,)."""
-        coulomb = F.softplus(self.raw_coulomb)
+    def coefficients(self, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+        """Fv, Fc, Fa, Fs (virtual units) and vc, vs (rad/s), each (dof,), computed in
+        ``dtype`` (default: the parameters')."""
+        cast = (lambda p: p) if dtype is None else (lambda p: p.to(dtype))  # noqa: E731
+        coulomb = F.softplus(cast(self.raw_coulomb))
         return {
-            "viscous": F.softplus(self.raw_viscous),
+            "viscous": F.softplus(cast(self.raw_viscous)),
             "coulomb": coulomb,
-            "asymmetry": coulomb * torch.tanh(self.asymmetry),
-            "stribeck": F.softplus(self.raw_stribeck),
-            "coulomb_velocity": torch.exp(self.log_coulomb_velocity),
+            "asymmetry": coulomb * torch.tanh(cast(self.asymmetry)),
+            "stribeck": F.softplus(cast(self.raw_stribeck)),
+            "coulomb_velocity": torch.exp(cast(self.log_coulomb_velocity)),
             "stribeck_velocity": MAX_STRIBECK_VELOCITY * torch.sigmoid(
-                self.raw_stribeck_velocity),
+                cast(self.raw_stribeck_velocity)),
         }
 
     def forward(self, qd_virtual: torch.Tensor) -> torch.Tensor:
@@ -73,7 +75,7 @@ class FrictionHead(nn.Module):
     def virtual_constants(self) -> dict[str, torch.Tensor]:
         """float64 constants of the head on the virtual speed qd' (what export uses):
         f' = -(fv qd' + (fc + fa s + fs exp(-(qd' ivs)^2)) s), s = tanh(qd' ivc)."""
-        c = {k: v.detach().double() for k, v in self.coefficients().items()}
+        c = {k: v.detach() for k, v in self.coefficients(torch.float64).items()}
         k = self._k.double()
         return {"fv": c["viscous"] * k, "fc": c["coulomb"], "fa": c["asymmetry"],
                 "fs": c["stribeck"], "ivc": k / c["coulomb_velocity"],
@@ -83,7 +85,7 @@ class FrictionHead(nn.Module):
         """The friction law in SI units: viscous (N m s/rad), coulomb, coulomb_negative,
         stribeck (N m), coulomb_velocity, stribeck_velocity (rad/s), per joint; with the
         model's 1 / (alpha k) (``torque_output_scale``)."""
-        c = {k: v.detach().double() for k, v in self.coefficients().items()}
+        c = {k: v.detach() for k, v in self.coefficients(torch.float64).items()}
         s = torque_output_scale.double()
         return {
             "viscous": (c["viscous"] * s).tolist(),

@@ -218,15 +218,19 @@ def LNN(dof: int, hidden=(64, 64, 64, 64), alpha: float = 1.0, **kw) -> Lagrangi
     return build(ModelConfig("lnn", dof, tuple(hidden), alpha=alpha, **kw))
 
 
-def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=(32, 32, 32), alpha: float = 1.0,  # noqa: N802
+def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=None, alpha: float = 1.0,  # noqa: N802
          **kw) -> LagrangianModel:
-    """LNN with torque scaling alpha and a friction MLP f(qd), trained jointly."""
-    return build(ModelConfig("penn", dof, tuple(hidden), friction_hidden=tuple(friction_hidden),
-                             alpha=alpha, **kw))
+    """LNN with torque scaling alpha and a friction model f(qd), trained jointly: the
+    structured head, or the paper's friction MLP when ``friction_hidden`` is given."""
+    return build(ModelConfig("penn", dof, tuple(hidden), alpha=alpha,
+                             friction_hidden=None if friction_hidden is None
+                             else tuple(friction_hidden), **kw))
 
 
 def TSPENN(dof: int, hidden=(64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),  # noqa: N802
-           friction_hidden=(32, 32, 32), alpha: float = 1.0, **kw) -> LagrangianModel:
-    """Three networks for L, g and f, trained in two steps (g first on static samples)."""
+           friction_hidden=None, alpha: float = 1.0, **kw) -> LagrangianModel:
+    """Networks for L and g and a friction model f (the structured head, or an MLP when
+    ``friction_hidden`` is given), trained in two steps (g first on static samples)."""
     return build(ModelConfig("tspenn", dof, tuple(hidden), tuple(gravity_hidden),
-                             tuple(friction_hidden), alpha=alpha, **kw))
+                             None if friction_hidden is None else tuple(friction_hidden),
+                             alpha=alpha, **kw))

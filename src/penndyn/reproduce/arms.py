@@ -125,7 +125,7 @@ def extrapolation(split: str, data: Dataset, held: Dataset) -> tuple[Dataset, Da
 
 
 def _fit(method: str, robot: Robot, data: Dataset, config: train.TrainConfig,
-         friction_head: str):
+         friction_head: str | None):
     """A fitted model with ``latents`` or a LagrangianModel, and its wall time (s)."""
     started = time.perf_counter()
     if method in ("tspenn", "penn"):
@@ -188,7 +188,8 @@ def _verdict(row: dict[str, Any], coulomb: bool) -> dict[str, bool]:
 
 
 def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
-                   splits=SPLITS, seed: int = 0, threads: int = 2, friction_head: str = "network",
+                   splits=SPLITS, seed: int = 0, threads: int = 2,
+                   friction_head: str | None = None,
                    progress: bool = False) -> dict[str, Any]:
     """Run the benchmark; writes arms.{md,csv,json} and arms.png to ``out``."""
     for name in arms:
@@ -257,11 +258,12 @@ def _f(v, digits=2) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def _markdown(rows, laws, quick: bool, friction_head: str) -> str:
+def _markdown(rows, laws, quick: bool, friction_head: str | None) -> str:
     lines = ["# Real arms: per-joint torque error of TS-PENN, PENN, MLP and least squares"
              + (" (quick mode: the budget is far too small for the bars)" if quick else ""),
              "",
-             f"`penndyn train` defaults (friction head: {friction_head}); held-out motion. "
+             f"`penndyn train` defaults (friction head: {friction_head or 'structured'}); "
+             "held-out motion. "
              "Error % = 100 ||tau_hat - tau_m|| / ||tau_m||, per joint on that joint's torque; "
              f"sliding: samples where every |qd| >= {SLIDING_SPEED} rad/s; g and f: MAE in % of "
              "mean |g| and mean |tau_f| (f on sliding samples).",
