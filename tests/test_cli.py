@@ -60,7 +60,8 @@ def test_run_writes_a_report(capsys, tmp_path):
                          "50", "--epochs", "2", "--eval-seconds", "3", "--out", str(tmp_path / "r"))
     assert status == 0
     names = sorted(p.name for p in (tmp_path / "r").iterdir())
-    assert names == ["data.npz", "data.png", "latents.png", "model", "report.md", "summary.json"]
+    assert names == ["data.npz", "data.png", "latents.png", "model", "penndyn.json", "report.md",
+                     "summary.json"]
     assert (tmp_path / "r" / "latents.png").read_bytes()[:4] == b"\x89PNG"
     report = (tmp_path / "r" / "report.md").read_text()
     assert "TS-PENN" in report and "PD alone" in report and "true model" in report
@@ -86,7 +87,9 @@ def test_train_evaluate_control(capsys, tmp_path):
                          "--epochs", "2", "--alpha", "5", "--out", str(model),
                          "--json", str(metrics))
     assert status == 0 and "alpha 5 (given)" in out
-    assert json.loads(metrics.read_text())["alpha"] == 5.0
+    assert "identified friction: viscous" in out  # the default structured head
+    saved = json.loads(metrics.read_text())
+    assert saved["alpha"] == 5.0 and len(saved["friction_law"]["coulomb"]) == 3
     status, _, err = run(capsys, "train", str(data), "--model", "penn", "--out", str(model))
     assert status == 2 and "already holds a trained model" in err
     status, out, _ = run(capsys, "evaluate", str(model), str(data))

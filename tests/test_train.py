@@ -37,7 +37,8 @@ def test_train_writes_the_model_folder_and_reloads(small_data, tmp_path):
     result = train.train(small_data, ModelConfig("tspenn", 3, **SMALL), FAST, out=out,
                          alpha="per-joint")
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["config.json", "metrics.json", "train_log.jsonl", "weights.safetensors"]
+    assert names == ["config.json", "metrics.json", "penndyn.json", "train_log.jsonl",
+                     "weights.safetensors"]
     metrics = json.loads((out / "metrics.json").read_text())
     train_split = train.split_for_training(small_data, FAST)[0]
     scaling = train.choose_joint_scaling(train_split)

@@ -1,8 +1,10 @@
-"""Atomic file writing: a temporary file in the same folder, fsynced, then renamed."""
+"""Atomic file writing (a temporary file in the same folder, fsynced, then renamed) and
+append-only JSON-lines journals."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
@@ -68,3 +70,41 @@ def _fsync_dir(folder: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def append_json_line(path: str | os.PathLike[str], record: dict) -> None:
+    """Append one JSON line to a journal, flushed and fsynced. The file is only ever
+    appended to; a torn last line (a kill mid-write) is closed with a newline first so
+    that the new record starts on a line of its own."""
+    target = Path(path)
+    with open(target, "ab") as fh:
+        if fh.tell() > 0:
+            with open(target, "rb") as check:
+                check.seek(-1, os.SEEK_END)
+                if check.read(1) != b"\n":
+                    fh.write(b"\n")
+        fh.write((json.dumps(record) + "\n").encode("utf-8"))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def read_json_lines(path: str | os.PathLike[str]) -> tuple[list[dict], list[int]]:
+    """The records of a JSON-lines journal and the numbers (from 1) of the lines that
+    could not be read: a bad line anywhere is skipped, never ends the reading."""
+    target = Path(path)
+    if not target.exists():
+        return [], []
+    records, bad = [], []
+    for number, line in enumerate(target.read_bytes().split(b"\n"), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            bad.append(number)
+            continue
+        if isinstance(record, dict):
+            records.append(record)
+        else:
+            bad.append(number)
+    return records, bad

@@ -1,10 +1,13 @@
 """The ``penndyn`` command line: a thin layer over the library.
 
-Errors that penndyn raises on purpose print one line and exit with status 2.
+Errors that penndyn raises on purpose print one line and exit with status 2; errors of
+the environment (a full disk, a read-only or missing folder) print one line and exit 1.
+A closed pipe (``penndyn robots | head``) ends quietly.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 
@@ -24,6 +27,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PenndynError as exc:
         print(f"penndyn: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away (``| head``): stop quietly; point stdout at nothing so
+        # that the interpreter's final flush does not complain either
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except OSError as exc:
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"penndyn: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("penndyn: interrupted", file=sys.stderr)
         return 130

@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-seconds", type=float, default=20.0, help="unseen motion (s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("penndyn-run"), help="report folder")
+    p.add_argument("--force", action="store_true", help="replace an earlier run in --out "
+                   "(after the new one is done; a folder penndyn did not write is never "
+                   "changed)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures here")
     p.set_defaults(handler=_learn.cmd_run)
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from penndyn import robots, sim, train
+from penndyn import _folders, robots, sim, train
 from penndyn._io import atomic_write_text
 from penndyn.data import Dataset, plot_dataset
 from penndyn.errors import PenndynError
@@ -54,7 +54,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--compile", action="store_true", help="torch.compile the torque (faster "
                    "steps after a compile of tens of seconds)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
-    p.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
+    p.add_argument("--force", action="store_true", help="replace a finished model in --out "
+                   "(after the new one is trained; a folder penndyn did not write is never "
+                   "changed)")
     p.add_argument("--out", type=Path, required=True, help="model folder")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics here")
     p.set_defaults(handler=cmd_train)
@@ -181,11 +183,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     from penndyn.models import ModelConfig  # noqa: PLC0415
 
     data = Dataset.load(args.data)
-    if args.out.exists() and (args.out / "weights.safetensors").exists() and not args.resume:
-        if not args.force:
-            raise PenndynError(f"{args.out} already holds a trained model; use --force or "
-                               "another --out")
-        shutil.rmtree(args.out)
     alpha: float | str = args.alpha
     if alpha not in ("auto", "per-joint"):
         try:
@@ -208,12 +205,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
     )
     result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
-                         progress=progress())
+                         progress=progress(), force=args.force)
     m = result.metrics
     print(f"{args.out}: {m['kind']} alpha {m['alpha']:g} ({m['alpha_source']}), "
           f"validation error {m['validation_error_percent']:.3f} %, test error "
           f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
     print("  test error per joint (%): " + _per_joint(m["test_error_percent_per_joint"]))
+    if m.get("friction_law"):
+        law = robots.JointFriction.make(data.dof, **m["friction_law"])
+        print(f"  identified friction: {law.describe()}")
     write_json(args.json, m)
     return 0
 
@@ -301,13 +301,36 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Simulate the default robot, train TS-PENN, evaluate, control, write a report."""
+    out: Path = args.out
+    with _folders.lock(out):
+        if _folders.ownership(out, "run") == "ours" and not args.force:
+            raise PenndynError(f"{out} holds an earlier penndyn run; use --force to replace "
+                               "it (after the new one is done) or another --out")
+        work = _folders.staging_path(out)
+        if work.exists():  # a run that was stopped: penndyn's own, started over
+            _folders.ownership(work, "run")
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        _folders.write_manifest(work, "run", status="running")
+        try:
+            report = _run_into(args, work)
+        except BaseException:  # nothing half-written is left; --out was never touched
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        _folders.write_manifest(work, "run", {k: v for k, v in vars(args).items()
+                                              if isinstance(v, int | float | str)})
+        _folders.swap_in(work, out)
+    print(f"penndyn run: report: {out / 'report.md'}", flush=True)
+    write_json(args.json, report)
+    return 0
+
+
+def _run_into(args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    """The main job's work, written into ``work`` (swapped in by the caller)."""
     from penndyn.control import compare_tracking  # noqa: PLC0415
     from penndyn.eval import evaluate, plot_latents  # noqa: PLC0415
     from penndyn.models import ModelConfig  # noqa: PLC0415
 
-    out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise PenndynError(f"--out {out} exists and is not a folder")
     robot = robots.load(args.robot)
     say = lambda text: print(f"penndyn run: {text}", flush=True)  # noqa: E731
     say(f"simulating {args.trajectories} x {args.seconds:g} s of {robot.name} at "
@@ -317,37 +340,34 @@ def cmd_run(args: argparse.Namespace) -> int:
                                    hold=0.4, move=0.5, step=0.5)
     data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
                         progress=progress())
-    data.save(out / "data.npz")
-    plot_dataset(data, out / "data.png")
+    data.save(work / "data.npz")
+    plot_dataset(data, work / "data.png")
     summary = data.summary()
     say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
         f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({args.epochs} epochs)")
     tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs,
                            refine_epochs=args.epochs, seed=args.seed)
-    model_dir = out / "model"
-    if model_dir.exists():
-        shutil.rmtree(model_dir)
-    result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=model_dir,
+    result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=work / "model",
                          progress=progress())
+    # the model's lock file: the run's own lock (beside --out) already covers this folder
+    (work / ".model.lock").unlink(missing_ok=True)
     say(f"alpha {result.metrics['alpha']:g}, test torque error "
         f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
     ref = sim.random_trajectories(robot, 1, args.eval_seconds, "sinusoid", seed=args.seed + 999)
     unseen = sim.simulate(robot, ref, args.eval_seconds, args.rate, seed=args.seed + 999)
     scores = evaluate(result.model, unseen)
-    plot_latents(result.model, unseen, out / "latents.png")
+    plot_latents(result.model, unseen, work / "latents.png")
     tracking = compare_tracking(robot, {"TS-PENN": result.model}, seconds=args.eval_seconds,
                                 seed=args.seed + 4242)
     report = {"data": summary, "training": result.metrics, "evaluation": scores,
               "tracking": tracking}
-    atomic_write_text(out / "summary.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(out / "report.md", _run_report(robot, data, report))
+    atomic_write_text(work / "summary.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(work / "report.md", _run_report(robot, data, report))
     print(f"torque error on unseen motion {scores['torque_error_percent']:.3f} %; MAE (N m): "
           + "  ".join(f"{k} {v:.4g}" for k, v in scores["mae"].items()))
     print("  per joint (%): " + _per_joint(scores["torque_error_percent_per_joint"]))
     _print_tracking(tracking)
-    say(f"report: {out / 'report.md'}")
-    write_json(args.json, report)
-    return 0
+    return report
 
 
 def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:

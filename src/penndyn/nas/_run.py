@@ -7,6 +7,7 @@ import math
 import os
 import shutil
 import time
+import warnings
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -14,7 +15,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from penndyn._io import atomic_write_text
+from penndyn._io import append_json_line, atomic_write_text, read_json_lines
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
@@ -58,7 +59,9 @@ def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int]
                      seed=seed, split_seed=budget.get("split_seed"), threads=1,
                      checkpoint_every=10**6)
     start = time.time()
-    result = train(data, a.config(dof, tuple(friction_hidden)), tc, out=folder, alpha=None)
+    # force: a child folder left by a killed run is penndyn's own and is replaced
+    result = train(data, a.config(dof, tuple(friction_hidden)), tc, out=folder, alpha=None,
+                   force=True)
     return {"error_percent": float(result.metrics["validation_error_percent"]),
             "seconds": time.time() - start}
 
@@ -79,11 +82,8 @@ class SearchResult:
 
 
 def append_line(path: Path, record: dict) -> None:
-    """Append one JSON line, flushed and fsynced."""
-    with open(path, "a") as fh:
-        fh.write(json.dumps(record) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+    """Append one JSON line, flushed and fsynced (``penndyn._io.append_json_line``)."""
+    append_json_line(path, record)
 
 
 def read_journal(folder: Path) -> list[dict]:
@@ -91,17 +91,15 @@ def read_journal(folder: Path) -> list[dict]:
 
 
 def read_journal_file(path: Path) -> list[dict]:
-    """The records of a JSON-lines journal, without a torn last line."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a torn last line (killed mid-write) is dropped; the trial reruns
-    return out
+    """The records of a JSON-lines journal. A line that cannot be read (a torn last line
+    after a kill, or damage anywhere) is skipped with a warning; the lines after it are
+    kept, and the file is never rewritten."""
+    records, bad = read_json_lines(path)
+    if bad:
+        warnings.warn(f"{path}: skipped {len(bad)} unreadable line(s) (line "
+                      f"{', '.join(map(str, bad[:5]))}); their trials are run again",
+                      RuntimeWarning, stacklevel=2)
+    return records
 
 
 def _save_controller(searcher, out: Path, trials: int) -> None:
@@ -258,11 +256,9 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
             seen[arch] = record
         if _is_better(record, result.best):
             result.best = record
-    if result.trials:
-        # rewrite without a torn tail, so that appends start on a clean line
-        atomic_write_text(journal, "".join(json.dumps(r) + "\n" for r in result.trials))
     children = out / "children"
-    next_id = len(result.trials)
+    # ids after the largest journaled one: a skipped line never makes two trials share one
+    next_id = max((int(r.get("trial", -1)) for r in result.trials), default=-1) + 1
 
     def record(trial_id, arch, status, error, latency, seconds=0.0):
         over = latency > constraint.deadline_s

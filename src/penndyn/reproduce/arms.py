@@ -15,7 +15,8 @@ of 30 s simulated separately (held-out motion that no split saw). Arms:
 Each method's torque error overall and per joint (each joint's relative to its own
 torque), and on the samples where every joint slides (|qd| >= ``SLIDING_SPEED``); the
 g and f errors as MAE in % of mean |g| and of mean |tau_f| (f on sliding samples);
-training time. Two extrapolation splits ask what the physics buys: ``speed`` trains
+training time. Every fit is journaled (``arms.jsonl``): a killed run resumes with the
+fits it finished. Two extrapolation splits ask what the physics buys: ``speed`` trains
 on the slower 70 % of the samples and tests on held-out samples faster than any of
 them; ``workspace`` trains where joint 2 is below its 70th percentile and tests above.
 """
@@ -32,6 +33,7 @@ import pinocchio as pin
 from tqdm.auto import tqdm
 
 from penndyn import robots, sim, train
+from penndyn._io import append_json_line, read_json_lines
 from penndyn._plotting import pyplot, save_png
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
@@ -202,6 +204,15 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
         if s not in SPLITS:
             raise PenndynError(f"unknown split {s!r}; use {', '.join(SPLITS)}")
     budget = ArmBudget.quick() if quick else ArmBudget()
+    settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
+                "friction_head": friction_head, "threads": threads}
+    out.mkdir(parents=True, exist_ok=True)
+    journal = out / "arms.jsonl"
+    done: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
+        if record.get("settings") == settings and "row" in record:
+            row = record["row"]
+            done[(row["arm"], row["method"], row["split"])] = row
     config = train.TrainConfig(epochs=budget.epochs, static_epochs=budget.epochs,
                                refine_epochs=min(train.TrainConfig.refine_epochs, budget.epochs),
                                threads=threads, seed=seed, min_static=10 if quick else 100)
@@ -231,12 +242,15 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                     if method == "tspenn" and split != "held-out":
                         continue  # extrapolation compares the physics with the black box
                     bar.set_postfix_str(f"{name} {method} {split}")
-                    model, wall = _fit(method, robot, train_data, config, friction_head)
-                    row = {"arm": name, "dof": robot.dof, "coulomb": coulomb,
-                           "method": method, "split": split, "train_seconds": wall,
-                           "held_out": score(model, test, robot)}
-                    if split == "held-out":
-                        row["meets"] = _verdict(row, coulomb)
+                    row = done.get((name, method, split))
+                    if row is None:
+                        model, wall = _fit(method, robot, train_data, config, friction_head)
+                        row = {"arm": name, "dof": robot.dof, "coulomb": coulomb,
+                               "method": method, "split": split, "train_seconds": wall,
+                               "held_out": score(model, test, robot)}
+                        if split == "held-out":
+                            row["meets"] = _verdict(row, coulomb)
+                        append_json_line(journal, {"settings": settings, "row": row})
                     rows.append(row)
                     bar.update()
     payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,

@@ -30,6 +30,10 @@ AIM = 0.5
 FIG3_ALPHAS = (1.0, 10.0, 1000.0)
 
 
+#: The PENN of Table I: the paper's friction network (the arms have no friction).
+PENN_CONFIG = ModelConfig("penn", 3, friction_hidden=(32, 32, 32))
+
+
 def reproduce_table1(
     out: Path, quick: bool = False, robot_names: list[str] | None = None,
     alphas: tuple[float, ...] = ALPHA_CANDIDATES, seed: int = 0, progress: bool = False,
@@ -47,11 +51,11 @@ def reproduce_table1(
         magnitude = robots.magnitudes(robots.load(name)).mass_matrix
         lnn = train(data, ModelConfig("lnn", 3), config, alpha=1.0)
         bar.update()
-        auto = train(data, ModelConfig("penn", 3), config, alpha="auto")
+        auto = train(data, PENN_CONFIG, config, alpha="auto")
         bar.update()
         sweep = {}
         for alpha in alphas:
-            result = train(data, ModelConfig("penn", 3), config, alpha=alpha)
+            result = train(data, PENN_CONFIG, config, alpha=alpha)
             sweep[alpha] = result.metrics["test_error_percent"]
             if name == "robot-a" and alpha in FIG3_ALPHAS:  # Fig. 3 uses these
                 fig3_models[alpha] = result.model

@@ -16,6 +16,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
+from penndyn import _folders
 from penndyn._io import atomic_write_bytes, atomic_write_text
 from penndyn.models import LagrangianModel, ModelConfig, ModelConfigError, build
 
@@ -75,6 +76,12 @@ def load_model(folder: str | os.PathLike[str], dtype: torch.dtype = torch.float3
     meta = read_json(source / CONFIG, "model folder")
     if not isinstance(meta, dict) or "model" not in meta:
         raise ModelConfigError(f"{source / CONFIG} has no 'model' configuration")
+    manifest = _folders.read_manifest(source)
+    listed = (manifest or {}).get("files") or {}
+    if WEIGHTS in listed and (source / WEIGHTS).is_file() and \
+            _folders.sha256(source / WEIGHTS) != listed[WEIGHTS]:
+        raise ModelConfigError(f"{source / WEIGHTS} is not the file penndyn wrote (its SHA-256 "
+                               f"differs from {_folders.MANIFEST}'s): changed or corrupted")
     model = build(ModelConfig.from_dict(meta["model"]))
     load_weights(model, read_tensors(source / WEIGHTS), source / WEIGHTS)
     return model.to(dtype).eval()

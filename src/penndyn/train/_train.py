@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from penndyn import _folders
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import torque_error_percent
@@ -193,6 +195,7 @@ def train(
     alpha: float | str | None = "auto",
     resume: bool = False,
     progress: bool = False,
+    force: bool = False,
 ) -> TrainResult:
     """Train a model on ``data`` and write the model folder to ``out`` (if given).
 
@@ -200,7 +203,9 @@ def train(
     see ``choose_alpha``), ``"per-joint"`` (per-joint scaling and input normalization
     chosen from the training split, see ``choose_joint_scaling``), a number (that scalar
     alpha), or ``None`` to keep ``model_config``'s scaling. ``resume`` continues from
-    the checkpoint in ``out``.
+    the checkpoint in ``out``. ``out`` must be new, empty or a model folder penndyn
+    wrote; a finished model there is replaced only with ``force``, by a rename after the
+    new one is trained (``penndyn._folders``). One writer per folder at a time.
     """
     if data.dof != model_config.dof:
         raise DataError(
@@ -222,23 +227,60 @@ def train(
     elif alpha is not None:
         model_config = model_config.with_alpha(float(alpha))
         alpha_source = "given"
-    state = None
-    if resume:
-        if out_dir is None:
+    if out_dir is None:
+        if resume:
             raise PenndynError("resume needs the model folder (out)")
-        state = _read_checkpoint(out_dir)
-        saved = ModelConfig.from_dict(state["model"])
-        if saved != model_config:
-            raise ModelConfigError(
-                f"{out_dir} was started with another model configuration ({saved}); "
-                "resume with the same settings or use a new folder"
-            )
-        config = TrainConfig.from_dict(state["train"])
-    elif out_dir is not None and (out_dir / folder.STATE).exists():
+        return _train_in(data, train_set, val_set, test_set, model_config, config, None,
+                         None, progress, alpha_source)
+    with _folders.lock(out_dir):
+        work = _working_folder(out_dir, resume, force)
+        state = None
+        if resume:
+            state = _read_checkpoint(work)
+            saved = ModelConfig.from_dict(state["model"])
+            if saved != model_config:
+                raise ModelConfigError(
+                    f"{out_dir} was started with another model configuration ({saved}); "
+                    "resume with the same settings or use a new folder"
+                )
+            config = TrainConfig.from_dict(state["train"])
+        result = _train_in(data, train_set, val_set, test_set, model_config, config, work,
+                           state, progress, alpha_source)
+        if work != out_dir:  # a replacement, built beside: swapped in now that it worked
+            _folders.swap_in(work, out_dir)
+            result.folder = out_dir
+        return result
+
+
+def _working_folder(out_dir: Path, resume: bool, force: bool) -> Path:
+    """Where this run writes: ``out_dir``, or beside it when it replaces a finished model
+    (``force``); refuses folders penndyn may not change (see ``penndyn._folders``)."""
+    staging = _folders.staging_path(out_dir)
+    if resume:
+        for candidate in (out_dir, staging):
+            if (candidate / folder.STATE).is_file():
+                _folders.ownership(candidate, "model")
+                return candidate
+        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.STATE}")
+    if _folders.ownership(out_dir, "model") == "new":
+        return out_dir
+    if (out_dir / folder.STATE).exists():
         raise PenndynError(
             f"{out_dir} holds an unfinished run; pass resume=True (--resume) or use a new folder"
         )
+    if not (out_dir / folder.WEIGHTS).exists():
+        return out_dir  # penndyn's, and nothing finished in it
+    if not force:
+        raise PenndynError(f"{out_dir} already holds a trained model; use --force (force=True) "
+                           "or another --out")
+    if staging.exists():  # a replacement that was stopped: penndyn's own, started over
+        _folders.ownership(staging, "model")
+        shutil.rmtree(staging)
+    return staging
 
+
+def _train_in(data, train_set, val_set, test_set, model_config, config, out_dir, state,
+              progress, alpha_source):
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
@@ -317,6 +359,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         "epochs_run": {ph["name"]: sum(1 for r in log if r["phase"] == ph["name"])
                        for ph in phases if ph["epochs"] > 0},
         "resumed": resumed,
+        "friction_law": model.friction_law(),
     }
     if out_dir is not None:
         folder.save_model(model, out_dir, {
@@ -327,6 +370,8 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         folder.write_json(out_dir / folder.METRICS, metrics)
         for name in folder.RUN_FILES:
             (out_dir / name).unlink(missing_ok=True)
+        _folders.write_manifest(out_dir, "model", {"train": _train_dict(config),
+                                                   "model": model_config.to_dict()})
     return TrainResult(model, metrics, out_dir, log)
 
 
@@ -484,6 +529,8 @@ OPTIMIZER = folder.OPTIMIZER
 def _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config, phase,
                       epoch, best_loss, best_epoch, bad, fresh_optimizer=False):
     out_dir.mkdir(parents=True, exist_ok=True)
+    if _folders.read_manifest(out_dir) is None:  # penndyn's from its first file on
+        _folders.write_manifest(out_dir, "model", status="running")
     folder.atomic_write_bytes(out_dir / folder.CHECKPOINT,
                               folder.tensors_to_bytes(model.state_dict()))
     best = best_weights if best_weights is not None else model.state_dict()

@@ -1,0 +1,164 @@
+"""Output folders that penndyn owns: a manifest, a lock, and replacement by rename.
+
+Every folder penndyn writes carries ``penndyn.json`` (what wrote it, when, with which
+settings, the SHA-256 of each file). The rules, shared by the CLI and the Python API:
+
+* a folder that does not exist or is empty is penndyn's to write;
+* a folder with penndyn's manifest of the same kind is replaced only when asked
+  (``force``), and only if it holds nothing but the files its manifest lists;
+  the new content is written beside it and swapped in by rename after the work
+  succeeded, so a failure leaves the old folder as it was;
+* any other folder (no manifest, another kind, or files the manifest does not list) is
+  refused with its name and never changed;
+* one writer at a time: ``lock`` holds an ``fcntl`` lock beside the folder for the run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from penndyn._io import atomic_write_text
+from penndyn.errors import PenndynError
+
+MANIFEST = "penndyn.json"
+#: Files that a model folder written before manifests existed holds.
+LEGACY_MODEL_FILES = {"config.json", "weights.safetensors", "metrics.json", "train_log.jsonl"}
+
+
+class FolderError(PenndynError):
+    """An output folder that penndyn may not write (not its own, or in use)."""
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _files(folder: Path) -> list[str]:
+    """Every file under ``folder`` (relative, POSIX), the manifest excluded."""
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                  if p.is_file() and p.name != MANIFEST)
+
+
+def read_manifest(folder: Path) -> dict[str, Any] | None:
+    """The manifest of ``folder``, or None when it has none (or an unreadable one)."""
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return manifest if isinstance(manifest, dict) and "kind" in manifest else None
+
+
+def write_manifest(folder: Path, kind: str, settings: dict[str, Any] | None = None,
+                   status: str = "complete") -> dict[str, Any]:
+    """Write ``folder``'s manifest with the SHA-256 of every file in it (atomically)."""
+    from penndyn import __version__  # noqa: PLC0415 (the package imports this module)
+
+    folder = Path(folder)
+    manifest = {
+        "kind": kind,
+        "status": status,
+        "writer": f"penndyn {__version__}",
+        "written": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "settings": settings or {},
+        "files": {name: sha256(folder / name) for name in _files(folder)},
+    }
+    atomic_write_text(folder / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
+
+
+def _legacy_model(folder: Path) -> bool:
+    """A model folder from before manifests: config.json with a model and weights."""
+    names = {p.name for p in folder.iterdir()}
+    if not {"config.json", "weights.safetensors"} <= names or not names <= LEGACY_MODEL_FILES:
+        return False
+    try:
+        return "model" in json.loads((folder / "config.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError):
+        return False
+
+
+def ownership(folder: Path, kind: str) -> str:
+    """``new`` (absent or empty), ``ours`` (penndyn's folder of this kind, nothing else in
+    it) or raises ``FolderError`` naming why penndyn may not write it."""
+    folder = Path(folder)
+    if not folder.exists():
+        return "new"
+    if not folder.is_dir():
+        raise FolderError(f"{folder} exists and is not a folder")
+    if not any(folder.iterdir()):
+        return "new"
+    manifest = read_manifest(folder)
+    if manifest is None:
+        if kind == "model" and _legacy_model(folder):
+            return "ours"
+        raise FolderError(
+            f"{folder} is not empty and penndyn did not write it (no {MANIFEST}); "
+            "penndyn never changes such a folder: choose another --out")
+    if manifest["kind"] != kind:
+        raise FolderError(f"{folder} holds a penndyn {manifest['kind']}, not a {kind}; "
+                          "choose another --out")
+    listed = set(manifest.get("files") or {})
+    extra = [name for name in _files(folder) if name not in listed
+             and not (manifest.get("status") == "running")]
+    if extra:
+        shown = ", ".join(extra[:5]) + (" ..." if len(extra) > 5 else "")
+        raise FolderError(f"{folder} holds files penndyn did not write ({shown}); "
+                          "move them away or choose another --out")
+    return "ours"
+
+
+def staging_path(folder: Path) -> Path:
+    """Where the replacement of ``folder`` is built: a hidden sibling."""
+    folder = Path(folder)
+    return folder.parent / f".{folder.name}.partial"
+
+
+def swap_in(staging: Path, folder: Path) -> None:
+    """Replace ``folder`` by ``staging`` with renames; the old folder is removed last."""
+    staging, folder = Path(staging), Path(folder)
+    old = folder.parent / f".{folder.name}.old"
+    if old.exists():
+        shutil.rmtree(old)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(staging, folder)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+@contextlib.contextmanager
+def lock(folder: Path) -> Iterator[None]:
+    """Hold the lock of ``folder`` (a file beside it) for the block; a second writer gets
+    a ``FolderError`` naming the holder."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    path = folder.parent / f".{folder.name}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+            raise FolderError(f"{folder} is being written by {holder}; wait for it or "
+                              "choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"penndyn process {os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)

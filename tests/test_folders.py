@@ -1,0 +1,138 @@
+"""Nothing lost: output folders penndyn did not write are never changed; replacements
+happen by rename after the work succeeded; one writer per folder; one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from penndyn import _folders
+from penndyn.cli import main
+from penndyn.models import ModelConfig
+from penndyn.train import TrainConfig, load_model, train
+
+TINY = TrainConfig(epochs=2, static_epochs=2, refine_epochs=1, min_static=1,
+                   checkpoint_every=1)
+
+
+def snapshot(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture()
+def data(friction_data):
+    return friction_data.segment(2.0)
+
+
+def test_train_never_changes_a_folder_it_did_not_write(tmp_path, data):
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "config.json").write_text('{"mine": true}')
+    (user / "notes.txt").write_text("keep me")
+    before = snapshot(user)
+    for force in (False, True):
+        with pytest.raises(_folders.FolderError, match="did not write it"):
+            train(data, ModelConfig("penn", 3, (8,)), TINY, out=user, force=force)
+        assert snapshot(user) == before
+    capsys_status = main(["train", str(tmp_path / "none.npz"), "--model", "penn",
+                          "--out", str(user)])
+    assert capsys_status == 2 and snapshot(user) == before
+
+
+def test_force_replaces_only_after_success_and_only_penndyns_files(tmp_path, data, capsys):
+    out = tmp_path / "model"
+    first = train(data, ModelConfig("penn", 3, (8,)), TINY, out=out)
+    manifest = json.loads((out / _folders.MANIFEST).read_text())
+    assert manifest["kind"] == "model" and manifest["status"] == "complete"
+    assert set(manifest["files"]) == {"config.json", "weights.safetensors", "metrics.json",
+                                      "train_log.jsonl"}
+    before = snapshot(out)
+    # refused without --force, and a bad input with --force changes nothing either
+    with pytest.raises(Exception, match="already holds a trained model"):
+        train(data, ModelConfig("penn", 3, (8,)), TINY, out=out)
+    data.save(tmp_path / "d.npz")
+    for bad in (["--alpha", "abc"], ["--model", "tspenn", "--speed-tol", "0"]):
+        argv = ["train", str(tmp_path / "d.npz"), "--model", "penn", "--hidden", "8",
+                "--epochs", "1", "--out", str(out), "--force", *bad]
+        assert main(argv) == 2
+        assert snapshot(out) == before
+    capsys.readouterr()
+    # with force the new model replaces the old one, and nothing is left beside it
+    second = train(data, ModelConfig("penn", 3, (8,)), TINY, out=out, force=True)
+    assert second.folder == out
+    assert not _folders.staging_path(out).exists()
+    assert snapshot(out) != before and load_model(out) is not None
+    del first
+    # a file the user put in a penndyn folder stops the replacement
+    (out / "my-plot.png").write_bytes(b"x")
+    with pytest.raises(_folders.FolderError, match="my-plot.png"):
+        train(data, ModelConfig("penn", 3, (8,)), TINY, out=out, force=True)
+    assert (out / "my-plot.png").read_bytes() == b"x"
+
+
+def test_weights_are_checked_against_the_manifest(tmp_path, data):
+    out = tmp_path / "model"
+    train(data, ModelConfig("penn", 3, (8,)), TINY, out=out)
+    raw = bytearray((out / "weights.safetensors").read_bytes())
+    raw[-1] ^= 1
+    (out / "weights.safetensors").write_bytes(bytes(raw))
+    with pytest.raises(Exception, match="not the file penndyn wrote"):
+        load_model(out)
+
+
+def test_one_writer_per_folder(tmp_path, data):
+    out = tmp_path / "model"
+    with _folders.lock(out):
+        with pytest.raises(_folders.FolderError, match=f"penndyn process {os.getpid()}"):
+            train(data, ModelConfig("penn", 3, (8,)), TINY, out=out)
+    assert not out.exists()
+
+
+def test_run_refuses_a_foreign_folder_and_needs_force_for_its_own(tmp_path, capsys):
+    user = tmp_path / "report"
+    user.mkdir()
+    (user / "data.npz").write_bytes(b"the user's")
+    argv = ["run", "--seconds", "4", "--trajectories", "4", "--rate", "50", "--epochs", "2",
+            "--eval-seconds", "3", "--out", str(user)]
+    assert main(argv) == 2
+    assert "did not write it" in capsys.readouterr().err
+    assert (user / "data.npz").read_bytes() == b"the user's"
+    out = tmp_path / "run"
+    argv[-1] = str(out)
+    assert main(argv) == 0
+    assert json.loads((out / _folders.MANIFEST).read_text())["kind"] == "run"
+    capsys.readouterr()
+    assert main(argv) == 2 and "--force" in capsys.readouterr().err
+    assert main([*argv, "--force"]) == 0
+    assert not _folders.staging_path(out).exists() and (out / "report.md").exists()
+
+
+def test_environment_errors_are_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    status = main(["simulate", "--robot", "robot-a", "--seconds", "1", "--rate", "20",
+                   "--out", str(blocker / "sub" / "d.npz")])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and err.startswith("penndyn: cannot use") and len(err.splitlines()) == 1
+
+
+def test_journal_skips_bad_lines_anywhere_and_is_only_appended(tmp_path):
+    from penndyn._io import append_json_line, read_json_lines
+    from penndyn.nas._run import read_journal_file
+
+    journal = tmp_path / "journal.jsonl"
+    for i in range(3):
+        append_json_line(journal, {"trial": i})
+    lines = journal.read_bytes().split(b"\n")
+    lines[1] = b'{"trial": 1, "torn'  # damage in the middle
+    journal.write_bytes(b"\n".join(lines)[:-1])  # and a last line without its newline
+    records, bad = read_json_lines(journal)
+    assert [r["trial"] for r in records] == [0, 2] and bad == [2]
+    before = journal.read_bytes()
+    append_json_line(journal, {"trial": 3})
+    assert journal.read_bytes().startswith(before)  # appended, never rewritten
+    with pytest.warns(RuntimeWarning, match="skipped 1 unreadable line"):
+        assert [r["trial"] for r in read_journal_file(journal)] == [0, 2, 3]
