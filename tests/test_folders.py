@@ -136,3 +136,12 @@ def test_journal_skips_bad_lines_anywhere_and_is_only_appended(tmp_path):
     assert journal.read_bytes().startswith(before)  # appended, never rewritten
     with pytest.warns(RuntimeWarning, match="skipped 1 unreadable line"):
         assert [r["trial"] for r in read_journal_file(journal)] == [0, 2, 3]
+
+
+def test_nan_gains_are_refused_not_integrated_forever(capsys, tmp_path):
+    for flag in ("--kp", "--kd", "--rtol"):
+        status = main(["simulate", "--robot", "robot-a", "--seconds", "1", flag, "nan",
+                       "--out", str(tmp_path / "d.npz")])
+        err = capsys.readouterr().err
+        assert status == 2 and "finite" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "d.npz").exists()

@@ -136,6 +136,12 @@ def simulate(
         raise SimulationError("no trajectories to simulate")
     if batch < 1:
         raise SimulationError(f"batch must be >= 1, got {batch}")
+    for name, gain in (("kp", gains.kp), ("kd", gains.kd)):
+        values = np.asarray(gain, dtype=float)
+        if not np.all(np.isfinite(values)) or np.any(values < 0):
+            raise SimulationError(f"gain {name} must be finite and >= 0, got {gain}")
+    if not (np.isfinite(rtol) and np.isfinite(atol) and rtol > 0 and atol > 0):
+        raise SimulationError(f"rtol and atol must be finite and > 0, got {rtol}, {atol}")
     model = controller_model or rigid_body_model(robot)
     rng = np.random.default_rng(seed)
     n = robot.dof
