@@ -133,6 +133,18 @@ def test_reproduce_arms_quick_writes_tables_and_flags_the_bars(capsys, tmp_path)
     assert rows[0]["meets"]["torque"] is False
     assert "MISSES" in (out / "arms.md").read_text()
     assert (out / "arms.png").stat().st_size > 0 and (out / "arms.csv").exists()
+    # the journal: a second run refits nothing, and --report-only rebuilds the report
+    journal = (out / "arms.jsonl").read_bytes()
+    assert main(["reproduce", "arms", "--quick", "--robots", "robot-coulomb", "--methods",
+                 "least-squares", "--splits", "none", "--out", str(out)]) == 0
+    assert (out / "arms.jsonl").read_bytes() == journal
+    (out / "arms.md").unlink()
+    assert main(["reproduce", "arms", "--quick", "--report-only", "--out", str(out),
+                 "--json", str(tmp_path / "b.json")]) == 0
+    again = json.loads((tmp_path / "b.json").read_text())["rows"]
+    assert sorted((r["method"], r["split"]) for r in again) == sorted(
+        (r["method"], r["split"]) for r in rows)
+    assert "MISSES" in (out / "arms.md").read_text()
     capsys.readouterr()
     assert main(["reproduce", "arms", "--quick", "--robots", "robot-z", "--out",
                  str(tmp_path / "z")]) == 2

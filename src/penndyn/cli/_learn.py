@@ -98,6 +98,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
     p.add_argument("--methods", help="arms: a subset of tspenn, penn, mlp, least-squares")
+    p.add_argument("--report-only", action="store_true", help="arms: fit nothing, report "
+                   "every fit journaled in --out (runs of subsets add up)")
     p.add_argument("--splits", help="arms: extrapolation splits, a subset of speed, "
                    "workspace ('none': held-out motion only)")
     p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
@@ -286,7 +288,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             out, args.quick, tuple(args.robots.split(",")) if args.robots else ARMS,
             tuple(args.methods.split(",")) if args.methods else METHODS, splits,
             seed=args.seed, threads=args.threads, friction_head=args.friction_head,
-            progress=progress())
+            progress=progress(), report_only=args.report_only)
     elif args.what == "fig6":
         payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
                                  threads=args.threads)

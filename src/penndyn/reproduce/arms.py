@@ -192,8 +192,11 @@ def _verdict(row: dict[str, Any], coulomb: bool) -> dict[str, bool]:
 def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                    splits=SPLITS, seed: int = 0, threads: int = 2,
                    friction_head: str | None = None,
-                   progress: bool = False) -> dict[str, Any]:
-    """Run the benchmark; writes arms.{md,csv,json} and arms.png to ``out``."""
+                   progress: bool = False, report_only: bool = False) -> dict[str, Any]:
+    """Run the benchmark; writes arms.{md,csv,json} and arms.png to ``out``.
+
+    ``report_only``: fit nothing; the report of every fit in ``out``'s journal with these
+    settings (runs of different subsets into one folder add up)."""
     for name in arms:
         if name not in ARMS:
             raise PenndynError(f"unknown arm {name!r}; the benchmark has {', '.join(ARMS)}")
@@ -221,10 +224,26 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
     laws: dict[str, Any] = {}
     jobs = [(a, m, s) for a in arms for s in ("held-out", *splits) for m in methods
             if s == "held-out" or m != "tspenn"]
+    if report_only:
+        order = {name: i for i, name in enumerate(ARMS)}
+        split_order = {s: i for i, s in enumerate(("held-out", *SPLITS))}
+        method_order = {m: i for i, m in enumerate(METHODS)}
+        rows = sorted(done.values(), key=lambda r: (order[r["arm"]], split_order[r["split"]],
+                                                     method_order[r["method"]]))
+        if not rows:
+            raise PenndynError(f"{journal} holds no fits with these settings")
+        arms = tuple(dict.fromkeys(r["arm"] for r in rows))
+        methods = tuple(dict.fromkeys(r["method"] for r in rows))
+        jobs = []
     bar = tqdm(total=len(jobs), desc="arms", disable=not progress)
     with bar:
         for name in arms:
             robot = arm(name, budget, seed)
+            if report_only:
+                laws[name] = {"dof": robot.dof, "coulomb": not robot.friction_law.is_viscous,
+                              "friction_law": robot.friction_law.to_dict(),
+                              "description": robot.friction_law.describe()}
+                continue
             refs = sim.random_trajectories(robot, budget.trajectories, budget.seconds, "mixed",
                                            seed)
             data = sim.simulate(robot, refs, budget.seconds, budget.rate, seed=seed)
