@@ -145,3 +145,44 @@ def test_nan_gains_are_refused_not_integrated_forever(capsys, tmp_path):
         err = capsys.readouterr().err
         assert status == 2 and "finite" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "d.npz").exists()
+
+
+def test_replacing_never_removes_a_neighbour_and_export_follows_the_rules(tmp_path, data):
+    out = tmp_path / "model"
+    train(data, ModelConfig("penn", 3, (8,)), TINY, out=out)
+    neighbour = tmp_path / ".model.old"  # a name the replacement might have used
+    neighbour.mkdir()
+    (neighbour / "keep.txt").write_text("mine")
+    train(data, ModelConfig("penn", 3, (8,)), TINY, out=out, force=True)
+    assert (neighbour / "keep.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".model.lock", ".model.old", "model"]
+
+    from penndyn.embedded import export
+
+    model = load_model(out)
+    user = tmp_path / "c"
+    user.mkdir()
+    (user / "main.c").write_text("int main(void) { return 0; }")
+    with pytest.raises(_folders.FolderError, match="did not write it"):
+        export(model, "host", user, force=True)
+    assert sorted(p.name for p in user.iterdir()) == ["main.c"]
+    ours = tmp_path / "c2"
+    export(model, "host", ours)
+    assert json.loads((ours / _folders.MANIFEST).read_text())["kind"] == "export"
+    with pytest.raises(Exception, match="exists; use --force"):
+        export(model, "host", ours)
+    export(model, "host", ours, force=True)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".c2.old")]
+
+
+def test_search_refuses_a_folder_it_did_not_write(tmp_path, data, capsys):
+    data.save(tmp_path / "d.npz")
+    user = tmp_path / "s"
+    user.mkdir()
+    (user / "best").mkdir()
+    (user / "best" / "thesis.tex").write_text("mine")
+    status = main(["search", str(tmp_path / "d.npz"), "--target", "stm32f4", "--trials", "1",
+                   "--out", str(user)])
+    err = capsys.readouterr().err
+    assert status == 2 and "did not write it" in err
+    assert (user / "best" / "thesis.tex").read_text() == "mine"

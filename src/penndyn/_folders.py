@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,8 +31,16 @@ from penndyn._io import atomic_write_text
 from penndyn.errors import PenndynError
 
 MANIFEST = "penndyn.json"
-#: Files that a model folder written before manifests existed holds.
-LEGACY_MODEL_FILES = {"config.json", "weights.safetensors", "metrics.json", "train_log.jsonl"}
+#: Folders penndyn wrote before manifests existed, by kind: (files that must be there,
+#: the only files allowed at the top level, or None for any).
+LEGACY = {
+    "model": ({"config.json", "weights.safetensors"},
+              {"config.json", "weights.safetensors", "metrics.json", "train_log.jsonl"}),
+    "export": ({"export.json", "penndyn_model.c"},
+               {"export.json", "penndyn_model.c", "penndyn_model.h", "penndyn_rt.h"}),
+    "search": ({"search.json"}, None),
+    "table-build": ({"settings.json"}, None),
+}
 
 
 class FolderError(PenndynError):
@@ -82,11 +91,16 @@ def write_manifest(folder: Path, kind: str, settings: dict[str, Any] | None = No
     return manifest
 
 
-def _legacy_model(folder: Path) -> bool:
-    """A model folder from before manifests: config.json with a model and weights."""
-    names = {p.name for p in folder.iterdir()}
-    if not {"config.json", "weights.safetensors"} <= names or not names <= LEGACY_MODEL_FILES:
+def _legacy(folder: Path, kind: str) -> bool:
+    """A folder of ``kind`` that penndyn wrote before manifests existed."""
+    if kind not in LEGACY:
         return False
+    required, allowed = LEGACY[kind]
+    names = {p.name for p in folder.iterdir()}
+    if not required <= names or (allowed is not None and not names <= allowed):
+        return False
+    if kind != "model":
+        return True
     try:
         return "model" in json.loads((folder / "config.json").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError):
@@ -105,7 +119,7 @@ def ownership(folder: Path, kind: str) -> str:
         return "new"
     manifest = read_manifest(folder)
     if manifest is None:
-        if kind == "model" and _legacy_model(folder):
+        if _legacy(folder, kind):
             return "ours"
         raise FolderError(
             f"{folder} is not empty and penndyn did not write it (no {MANIFEST}); "
@@ -130,16 +144,17 @@ def staging_path(folder: Path) -> Path:
 
 
 def swap_in(staging: Path, folder: Path) -> None:
-    """Replace ``folder`` by ``staging`` with renames; the old folder is removed last."""
+    """Replace ``folder`` (the caller checked that it is penndyn's) by ``staging`` with
+    renames; the old folder is removed last. It is first renamed onto a fresh, empty
+    folder of a name no one else holds, so nothing but it is ever removed."""
     staging, folder = Path(staging), Path(folder)
-    old = folder.parent / f".{folder.name}.old"
-    if old.exists():
-        shutil.rmtree(old)
-    if folder.exists():
-        os.replace(folder, old)
+    if not folder.exists():
+        os.replace(staging, folder)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
+    os.replace(folder, old)  # onto the empty folder made for it
     os.replace(staging, folder)
-    if old.exists():
-        shutil.rmtree(old)
+    shutil.rmtree(old)
 
 
 @contextlib.contextmanager

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from penndyn import _folders
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
 from penndyn.embedded._latency import LatencyModel, architecture_cost, fit_latency
 from penndyn.embedded._measure import Measurement, measure
@@ -60,7 +61,7 @@ def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
     if target != HOST:
         get_target(target)
     out = Path(out)
-    if out.exists() and not force:
+    if _folders.ownership(out, "export") == "ours" and not force:
         raise PenndynError(f"{out} exists; use --force to replace it")
     sources = generate(model, int8, calibration)
     check_fits(sources, target)
@@ -74,27 +75,22 @@ def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
                        "-fno-tree-loop-distribute-patterns"
                        + (f" {' '.join(TARGETS[target].cflags)}" if target in TARGETS else ""),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        for name, text in sources.files.items():
-            (tmp / name).write_text(text)
-        (tmp / "export.json").write_text(json.dumps(info, indent=2) + "\n")
-        for path in tmp.iterdir():
-            with open(path, "rb") as fh:
-                os.fsync(fh.fileno())
-        os.chmod(tmp, 0o755)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with _folders.lock(out):
+        _folders.ownership(out, "export")  # again, now that no one else writes it
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        try:
+            for name, text in sources.files.items():
+                (tmp / name).write_text(text)
+            (tmp / "export.json").write_text(json.dumps(info, indent=2) + "\n")
+            for path in tmp.iterdir():
+                with open(path, "rb") as fh:
+                    os.fsync(fh.fileno())
+            _folders.write_manifest(tmp, "export", {"target": target, "int8": int8})
+            os.chmod(tmp, 0o755)
+            _folders.swap_in(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)  # the folder made above, penndyn's own
+            raise
     return info
 
 

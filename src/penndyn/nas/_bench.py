@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from penndyn import robots, sim
+from penndyn import _folders, robots, sim
 from penndyn._io import atomic_write_text
 from penndyn.data import Dataset
 from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journal_file, train_child
@@ -61,7 +61,10 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
         raise SearchError("repeats and workers must be >= 1")
     r = robots.load(robot)
     work = Path(out).parent / f".{Path(out).name}.work"
+    _folders.ownership(work, "table-build")  # an unfinished build of penndyn's, or new
     work.mkdir(parents=True, exist_ok=True)
+    if _folders.read_manifest(work) is None:
+        _folders.write_manifest(work, "table-build", status="running")
     data_path = work / "data.npz"
     settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
                 "budget": asdict(budget), "space": asdict(space),

@@ -15,6 +15,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from penndyn import _folders
 from penndyn._io import append_json_line, atomic_write_text, read_json_lines
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
@@ -229,6 +230,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
                 "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
                 "trials": trials, "searcher": searcher.settings(),
                 "child_split_seed": seed}
+    # penndyn's own search folder or a new one; anything else is refused, never changed
+    _folders.ownership(out, "search")
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it or another "
@@ -239,6 +242,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         if changed:
             raise SearchError(f"--resume with different settings: {changed}")
     out.mkdir(parents=True, exist_ok=True)
+    if _folders.read_manifest(out) is None:
+        _folders.write_manifest(out, "search", status="running")
     atomic_write_text(out / SETTINGS, json.dumps(settings, indent=2) + "\n")
     result = SearchResult(folder=out)
     journal = out / JOURNAL

@@ -39,7 +39,7 @@ from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.metrics import torque_error_percent
-from penndyn.models import ModelConfig
+from penndyn.models import ModelConfig, build
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import JointFriction, Robot
 
@@ -134,8 +134,6 @@ def _fit(method: str, robot: Robot, data: Dataset, config: train.TrainConfig,
         mc = ModelConfig(method, robot.dof, friction_head=friction_head)
         model = train.train(data, mc, config).model
     elif method == "mlp":
-        from penndyn.models import build  # noqa: PLC0415
-
         size = train.parameter_count(build(ModelConfig("penn", robot.dof)))
         tr, val, _ = train.split_for_training(data, config)
         model = train.train_mlp(tr, val, train.mlp_hidden_for(size, robot.dof),
@@ -153,7 +151,7 @@ def _predict(model, data: Dataset) -> dict[str, np.ndarray]:
     return model.latents(data.q, data.qd, data.qdd)
 
 
-def score(model, data: Dataset, robot: Robot) -> dict[str, Any]:
+def score(model, data: Dataset) -> dict[str, Any]:
     """Errors on ``data``: all samples, sliding samples, per joint; g and f MAE %."""
     p = _predict(model, data)
     sliding = np.all(np.abs(data.qd) >= SLIDING_SPEED, axis=1)
@@ -184,8 +182,9 @@ def _verdict(row: dict[str, Any], coulomb: bool) -> dict[str, bool]:
     if coulomb:
         out["all_samples"] = row["held_out"]["all"]["error_percent"] <= ALL_SAMPLES_BAR
     if row["method"] == "tspenn":
-        out["g"] = (row["held_out"]["g_mae_percent"] or np.inf) <= G_BAR
-        out["f"] = (row["held_out"]["f_mae_percent"] or np.inf) <= F_BAR
+        g, f = row["held_out"]["g_mae_percent"], row["held_out"]["f_mae_percent"]
+        out["g"] = g is not None and g <= G_BAR
+        out["f"] = f is not None and f <= F_BAR
     return out
 
 
@@ -266,7 +265,7 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                         model, wall = _fit(method, robot, train_data, config, friction_head)
                         row = {"arm": name, "dof": robot.dof, "coulomb": coulomb,
                                "method": method, "split": split, "train_seconds": wall,
-                               "held_out": score(model, test, robot)}
+                               "held_out": score(model, test)}
                         if split == "held-out":
                             row["meets"] = _verdict(row, coulomb)
                         append_json_line(journal, {"settings": settings, "row": row})

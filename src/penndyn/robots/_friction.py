@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -113,7 +114,7 @@ class JointFriction:
     def dof(self) -> int:
         return len(self.viscous)
 
-    @property
+    @functools.cached_property
     def is_viscous(self) -> bool:
         """Whether the law is viscous only (no Coulomb or Stribeck term)."""
         dry = (*self.coulomb, *self.stribeck, *(self.coulomb_negative or ()))
@@ -141,28 +142,26 @@ class JointFriction:
         return ", ".join(parts)
 
     # -- the law ----------------------------------------------------------------------
+    @functools.cached_property
+    def _arrays(self) -> dict[str, np.ndarray]:
+        """The fields as float64 arrays, made once: ``torque`` runs in the integrator's
+        right-hand side."""
+        return {f.name: np.asarray(getattr(self, f.name), dtype=np.float64)
+                for f in fields(self) if getattr(self, f.name) is not None}
+
     def torque(self, qd: np.ndarray) -> np.ndarray:
         """tau_f (N m) for qd (rad/s) of shape (B, dof); no validation (a kernel)."""
-        fv = np.asarray(self.viscous)
-        out = fv * qd
+        a = self._arrays
+        out = a["viscous"] * qd
         if self.is_viscous:
             return -out
-        s = np.tanh(qd / np.asarray(self.coulomb_velocity))
-        fc = np.asarray(self.coulomb)
+        s = np.tanh(qd / a["coulomb_velocity"])
+        fc = a["coulomb"]
         if self.asymmetric:
-            fneg = np.asarray(self.coulomb_negative)
+            fneg = a["coulomb_negative"]
             fc = 0.5 * (fc + fneg) + 0.5 * (fc - fneg) * s
-        dry = fc + np.asarray(self.stribeck) * np.exp(-(qd / np.asarray(self.stribeck_velocity))
-                                                      ** 2)
+        dry = fc + a["stribeck"] * np.exp(-(qd / a["stribeck_velocity"]) ** 2)
         return -(out + dry * s)
-
-    def peak_slope(self) -> np.ndarray:
-        """The largest |d tau_f / d qd| per joint (N m s/rad): the stiffness that the
-        smoothing adds to the equations of motion near qd = 0."""
-        dry = np.asarray(self.coulomb) + np.asarray(self.stribeck)
-        if self.coulomb_negative is not None:
-            dry = np.maximum(dry, np.asarray(self.coulomb_negative) + np.asarray(self.stribeck))
-        return np.asarray(self.viscous) + dry / np.asarray(self.coulomb_velocity)
 
 
 def _numbers(text: str, key: str) -> list[float]:
