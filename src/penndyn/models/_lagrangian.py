@@ -51,7 +51,8 @@ class LagrangianModel(nn.Module):
         qd_norm = _normalization(k, None, config.qd_std)
         mass_norm = (None, None)
         if config.mass_input_std is not None:  # one gain for all joints, in virtual units
-            mass_norm = _normalization(k, config.q_mean, (k * config.mass_input_std).tolist())
+            mass_norm = _normalization(k, config.q_mean, [
+                v * config.mass_input_std for v in (config.joint_scale or (1.0,) * n)])
         self.mass_net = MLP(n, config.hidden, self.n_entries + (n if shared_g else 0),
                             config.activation, *mass_norm)
         if shared_g:  # g comes out of the mass network

@@ -17,6 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from penndyn import _folders
+from penndyn._io import append_json_line, read_json_lines
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import torque_error_percent
@@ -258,13 +259,13 @@ def _working_folder(out_dir: Path, resume: bool, force: bool) -> Path:
     staging = _folders.staging_path(out_dir)
     if resume:
         for candidate in (out_dir, staging):
-            if (candidate / folder.STATE).is_file():
+            if (candidate / folder.CHECKPOINT).is_file():
                 _folders.ownership(candidate, "model")
                 return candidate
-        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.STATE}")
+        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.CHECKPOINT}")
     if _folders.ownership(out_dir, "model") == "new":
         return out_dir
-    if (out_dir / folder.STATE).exists():
+    if (out_dir / folder.CHECKPOINT).exists():
         raise PenndynError(
             f"{out_dir} holds an unfinished run; pass resume=True (--resume) or use a new folder"
         )
@@ -324,12 +325,14 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
     torch.manual_seed(config.seed)
     model = build(model_config)
     phases = _phases(model, train_set, val_set, config)
+    if out_dir is not None and _folders.read_manifest(out_dir) is None:
+        out_dir.mkdir(parents=True, exist_ok=True)  # penndyn's before its first file
+        _folders.write_manifest(out_dir, "model", status="running")
     log: list[dict[str, Any]] = []
     start_phase, start_epoch = 0, 0
     resumed = state is not None
     if state is not None:
-        folder.load_weights(model, folder.read_tensors(out_dir / folder.CHECKPOINT),
-                            out_dir / folder.CHECKPOINT)
+        folder.load_weights(model, state["tensors"]["model"], out_dir / folder.CHECKPOINT)
         start_phase, start_epoch = state["phase"], state["epoch"]
         log = _read_log(out_dir, start_phase, start_epoch)
     started = time.perf_counter()
@@ -426,10 +429,9 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
     best_loss, best_epoch, bad = math.inf, -1, 0
     best_weights = None
     if state is not None:
-        _load_optimizer(optimizer, out_dir)
+        _load_optimizer(optimizer, state)
         best_loss, best_epoch, bad = state["best_loss"], state["best_epoch"], state["bad"]
-        best = folder.read_tensors(out_dir / folder.CHECKPOINT_BEST)
-        best_weights = {k: v.clone() for k, v in best.items()}
+        best_weights = {k: v.clone() for k, v in state["tensors"]["best"].items()}
     loss_fn = _loss_fn(model, phase["target"], config.compile)
     compile_seconds = 0.0
     if config.compile and phase["target"] == "torque":
@@ -523,18 +525,9 @@ def _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir):
 
 
 # -- checkpoints and log -------------------------------------------------------------------
-OPTIMIZER = folder.OPTIMIZER
-
-
 def _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config, phase,
                       epoch, best_loss, best_epoch, bad, fresh_optimizer=False):
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if _folders.read_manifest(out_dir) is None:  # penndyn's from its first file on
-        _folders.write_manifest(out_dir, "model", status="running")
-    folder.atomic_write_bytes(out_dir / folder.CHECKPOINT,
-                              folder.tensors_to_bytes(model.state_dict()))
-    best = best_weights if best_weights is not None else model.state_dict()
-    folder.atomic_write_bytes(out_dir / folder.CHECKPOINT_BEST, folder.tensors_to_bytes(best))
+    """One file, one rename: the weights, the best weights, the optimizer and the state."""
     opt_tensors, groups = {}, []
     if not fresh_optimizer:
         sd = optimizer.state_dict()
@@ -542,56 +535,71 @@ def _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, con
             for key, value in st.items():
                 opt_tensors[f"{idx}.{key}"] = torch.as_tensor(value)
         groups = sd["param_groups"]
-    folder.atomic_write_bytes(out_dir / OPTIMIZER, folder.tensors_to_bytes(opt_tensors))
-    folder.write_json(out_dir / folder.STATE, {
-        "model": model_config.to_dict(), "train": _train_dict(config), "phase": phase,
-        "epoch": epoch, "best_loss": best_loss if math.isfinite(best_loss) else None,
-        "best_epoch": best_epoch, "bad": bad, "optimizer_groups": groups,
-    })
+    state = {"model": model_config.to_dict(), "train": _train_dict(config), "phase": phase,
+             "epoch": epoch, "best_loss": best_loss if math.isfinite(best_loss) else None,
+             "best_epoch": best_epoch, "bad": bad, "optimizer_groups": groups}
+    best = best_weights if best_weights is not None else model.state_dict()
+    folder.write_checkpoint(out_dir / folder.CHECKPOINT,
+                            {"model": model.state_dict(), "best": best,
+                             "optimizer": opt_tensors}, state)
 
 
 def _read_checkpoint(out_dir: Path) -> dict[str, Any]:
-    if not (out_dir / folder.STATE).is_file():
-        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.STATE}")
-    state = folder.read_json(out_dir / folder.STATE, "checkpoint")
-    if state.get("best_loss") is None:
-        state["best_loss"] = math.inf
+    """The checkpoint's state, checked, with its tensors under "tensors"."""
+    path = out_dir / folder.CHECKPOINT
+    if not path.is_file():
+        raise PenndynError(f"nothing to resume in {out_dir}: no {folder.CHECKPOINT}")
+    parts, state = folder.read_checkpoint(path)
+    ints = ("phase", "epoch", "best_epoch", "bad")
+    bad_keys = [k for k in ints if not (isinstance(state.get(k), int)
+                                         and not isinstance(state.get(k), bool))]
+    bad_keys += [k for k in ("model", "train") if not isinstance(state.get(k), dict)]
+    if not isinstance(state.get("optimizer_groups"), list):
+        bad_keys.append("optimizer_groups")
+    loss = state.get("best_loss")
+    if loss is not None and not isinstance(loss, int | float):
+        bad_keys.append("best_loss")
+    if bad_keys or not ("model" in parts and "best" in parts):
+        raise ModelConfigError(f"{path}: the checkpoint's state is damaged (bad or missing "
+                               f"{', '.join(bad_keys) or 'tensors'}); it cannot be resumed")
+    if not (0 <= state["phase"] <= 3 and state["epoch"] >= 0 and state["bad"] >= 0
+            and state["best_epoch"] >= -1):
+        raise ModelConfigError(f"{path}: phase {state['phase']}, epoch {state['epoch']} is not "
+                               "a point a run can be at; it cannot be resumed")
+    state["best_loss"] = math.inf if loss is None else float(loss)
+    state["tensors"] = parts
     return state
 
 
-def _load_optimizer(optimizer, out_dir: Path) -> None:
-    state = folder.read_json(out_dir / folder.STATE, "checkpoint")
+def _load_optimizer(optimizer, state: dict[str, Any]) -> None:
     groups = state.get("optimizer_groups") or []
     if not groups:
         return
-    tensors = folder.read_tensors(out_dir / OPTIMIZER)
     per_param: dict[int, dict[str, torch.Tensor]] = {}
-    for name, value in tensors.items():
+    for name, value in state["tensors"].get("optimizer", {}).items():
         idx, key = name.split(".", 1)
         per_param.setdefault(int(idx), {})[key] = value
-    optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+    try:
+        optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+    except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+        raise ModelConfigError(f"the checkpoint's optimizer state does not fit this run "
+                               f"({exc}); it cannot be resumed") from None
 
 
 def _append_log(out_dir: Path, record: dict[str, Any]) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / folder.LOG, "a") as fh:
-        fh.write(json.dumps(record) + "\n")
-        fh.flush()
+    append_json_line(out_dir / folder.LOG, record)
 
 
 def _read_log(out_dir: Path, phase_index: int, epoch: int) -> list[dict[str, Any]]:
-    """Log lines before the checkpoint (later ones are rewritten on resume)."""
-    path = out_dir / folder.LOG
-    if not path.is_file():
-        return []
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            break  # a line cut by the kill
-        p = rec["phase_index"]
-        if p < phase_index or (p == phase_index and rec["epoch"] < epoch):
-            kept.append(rec)
-    folder.atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
+    """Log lines before the checkpoint; the log is rewritten to them (atomically), as the
+    epochs after the checkpoint run again. A damaged line is skipped, never ends it."""
+    records, _ = read_json_lines(out_dir / folder.LOG)
+    kept = [r for r in records
+            if isinstance(r.get("phase_index"), int) and isinstance(r.get("epoch"), int)
+            and (r["phase_index"] < phase_index
+                 or (r["phase_index"] == phase_index and r["epoch"] < epoch))]
+    if (out_dir / folder.LOG).exists():
+        folder.atomic_write_text(out_dir / folder.LOG,
+                                 "".join(json.dumps(r) + "\n" for r in kept))
     return kept

@@ -1,0 +1,121 @@
+"""Fault injection: a kill at every write step of a training run, then what a user does
+next (resume, or load what is there), must end in the weights of an uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+import torch
+
+from penndyn import sim, train
+from penndyn.models import ModelConfig, ModelConfigError
+from penndyn.train import _folder
+
+CONFIG = ModelConfig("tspenn", 3, hidden=(8, 8), gravity_hidden=(8,))
+_REAL_REPLACE = os.replace
+FAST = train.TrainConfig(epochs=4, static_epochs=2, refine_epochs=2, batch_size=512,
+                         checkpoint_every=2)
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL: not an Exception, so nothing in penndyn catches it."""
+
+
+@pytest.fixture(scope="module")
+def data(friction_robot):
+    refs = sim.random_trajectories(friction_robot, 4, 4.0, "mixed", seed=5)
+    return sim.simulate(friction_robot, refs, 4.0, rate=40.0)
+
+
+@pytest.fixture(scope="module")
+def whole(data, tmp_path_factory):
+    return train.train(data, CONFIG, FAST, out=tmp_path_factory.mktemp("whole") / "m")
+
+
+def _counting_replace(monkeypatch, fail_at: int | None, after: bool):
+    """Patch os.replace: count calls; the ``fail_at``-th raises Killed (before the rename,
+    or just after it with ``after``)."""
+    real = os.replace
+    calls = {"n": 0}
+
+    def replace(src, dst, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == fail_at and not after:
+            raise Killed
+        real(src, dst, *a, **kw)
+        if calls["n"] == fail_at and after:
+            raise Killed
+
+    monkeypatch.setattr(os, "replace", replace)
+    return calls
+
+
+def _state(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_a_kill_at_every_rename_then_resume_gives_the_same_weights(data, whole, tmp_path,
+                                                                      monkeypatch):
+    calls = _counting_replace(monkeypatch, None, False)
+    train.train(data, CONFIG, FAST, out=tmp_path / "count")
+    renames = calls["n"]
+    assert renames >= 8  # checkpoints, weights, metrics, manifests
+    expected = _state(whole.model)
+    for after in (False, True):
+        for k in range(1, renames + 1):
+            out = tmp_path / f"k{k}{'a' if after else 'b'}"
+            _counting_replace(monkeypatch, k, after)
+            with pytest.raises(Killed):
+                train.train(data, CONFIG, FAST, out=out)
+            monkeypatch.setattr(os, "replace", _REAL_REPLACE)
+            if (out / _folder.CHECKPOINT).exists():
+                model = train.train(data, CONFIG, FAST, out=out, resume=True).model
+            elif (out / _folder.WEIGHTS).exists():
+                model = _folder.load_model(out)
+            else:
+                model = train.train(data, CONFIG, FAST, out=out).model
+            got = _state(model)
+            assert all(torch.equal(expected[n], got[n]) for n in expected), (k, after)
+            leftovers = [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+            assert not leftovers, (k, after, leftovers)
+
+
+def test_a_damaged_checkpoint_is_refused_in_one_line(data, tmp_path, monkeypatch):
+    out = tmp_path / "m"
+    real_append = train._train._append_log
+
+    def stop(out_dir, record):
+        real_append(out_dir, record)
+        if record["phase"] == "dynamics" and record["epoch"] == 2:
+            raise Killed
+
+    monkeypatch.setattr(train._train, "_append_log", stop)
+    with pytest.raises(Killed):
+        train.train(data, CONFIG, FAST, out=out)
+    monkeypatch.setattr(train._train, "_append_log", real_append)
+    path = out / _folder.CHECKPOINT
+    raw = bytearray(path.read_bytes())
+    raw[-3] ^= 0xFF  # one flipped bit in a tensor
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ModelConfigError, match="SHA-256"):
+        train.train(data, CONFIG, FAST, out=out, resume=True)
+    path.write_bytes(_folder.tensors_to_bytes({"x": torch.zeros(2)}))  # an older checkpoint
+    with pytest.raises(ModelConfigError, match="not a checkpoint of this penndyn"):
+        train.train(data, CONFIG, FAST, out=out, resume=True)
+    path.write_bytes(b"\xff" * 8 + b"{}")
+    with pytest.raises(ModelConfigError, match="corrupt or not safetensors"):
+        train.train(data, CONFIG, FAST, out=out, resume=True)
+
+
+def test_weights_that_do_not_fit_the_config_are_refused_before_allocation(data, whole,
+                                                                           tmp_path):
+    folder = tmp_path / "m"
+    shutil.copytree(whole.folder, folder)
+    meta = json.loads((folder / "config.json").read_text())
+    meta["model"]["hidden"] = [200_000, 200_000]  # 160 GB of float32 if it were built
+    (folder / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelConfigError, match="has shape"):
+        _folder.load_model(folder)
