@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -119,3 +120,42 @@ def test_weights_that_do_not_fit_the_config_are_refused_before_allocation(data, 
     (folder / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ModelConfigError, match="has shape"):
         _folder.load_model(folder)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--seconds", "nan", "--out", "d.npz"], "--seconds: must be finite"),
+    (["simulate", "--hold", "inf", "--out", "d.npz"], "--hold: must be finite"),
+    (["simulate", "--rate", "1e12", "--out", "d.npz"], "--rate: must be <= 1e+06"),
+    (["simulate", "--via-step", "nan", "--out", "d.npz"], "--via-step: must be finite"),
+    (["simulate", "--trajectories", "2.5", "--out", "d.npz"], "an integer is needed"),
+    (["simulate", "--rate", "1e5", "--seconds", "1e4", "--out", "d.npz"], "1e+09 samples"),
+    (["train", "d.npz", "--threads", "0", "--out", "m"], "--threads: must be >= 1"),
+    (["latency", "m", "--reps", "0"], "--reps: must be >= 1"),
+    (["search", "--lam", "nan"], "--lam: must be finite"),
+])
+def test_bad_numbers_are_one_line_usage_errors(argv, message, tmp_path, monkeypatch, capsys):
+    from penndyn.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:  # argparse's usage error
+        rc = main(argv)
+        raise SystemExit(rc)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1] and "Traceback" not in "\n".join(err)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_states_are_checked_at_every_entry_point():
+    from penndyn.errors import DataError
+    from penndyn.models import PENN, NumpyTorque, predict
+
+    model = PENN(3, hidden=(8,))
+    ok = np.zeros((2, 3))
+    for call in (lambda **a: predict(model, **a), lambda **a: NumpyTorque(model)(**a)):
+        with pytest.raises(DataError, match="q has 5 joints, the model expects 3"):
+            call(q=np.zeros((2, 5)), qd=ok, qdd=ok)
+        with pytest.raises(DataError, match="qd contains NaN or inf"):
+            call(q=ok, qd=np.full((2, 3), np.nan), qdd=ok)
+        with pytest.raises(DataError, match="qdd has 1 rows"):
+            call(q=ok, qd=ok, qdd=np.zeros((1, 3)))

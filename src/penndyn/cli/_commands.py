@@ -11,6 +11,7 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
+from penndyn.cli._args import count, positive, real
 from penndyn.data import Dataset, read_csv
 from penndyn.errors import DataError
 
@@ -24,12 +25,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="the main job: simulate, train TS-PENN, evaluate, report")
     p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
-    p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
-    p.add_argument("--trajectories", type=int, default=40)
-    p.add_argument("--rate", type=float, default=50.0, help="sample rate (Hz)")
-    p.add_argument("--epochs", type=int, default=150, help="training epochs per step")
-    p.add_argument("--eval-seconds", type=float, default=20.0, help="unseen motion (s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seconds", type=positive(1e6), default=20.0, help="seconds per trajectory")
+    p.add_argument("--trajectories", type=count(1), default=40)
+    p.add_argument("--rate", type=positive(1e6), default=50.0, help="sample rate (Hz)")
+    p.add_argument("--epochs", type=count(1), default=150, help="training epochs per step")
+    p.add_argument("--eval-seconds", type=positive(1e6), default=20.0, help="unseen motion (s)")
+    p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--out", type=Path, default=Path("penndyn-run"), help="report folder")
     p.add_argument("--force", action="store_true", help="replace an earlier run in --out "
                    "(after the new one is done; a folder penndyn did not write is never "
@@ -39,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("robots", help="list the robots with the magnitudes of H and g")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--samples", type=int, default=2000, help="joint positions averaged over")
+    p.add_argument("--samples", type=count(1), default=2000, help="joint positions averaged over")
     p.set_defaults(handler=cmd_robots)
 
     p = sub.add_parser("simulate", help="simulate a robot under computed-torque control")
@@ -56,16 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=cmd_data_info)
     p = dsub.add_parser("import", help="import a CSV log of a real robot")
     p.add_argument("file", type=Path)
-    p.add_argument("--robot-dof", type=int, required=True, help="number of joints")
+    p.add_argument("--robot-dof", type=count(1, 64), required=True, help="number of joints")
     p.add_argument("--robot", help="check the DoF against this robot")
     p.add_argument(
         "--map", action="append", default=[], metavar="FIELD=PATTERN",
         help="column pattern per field, {i} is the joint number, e.g. q=pos_{i}, t=time",
     )
-    p.add_argument("--index-base", type=int, default=1, help="number of the first joint")
-    p.add_argument("--rate", type=float, help="sample rate (Hz) when there is no time column")
-    p.add_argument("--savgol-window", type=int, default=15)
-    p.add_argument("--savgol-order", type=int, default=3)
+    p.add_argument("--index-base", type=count(0), default=1, help="number of the first joint")
+    p.add_argument("--rate", type=positive(1e6),
+                   help="sample rate (Hz) when there is no time column")
+    p.add_argument("--savgol-window", type=count(3), default=15)
+    p.add_argument("--savgol-order", type=count(0), default=3)
     p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     p.set_defaults(handler=cmd_data_import)
     _learn.add_parsers(sub)
@@ -76,13 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _simulation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
-    p.add_argument("--seconds", type=float, default=20.0, help="seconds per trajectory")
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate (Hz)")
-    p.add_argument("--trajectories", type=int, default=1)
+    p.add_argument("--seconds", type=positive(1e6), default=20.0, help="seconds per trajectory")
+    p.add_argument("--rate", type=positive(1e6), default=1000.0, help="sample rate (Hz)")
+    p.add_argument("--trajectories", type=count(1), default=1)
     p.add_argument("--kind", default="mixed", choices=["mixed", "sinusoid", "via"])
-    p.add_argument("--hold", type=float, default=1.0, help="via points: seconds at rest")
-    p.add_argument("--move", type=float, default=1.5, help="via points: seconds per move")
-    p.add_argument("--via-step", type=float, help="via points as a random walk with steps "
+    p.add_argument("--hold", type=real(0, 1e6), default=1.0, help="via points: seconds at rest")
+    p.add_argument("--move", type=positive(1e6), default=1.5, help="via points: seconds per move")
+    p.add_argument("--via-step", type=positive(), help="via points as a random walk with steps "
                    "of at most this (rad): short moves, many static poses")
     p.add_argument(
         "--friction", metavar="SPEC",
@@ -94,11 +96,11 @@ def _simulation_arguments(p: argparse.ArgumentParser) -> None:
         "--noise", default="", metavar="KEY=STD,...",
         help="Gaussian measurement noise, e.g. q=1e-4,qd=1e-3,qdd=0.05,tau_m=0.01 (SI units)",
     )
-    p.add_argument("--kp", type=float, default=sim.Gains.kp, help="PD gain kp (1/s^2)")
-    p.add_argument("--kd", type=float, default=sim.Gains.kd, help="PD gain kd (1/s)")
-    p.add_argument("--rtol", type=float, default=1e-3, help="RK45 relative tolerance")
-    p.add_argument("--atol", type=float, default=1e-6, help="RK45 absolute tolerance")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--kp", type=real(0), default=sim.Gains.kp, help="PD gain kp (1/s^2)")
+    p.add_argument("--kd", type=real(0), default=sim.Gains.kd, help="PD gain kd (1/s)")
+    p.add_argument("--rtol", type=positive(), default=1e-3, help="RK45 relative tolerance")
+    p.add_argument("--atol", type=positive(), default=1e-6, help="RK45 absolute tolerance")
+    p.add_argument("--seed", type=count(0), default=0)
 
 
 def _floats(text: str, what: str) -> np.ndarray:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from penndyn import train
 from penndyn._io import atomic_write_text
+from penndyn.cli._args import count
 from penndyn.cli._learn import write_json
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
@@ -33,7 +34,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--target", default="all", help=f"{TARGET_HELP} or all")
     p.add_argument("--int8", action="store_true", help="int8 networks (needs --data)")
     p.add_argument("--data", type=Path, help="calibration data set (.npz)")
-    p.add_argument("--reps", type=int, default=3, help="runs in the differenced build")
+    p.add_argument("--reps", type=count(1), default=3, help="runs in the differenced build")
     p.add_argument("--fit", action="store_true", help="measure a grid of PENNs and fit the "
                    "latency models (writes --fit-out)")
     p.add_argument("--fit-out", type=Path,

@@ -13,6 +13,7 @@ from typing import Any
 
 from penndyn import _folders, robots, sim, train
 from penndyn._io import atomic_write_text
+from penndyn.cli._args import count, positive, real
 from penndyn.data import Dataset, plot_dataset
 from penndyn.errors import PenndynError
 from penndyn.models import FRICTION_HEADS
@@ -37,20 +38,20 @@ def add_parsers(sub) -> None:
                    "the default), the paper's network f(qd) (the default when "
                    "--friction-hidden is given) or both")
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
-    p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
-    p.add_argument("--static-epochs", type=int, default=train.TrainConfig.static_epochs)
-    p.add_argument("--refine-epochs", type=int, default=train.TrainConfig.refine_epochs,
+    p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
+    p.add_argument("--static-epochs", type=count(0), default=train.TrainConfig.static_epochs)
+    p.add_argument("--refine-epochs", type=count(0), default=train.TrainConfig.refine_epochs,
                    help="tspenn: epochs of joint refinement after the two steps (0: the "
                    "paper's two steps only)")
-    p.add_argument("--batch-size", type=int, default=train.TrainConfig.batch_size)
-    p.add_argument("--lr", type=float, default=train.TrainConfig.learning_rate)
-    p.add_argument("--patience", type=int, default=train.TrainConfig.patience)
-    p.add_argument("--speed-tol", type=float, default=train.TrainConfig.speed_tol,
+    p.add_argument("--batch-size", type=count(1), default=train.TrainConfig.batch_size)
+    p.add_argument("--lr", type=positive(), default=train.TrainConfig.learning_rate)
+    p.add_argument("--patience", type=count(1), default=train.TrainConfig.patience)
+    p.add_argument("--speed-tol", type=real(0), default=train.TrainConfig.speed_tol,
                    help="static samples: |qd| <= this (rad/s)")
-    p.add_argument("--accel-tol", type=float, default=train.TrainConfig.accel_tol,
+    p.add_argument("--accel-tol", type=real(0), default=train.TrainConfig.accel_tol,
                    help="static samples: |qdd| <= this (rad/s^2)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=count(0), default=0)
+    p.add_argument("--threads", type=count(1, 1024), default=2)
     p.add_argument("--compile", action="store_true", help="torch.compile the torque (faster "
                    "steps after a compile of tens of seconds)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -68,13 +69,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--method", required=True, choices=["least-squares", "mlp"])
     p.add_argument("--robot", help="least-squares: the robot (preset, real arm or URDF) whose "
                    "kinematics the regressor uses; default: the data set's robot")
-    p.add_argument("--coulomb-velocity", type=float, default=0.01,
+    p.add_argument("--coulomb-velocity", type=positive(), default=0.01,
                    help="least-squares: the Coulomb column is tanh(qd / this) (rad/s)")
     p.add_argument("--hidden", help="mlp: hidden widths (default: as many parameters as "
                    "penndyn train's PENN)")
-    p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
+    p.add_argument("--seed", type=count(0), default=0)
+    p.add_argument("--threads", type=count(1, 1024), default=2)
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_baseline)
 
@@ -87,8 +88,8 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("control", help="closed-loop tracking with learned models")
     p.add_argument("models", type=Path, nargs="+", help="model folders")
     p.add_argument("--robot", required=True)
-    p.add_argument("--seconds", type=float, default=50.0)
-    p.add_argument("--seed", type=int, default=12345, help="seed of the unseen reference")
+    p.add_argument("--seconds", type=positive(1e6), default=50.0)
+    p.add_argument("--seed", type=count(0), default=12345, help="seed of the unseen reference")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_control)
 
@@ -104,9 +105,9 @@ def add_parsers(sub) -> None:
                    "workspace ('none': held-out motion only)")
     p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
                    help="arms: the PENNs' friction model (default: penndyn train's)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
-    p.add_argument("--workers", type=int, default=2, help="fig8/fig9: parallel children")
+    p.add_argument("--seed", type=count(0), default=0)
+    p.add_argument("--threads", type=count(1, 1024), default=2, help="torch threads for training")
+    p.add_argument("--workers", type=count(1, 1024), default=2, help="fig8/fig9: parallel children")
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from penndyn._io import atomic_write_text
+from penndyn.cli._args import count, positive, real
 from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
 
@@ -17,18 +18,18 @@ def add_parsers(sub) -> None:
     p.add_argument("data", type=Path, nargs="?", help="data set (.npz) the children train on "
                    "(not needed with --resume DIR)")
     p.add_argument("--target", default="stm32f4")
-    p.add_argument("--deadline-ms", type=float, default=5.0)
+    p.add_argument("--deadline-ms", type=positive(), default=5.0)
     p.add_argument("--int8", action="store_true", help="latency of the int8 build")
-    p.add_argument("--trials", type=int, help="trials in all (default 50; on --resume, the "
+    p.add_argument("--trials", type=count(1), help="trials in all (default 50; on --resume, the "
                    "saved number)")
     p.add_argument("--method", default="rl", choices=["rl", "rl-no-latency", "random", "tpe"])
-    p.add_argument("--workers", type=int, default=1, help="parallel child trainings")
+    p.add_argument("--workers", type=count(1, 1024), default=1, help="parallel child trainings")
     p.add_argument("--widths", default="0,8,16,32,64,128", help="neurons per layer (0 ends)")
-    p.add_argument("--max-layers", type=int, default=4)
+    p.add_argument("--max-layers", type=count(1, 64), default=4)
     p.add_argument("--alphas", default="0.1,1,10,100,400,1000,10000")
-    p.add_argument("--epochs", type=int, default=40, help="child training epochs")
-    p.add_argument("--lam", type=float, default=10.0, help="reward: 100 - lam * error")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=count(1), default=40, help="child training epochs")
+    p.add_argument("--lam", type=real(0), default=10.0, help="reward: 100 - lam * error")
+    p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster")
     p.add_argument("--resume", nargs="?", const=True, default=False, metavar="DIR",
                    help="continue the search in DIR (its saved settings) or in --out")
@@ -43,13 +44,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", type=Path, help="table file (default: the one penndyn ships)")
     p.add_argument("--robot", default="robot-f", help="the robot whose data the "
                    "children learn")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=1, help="trainings per architecture "
+    p.add_argument("--workers", type=count(1, 1024), default=2)
+    p.add_argument("--repeats", type=count(1), default=1, help="trainings per architecture "
                    "(child seeds); the table keeps their mean error")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--widths", default="0,8,16,32,64,128", help="layer widths of the "
                    "table's space (0 ends the network; the reduced tables': 0,8,32,128)")
-    p.add_argument("--max-layers", type=int, default=4)
+    p.add_argument("--max-layers", type=count(1, 64), default=4)
     p.add_argument("--reuse", type=Path, metavar="TABLE", help="take the runs of this table "
                    "(same robot, seed, repeats and child budget; a smaller space) instead "
                    "of training them again")
@@ -58,10 +59,10 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
     p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
-    p.add_argument("--seeds", type=int, default=30)
-    p.add_argument("--tolerance", type=float, default=0.05, help="relative, to the best error")
+    p.add_argument("--seeds", type=count(1), default=30)
+    p.add_argument("--tolerance", type=real(0), default=0.05, help="relative, to the best error")
     p.add_argument("--methods", default="rl,random,tpe")
-    p.add_argument("--max-trials", type=int, help="a run not at the goal after this many "
+    p.add_argument("--max-trials", type=count(1), help="a run not at the goal after this many "
                    "trials counts as unsolved (default: 3 x the table's architectures)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_bench_compare)

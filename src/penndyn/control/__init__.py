@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from penndyn._checks import number
+from penndyn.errors import DataError
 from penndyn.models import LagrangianModel, NumpyTorque
 from penndyn.robots import Robot, magnitudes
 from penndyn.sim import Gains, InverseDynamics, computed_torque, random_trajectories, simulate
@@ -65,6 +67,12 @@ def compare_tracking(
     """Tracking RMS error (rad) along one unseen trajectory (sinusoids, ``seed``) for the
     true model, PD alone and each model, with the time of one controller step (us)."""
     gains = gains or Gains()
+    number("seconds", seconds, low=0, low_open=True)
+    number("rate", rate, low=0, low_open=True)
+    for name, m in models.items():
+        if m.config.dof != robot.dof:
+            raise DataError(f"model {name!r} has {m.config.dof} joints, {robot.name} has "
+                            f"{robot.dof}")
     reference = random_trajectories(robot, 1, seconds, "sinusoid", seed=seed)
     controllers: dict[str, InverseDynamics] = {
         "true model": true_dynamics(robot),

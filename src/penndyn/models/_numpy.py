@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from penndyn._checks import states
+from penndyn.errors import DataError
 from penndyn.models._lagrangian import LagrangianModel
 
 
@@ -74,6 +76,8 @@ class NumpyTorque:
         # One path for (n,) and (B, n): a single state stays 1-D, so the products below
         # are plain matrix-vector products (the controller's case, where overhead rules).
         q, qd, qdd = (np.asarray(v, dtype=np.float64) for v in (q, qd, qdd))
+        if not (q.shape == qd.shape == qdd.shape and q.shape[-1:] == (self.dof,)):
+            states(self.dof, "the model", q=q, qd=qd, qdd=qdd)  # raises with the reason
         if self.scaled:
             q, qd, qdd = q * self.in_scale, qd * self.in_scale, qdd * self.in_scale
         n, m = self.dof, self.m
@@ -109,4 +113,8 @@ class NumpyTorque:
             tau -= self._mlp(self.friction, qd)
         if self.head is not None:
             tau -= friction_head(self.head, qd)
-        return tau * self.out_scale if self.scaled else tau / self.alpha
+        tau = tau * self.out_scale if self.scaled else tau / self.alpha
+        if not np.isfinite(tau).all():  # one check of the result covers every input
+            states(self.dof, "the model", q=q, qd=qd, qdd=qdd)
+            raise DataError("the torque overflowed (inputs far outside the training range)")
+        return tau

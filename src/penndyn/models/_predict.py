@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from penndyn._checks import states
 from penndyn.models._lagrangian import LATENT_NAMES, LagrangianModel
 
 
@@ -14,7 +15,8 @@ def predict(
     """The model's latents (inertia, coriolis, gravity, friction, total) as float64
     numpy arrays (N, n) in N m, evaluated in the model's dtype without gradients."""
     dtype = next(model.parameters()).dtype
-    arrays = [np.array(a, dtype=np.float64) for a in (q, qd, qdd)]  # writable copies
+    checked = states(model.config.dof, "the model", q=q, qd=qd, qdd=qdd)
+    arrays = [np.array(a) for a in checked]  # writable copies
     parts: dict[str, list[np.ndarray]] = {k: [] for k in LATENT_NAMES}
     was_training = model.training
     model.eval()

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from penndyn._checks import states
 from penndyn.errors import PenndynError
 from penndyn.quant import _f32math as fm
 
@@ -387,7 +388,8 @@ def friction_head_f32(c: dict[str, np.ndarray], qd: np.ndarray) -> np.ndarray:
 
 def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
     """tau_m (N m), float32 (B, n), exactly as the generated int8 C computes it."""
-    q, qd, qdd = (np.atleast_2d(np.asarray(v, F)) for v in (q, qd, qdd))
+    checked = states(qm.dof, "the quantized model", q=q, qd=qd, qdd=qdd)
+    q, qd, qdd = (v.astype(F) for v in checked)
     if qm.joint_input_scale is not None:  # the C: q'[i] = q[i] * PD_JSCALE[i]
         q, qd, qdd = (x * qm.joint_input_scale for x in (q, qd, qdd))
     n, m = qm.dof, qm.n_entries

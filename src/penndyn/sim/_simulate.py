@@ -10,6 +10,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from tqdm.auto import tqdm
 
+from penndyn._checks import number
 from penndyn.data import Dataset
 from penndyn.errors import SimulationError
 from penndyn.robots import Robot
@@ -68,6 +69,12 @@ def rigid_body_model(robot: Robot) -> InverseDynamics:
     return lambda q, qd, qdd: robot._rnea(pool, q, qd, qdd)  # noqa: SLF001
 
 
+#: The most samples one call simulates (all trajectories together), and the longest
+#: reference (s): beyond them a typo, not an experiment.
+MAX_SAMPLES = 1e8
+MAX_SECONDS = 1e6
+
+
 def random_trajectories(
     robot: Robot,
     count: int,
@@ -88,6 +95,12 @@ def random_trajectories(
         raise SimulationError(f"unknown trajectory kind {kind!r}; use sinusoid, via or mixed")
     if count < 1:
         raise SimulationError(f"need at least one trajectory, got {count}")
+    number("count", count, low=1, integer=True)
+    number("seconds", seconds, low=0, low_open=True, high=MAX_SECONDS)
+    number("hold", hold, low=0, high=MAX_SECONDS)
+    number("move", move, low=0, low_open=True, high=MAX_SECONDS)
+    if step is not None:
+        number("step", step, low=0, low_open=True)
     rng = np.random.default_rng(seed)
     out: list[Trajectory] = []
     for i in range(count):
@@ -130,6 +143,11 @@ def simulate(
     """
     if not np.isfinite(seconds) or seconds <= 0 or not np.isfinite(rate) or rate <= 0:
         raise SimulationError(f"seconds and rate must be > 0, got {seconds} s at {rate} Hz")
+    if seconds * rate * max(len(trajectories), 1) > MAX_SAMPLES:
+        raise SimulationError(
+            f"{len(trajectories)} x {seconds:g} s at {rate:g} Hz is "
+            f"{seconds * rate * len(trajectories):.3g} samples, more than {MAX_SAMPLES:.0e}: "
+            "lower --rate or --seconds")
     if seconds * rate < 2:
         raise SimulationError(f"{seconds} s at {rate} Hz gives fewer than 2 samples")
     if not trajectories:

@@ -1,0 +1,42 @@
+"""Argument types of the command line: every number is checked by ``penndyn._checks``,
+the same helper the Python API uses, so a bad value is a one-line usage error (exit 2)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+from penndyn._checks import number
+from penndyn.errors import PenndynError
+
+
+def _parser(convert: Callable[[str], float | int], integer: bool, **bounds
+            ) -> Callable[[str], float | int]:
+    def parse(text: str) -> float | int:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{'an integer' if integer else 'a number'} is needed, got {text!r}") from None
+        try:
+            return number("the value", value, integer=integer, **bounds)
+        except PenndynError as exc:
+            raise argparse.ArgumentTypeError(str(exc).replace("the value ", "")) from None
+    parse.__name__ = "integer" if integer else "number"  # argparse names it in errors
+    return parse
+
+
+def real(low: float | None = None, high: float | None = None, low_open: bool = False
+         ) -> Callable[[str], float]:
+    """A finite float in [low, high] (low excluded with ``low_open``)."""
+    return _parser(float, False, low=low, high=high, low_open=low_open)
+
+
+def positive(high: float | None = None) -> Callable[[str], float]:
+    """A finite float > 0."""
+    return real(0.0, high, low_open=True)
+
+
+def count(low: int = 1, high: int | None = None) -> Callable[[str], int]:
+    """An integer in [low, high]."""
+    return _parser(int, True, low=low, high=high)
