@@ -104,9 +104,9 @@ def cmd_search(args: argparse.Namespace) -> int:
     args.trials = args.trials or 50
 
     if args.ray:
-        from penndyn.nas._ray import _check_reachable  # noqa: PLC0415
+        from penndyn.nas import check_reachable  # noqa: PLC0415
 
-        _check_reachable(args.ray)
+        check_reachable(args.ray)
     if not args.data.is_file():
         raise PenndynError(f"data set not found: {args.data}")
     from penndyn.data import Dataset  # noqa: PLC0415

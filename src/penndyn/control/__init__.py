@@ -12,7 +12,7 @@ import numpy as np
 from penndyn._checks import number
 from penndyn.errors import DataError
 from penndyn.models import LagrangianModel, NumpyTorque
-from penndyn.robots import Robot, magnitudes
+from penndyn.robots import Robot, magnitudes, rnea
 from penndyn.sim import Gains, InverseDynamics, computed_torque, random_trajectories, simulate
 
 
@@ -25,7 +25,7 @@ def model_dynamics(model: LagrangianModel) -> InverseDynamics:
 def true_dynamics(robot: Robot) -> InverseDynamics:
     """The exact inverse dynamics, friction included (the best any model can do)."""
     friction = robot.friction_law.torque
-    return lambda q, qd, a: robot._rnea(robot._pool, q, qd, a) - friction(qd)  # noqa: SLF001
+    return lambda q, qd, a: rnea(robot, q, qd, a) - friction(qd)
 
 
 def pd_dynamics(robot: Robot) -> InverseDynamics:

@@ -13,7 +13,7 @@ import socket
 from penndyn.nas._space import Architecture, SearchError
 
 
-def _check_reachable(address: str, timeout: float = 3.0) -> None:
+def check_reachable(address: str, timeout: float = 3.0) -> None:
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
         raise SearchError(f"--ray takes HOST:PORT of a Ray cluster's head, got {address!r}")
@@ -27,7 +27,7 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
 
 def run_on_ray(address: str, next_trial, finish, in_flight, child_fn, child_args,
                children: str) -> None:
-    _check_reachable(address)
+    check_reachable(address)
     try:
         import ray  # noqa: PLC0415
         from ray import tune  # noqa: PLC0415

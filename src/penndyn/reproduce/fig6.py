@@ -18,6 +18,7 @@ from penndyn import sim
 from penndyn._plotting import pyplot, save_png
 from penndyn.embedded import (
     TARGETS,
+    HostTorque,
     architecture_cost,
     check_fits,
     generate,
@@ -25,7 +26,6 @@ from penndyn.embedded import (
     load_latency_models,
     measure,
 )
-from penndyn.embedded._host import HostTorque
 from penndyn.metrics import torque_error_percent
 from penndyn.models import ModelConfig, NumpyTorque
 from penndyn.quant import int8_torque, quantize

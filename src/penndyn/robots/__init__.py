@@ -30,9 +30,11 @@ from penndyn.robots._presets import (
     magnitudes,
     table1_scale,
 )
-from penndyn.robots._robot import Robot
+from penndyn.robots._robot import Robot, aba, rnea
 
 __all__ = [
+    "aba",
+    "rnea",
     "DEFAULT_ROBOT",
     "JointFriction",
     "PRESETS",

@@ -49,8 +49,8 @@ class Robot:
     model: pin.Model
     friction_law: JointFriction
     description: str = ""
-    _pool: pin.ModelPool = field(init=False, repr=False)
-    _pool_no_gravity: pin.ModelPool = field(init=False, repr=False)
+    workspace: pin.ModelPool = field(init=False, repr=False)
+    workspace_no_gravity: pin.ModelPool = field(init=False, repr=False)
     _data: pin.Data = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -81,8 +81,8 @@ class Robot:
         object.__setattr__(self, "friction_law", law)
         no_gravity = pin.Model(model)
         no_gravity.gravity = pin.Motion.Zero()
-        object.__setattr__(self, "_pool", pin.ModelPool(model, 1))
-        object.__setattr__(self, "_pool_no_gravity", pin.ModelPool(no_gravity, 1))
+        object.__setattr__(self, "workspace", pin.ModelPool(model, 1))
+        object.__setattr__(self, "workspace_no_gravity", pin.ModelPool(no_gravity, 1))
         object.__setattr__(self, "_data", model.createData())
 
     # -- constants -------------------------------------------------------------------
@@ -127,7 +127,7 @@ class Robot:
         qd2, _ = as_states(qd, self.dof, "qd")
         qdd2, _ = as_states(qdd, self.dof, "qdd")
         _same_batch(q2, qd2, qdd2)
-        return _out(self._rnea(self._pool, q2, qd2, qdd2), single)
+        return _out(rnea(self, q2, qd2, qdd2), single)
 
     def mass_matrix(self, q: object) -> np.ndarray:
         """Joint-space inertia matrix H(q) (kg m^2), shape (B, dof, dof), by CRBA."""
@@ -143,20 +143,20 @@ class Robot:
         q2, single = as_states(q, self.dof, "q")
         qd2, _ = as_states(qd, self.dof, "qd")
         _same_batch(q2, qd2)
-        return _out(self._rnea(self._pool_no_gravity, q2, qd2, np.zeros_like(q2)), single)
+        return _out(rnea(self, q2, qd2, np.zeros_like(q2), gravity=False), single)
 
     def gravity(self, q: object) -> np.ndarray:
         """Gravity torque g(q) (N m)."""
         q2, single = as_states(q, self.dof, "q")
         zeros = np.zeros_like(q2)
-        return _out(self._rnea(self._pool, q2, zeros, zeros), single)
+        return _out(rnea(self, q2, zeros, zeros), single)
 
     def inertia_torque(self, q: object, qdd: object) -> np.ndarray:
         """Inertia torque H(q) qdd (N m)."""
         q2, single = as_states(q, self.dof, "q")
         qdd2, _ = as_states(qdd, self.dof, "qdd")
         _same_batch(q2, qdd2)
-        return _out(self._rnea(self._pool_no_gravity, q2, np.zeros_like(q2), qdd2), single)
+        return _out(rnea(self, q2, np.zeros_like(q2), qdd2, gravity=False), single)
 
     def friction(self, qd: object) -> np.ndarray:
         """Friction torque on the joints, tau_f(qd) (N m) by ``friction_law``."""
@@ -169,7 +169,7 @@ class Robot:
         qd2, _ = as_states(qd, self.dof, "qd")
         qdd2, _ = as_states(qdd, self.dof, "qdd")
         _same_batch(q2, qd2, qdd2)
-        tau = self._rnea(self._pool, q2, qd2, qdd2) - self.friction_law.torque(qd2)
+        tau = rnea(self, q2, qd2, qdd2) - self.friction_law.torque(qd2)
         return _out(tau, single)
 
     def forward_dynamics(self, q: object, qd: object, tau_m: object) -> np.ndarray:
@@ -178,16 +178,26 @@ class Robot:
         qd2, _ = as_states(qd, self.dof, "qd")
         tau2, _ = as_states(tau_m, self.dof, "tau_m")
         _same_batch(q2, qd2, tau2)
-        return _out(self._aba(q2, qd2, tau2 + self.friction_law.torque(qd2)), single)
+        return _out(aba(self, q2, qd2, tau2 + self.friction_law.torque(qd2)), single)
 
-    # -- raw batched kernels (no validation; arrays (B, dof), float64) ---------------
-    def _rnea(self, pool: pin.ModelPool, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray):
-        out = pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T)
-        return out.reshape(q.shape[1], q.shape[0]).T  # a batch of one comes back 1-D
 
-    def _aba(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        out = pin.abaInParallel(1, self._pool, q.T, qd.T, tau.T)
-        return out.reshape(q.shape[1], q.shape[0]).T
+# -- batched kernels, Pinocchio style: free functions over the model, unchecked --------
+def rnea(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+         gravity: bool = True) -> np.ndarray:
+    """H(q) qdd + c(q, qd) (+ g(q) with ``gravity``) (N m) by Pinocchio's RNEA, friction
+    excluded. Unchecked: q, qd, qdd must be float64 arrays (B, dof); the checked,
+    single-state form is ``Robot.rigid_body_torque``. For the simulator's inner loop."""
+    pool = robot.workspace if gravity else robot.workspace_no_gravity
+    out = pin.rneaInParallel(1, pool, q.T, qd.T, qdd.T)
+    return out.reshape(q.shape[1], q.shape[0]).T  # a batch of one comes back 1-D
+
+
+def aba(robot: Robot, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """qdd (rad/s^2) under the joint torque ``tau`` (N m: motor torque plus friction) by
+    Pinocchio's ABA. Unchecked, like ``rnea``; the checked form is
+    ``Robot.forward_dynamics``."""
+    out = pin.abaInParallel(1, robot.workspace, q.T, qd.T, tau.T)
+    return out.reshape(q.shape[1], q.shape[0]).T
 
 
 def _same_batch(*arrays: np.ndarray) -> None:

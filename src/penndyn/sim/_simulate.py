@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 from penndyn._checks import number
 from penndyn.data import Dataset
 from penndyn.errors import SimulationError
-from penndyn.robots import Robot
+from penndyn.robots import Robot, aba, rnea
 from penndyn.sim._trajectories import SinusoidTrajectory, Trajectory, ViaPointTrajectory
 
 #: The controller's model of the dynamics: (q, qd, qdd_command) -> torque (N m), batched.
@@ -65,8 +65,7 @@ def computed_torque(
 
 def rigid_body_model(robot: Robot) -> InverseDynamics:
     """The controller's default model: the robot's exact rigid-body dynamics, no friction."""
-    pool = robot._pool  # noqa: SLF001 (same package family; avoids re-validation per call)
-    return lambda q, qd, qdd: robot._rnea(pool, q, qd, qdd)  # noqa: SLF001
+    return lambda q, qd, qdd: rnea(robot, q, qd, qdd)
 
 
 #: The most samples one call simulates (all trajectories together), and the longest
@@ -233,7 +232,7 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
         for i, tr in enumerate(group):
             q_ref[i], qd_ref[i], qdd_ref[i] = (a[0] for a in tr.evaluate(tt))
         tau = computed_torque(model, gains, q, qd, q_ref, qd_ref, qdd_ref)
-        qdd = robot._aba(q, qd, tau + friction(qd))  # noqa: SLF001
+        qdd = aba(robot, q, qd, tau + friction(qd))
         if t - shown[0] > 0.05:
             bar.update(round((t - shown[0]) * k, 3))
             shown[0] = t
@@ -261,11 +260,11 @@ def _labels(robot, model, gains, t, q, qd, ref, trajectory_id):
     qd = np.ascontiguousarray(qd)
     tau_m = computed_torque(model, gains, q, qd, *ref)
     tau_f = robot.friction_law.torque(qd)
-    qdd = robot._aba(q, qd, tau_m + tau_f)  # noqa: SLF001
+    qdd = aba(robot, q, qd, tau_m + tau_f)
     zeros = np.zeros_like(q)
-    g = robot._rnea(robot._pool, q, zeros, zeros)  # noqa: SLF001
-    c = robot._rnea(robot._pool_no_gravity, q, qd, zeros)  # noqa: SLF001
-    h_qdd = robot._rnea(robot._pool_no_gravity, q, zeros, qdd)  # noqa: SLF001
+    g = rnea(robot, q, zeros, zeros)
+    c = rnea(robot, q, qd, zeros, gravity=False)
+    h_qdd = rnea(robot, q, zeros, qdd, gravity=False)
     return {
         "t": t.copy(),
         "q": q,
