@@ -104,7 +104,6 @@ class QuantNet:
 
     activation: str
     weights: list[np.ndarray]  # int8 (out, in)
-    weight_scales: list[np.ndarray]  # float (out,)
     biases: list[np.ndarray]  # int32 (out,)
     input_scale: float  # real value of one int8 step of the network input
     hidden: list[HiddenLayer]
@@ -259,7 +258,7 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
         hidden.append(HiddenLayer(mult, shift, act_scale, value, slope, scales_in[li + 1],
                                   **extra))
     return QuantNet(
-        activation=activation, weights=qw, weight_scales=sw, biases=qb,
+        activation=activation, weights=qw, biases=qb,
         input_scale=in_scale, hidden=hidden,
         out_dequant=(sw[-1] * scales_in[-1]).astype(F),
         tangent_input_scale=tan_scales[0] if tangent else None,
