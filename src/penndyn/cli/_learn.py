@@ -340,7 +340,7 @@ def _run_into(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         f"{args.rate:g} Hz")
     # Random-walk via points with short holds: many static poses for TS-PENN's step 1.
     refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed,
-                                   hold=0.4, move=0.5, step=0.5)
+                                   **sim.MANY_STATIC_POSES)
     data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
                         progress=progress())
     data.save(work / "data.npz")

@@ -76,8 +76,8 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
                           "or build to another file")
     atomic_write_text(settings_path, json.dumps(settings) + "\n")
     if not data_path.exists():
-        refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed, hold=0.4, move=0.5,
-                                       step=0.5)
+        refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed,
+                                       **sim.MANY_STATIC_POSES)
         sim.simulate(r, refs, 10.0, 50.0, seed=seed).save(data_path)
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)

@@ -37,8 +37,8 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
     data_path = out / "data.npz"
     if not data_path.exists():
         count, seconds = (3, 6.0) if quick else (12, 10.0)
-        refs = sim.random_trajectories(robot, count, seconds, "mixed", seed, hold=0.4,
-                                       move=0.5, step=0.5)
+        refs = sim.random_trajectories(robot, count, seconds, "mixed", seed,
+                                       **sim.MANY_STATIC_POSES)
         sim.simulate(robot, refs, seconds, 50.0, seed=seed).save(data_path)
     space = SearchSpace() if not quick else SearchSpace(widths=(0, 8, 128), max_layers=3,
                                                         alphas=(1.0, 10.0))

@@ -9,6 +9,7 @@
 """
 
 from penndyn.sim._simulate import (
+    MANY_STATIC_POSES,
     Gains,
     InverseDynamics,
     Noise,
@@ -22,6 +23,7 @@ from penndyn.sim._trajectories import SinusoidTrajectory, Trajectory, ViaPointTr
 __all__ = [
     "Gains",
     "InverseDynamics",
+    "MANY_STATIC_POSES",
     "Noise",
     "SinusoidTrajectory",
     "Trajectory",

@@ -74,6 +74,12 @@ MAX_SAMPLES = 1e8
 MAX_SECONDS = 1e6
 
 
+#: Via points for many static poses (TS-PENN's step 1): short random-walk moves
+#: (``step`` rad, ``move`` s) between short holds (``hold`` s), as fig8, the NAS
+#: benchmark and the search's default data use them.
+MANY_STATIC_POSES = {"hold": 0.4, "move": 0.5, "step": 0.5}
+
+
 def random_trajectories(
     robot: Robot,
     count: int,
