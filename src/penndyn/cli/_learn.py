@@ -6,15 +6,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
-from penndyn import _folders, robots, sim, train
+from penndyn import robots, train
 from penndyn._io import atomic_write_text
 from penndyn.cli._args import count, positive, real
-from penndyn.data import Dataset, plot_dataset
+from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.models import FRICTION_HEADS
 
@@ -304,111 +303,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Simulate the default robot, train TS-PENN, evaluate, control, write a report."""
-    out: Path = args.out
-    with _folders.lock(out):
-        if _folders.ownership(out, "run") == "ours" and not args.force:
-            raise PenndynError(f"{out} holds an earlier penndyn run; use --force to replace "
-                               "it (after the new one is done) or another --out")
-        work = _folders.staging_path(out)
-        if work.exists():  # a run that was stopped: penndyn's own, started over
-            _folders.ownership(work, "run")
-            shutil.rmtree(work)
-        work.mkdir(parents=True)
-        _folders.write_manifest(work, "run", status="running")
-        try:
-            report = _run_into(args, work)
-        except BaseException:  # nothing half-written is left; --out was never touched
-            shutil.rmtree(work, ignore_errors=True)
-            raise
-        _folders.write_manifest(work, "run", {k: v for k, v in vars(args).items()
-                                              if isinstance(v, int | float | str)})
-        _folders.swap_in(work, out)
-    print(f"penndyn run: report: {out / 'report.md'}", flush=True)
-    write_json(args.json, report)
-    return 0
+    from penndyn import pipeline  # noqa: PLC0415
 
-
-def _run_into(args: argparse.Namespace, work: Path) -> dict[str, Any]:
-    """The main job's work, written into ``work`` (swapped in by the caller)."""
-    from penndyn.control import compare_tracking  # noqa: PLC0415
-    from penndyn.eval import evaluate, plot_latents  # noqa: PLC0415
-    from penndyn.models import ModelConfig  # noqa: PLC0415
-
-    robot = robots.load(args.robot)
-    say = lambda text: print(f"penndyn run: {text}", flush=True)  # noqa: E731
-    say(f"simulating {args.trajectories} x {args.seconds:g} s of {robot.name} at "
-        f"{args.rate:g} Hz")
-    # Random-walk via points with short holds: many static poses for TS-PENN's step 1.
-    refs = sim.random_trajectories(robot, args.trajectories, args.seconds, "mixed", args.seed,
-                                   **sim.MANY_STATIC_POSES)
-    data = sim.simulate(robot, refs, args.seconds, args.rate, seed=args.seed,
-                        progress=progress())
-    data.save(work / "data.npz")
-    plot_dataset(data, work / "data.png")
-    summary = data.summary()
-    say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
-        f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({args.epochs} epochs)")
-    tc = train.TrainConfig(epochs=args.epochs, static_epochs=args.epochs,
-                           refine_epochs=args.epochs, seed=args.seed)
-    result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=work / "model",
-                         progress=progress())
-    # the model's lock file: the run's own lock (beside --out) already covers this folder
-    (work / ".model.lock").unlink(missing_ok=True)
-    say(f"alpha {result.metrics['alpha']:g}, test torque error "
-        f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
-    ref = sim.random_trajectories(robot, 1, args.eval_seconds, "sinusoid", seed=args.seed + 999)
-    unseen = sim.simulate(robot, ref, args.eval_seconds, args.rate, seed=args.seed + 999)
-    scores = evaluate(result.model, unseen)
-    plot_latents(result.model, unseen, work / "latents.png")
-    tracking = compare_tracking(robot, {"TS-PENN": result.model}, seconds=args.eval_seconds,
-                                seed=args.seed + 4242)
-    report = {"data": summary, "training": result.metrics, "evaluation": scores,
-              "tracking": tracking}
-    atomic_write_text(work / "summary.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(work / "report.md", _run_report(robot, data, report))
+    settings = pipeline.RunSettings(args.robot, args.seconds, args.trajectories, args.rate,
+                                    args.epochs, args.eval_seconds, args.seed)
+    report = pipeline.run(args.out, settings, force=args.force, progress=progress(),
+                          say=lambda text: print(f"penndyn run: {text}", flush=True))
+    scores = report["evaluation"]
     print(f"torque error on unseen motion {scores['torque_error_percent']:.3f} %; MAE (N m): "
           + "  ".join(f"{k} {v:.4g}" for k, v in scores["mae"].items()))
     print("  per joint (%): " + _per_joint(scores["torque_error_percent_per_joint"]))
-    _print_tracking(tracking)
-    return report
-
-
-def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
-    s, m, e, tr = report["data"], report["training"], report["evaluation"], report["tracking"]
-    lines = [
-        f"# penndyn run: {robot.name}",
-        "",
-        "## Data",
-        f"{s['samples']} samples at {s.get('rate_hz')} Hz in {s['trajectories']} trajectories "
-        f"({s['duration_s']:.3g} s), {s['static_samples']} static; computed-torque tracking RMS "
-        f"error {s['tracking_rms_rad']:.3g} rad.",
-        "",
-        "![data](data.png)",
-        "",
-        "## TS-PENN",
-        f"alpha {m['alpha']:g} ({m['alpha_source']}); validation error "
-        f"{m['validation_error_percent']:.3f} %, test error {m['test_error_percent']:.3f} % "
-        f"(100 ||tau_hat - tau_m|| / ||tau_m||); trained in {m['train_seconds']:.0f} s.",
-        "",
-        f"On {e['samples']} samples of unseen motion: torque error "
-        f"{e['torque_error_percent']:.3f} %; worst joint {e['worst_joint']}.",
-        "",
-        "| joint | torque error % | RMS tau_m (N m) |",
-        "|---|---|---|",
-        *[f"| {j} | {err:.3f} | {rms:.4g} |" for j, (err, rms) in enumerate(zip(
-            e["torque_error_percent_per_joint"], e["rms_tau_m_per_joint"], strict=True))],
-        "",
-        "| term | MAE (N m) |",
-        "|---|---|",
-        *[f"| {k} | {v:.4g} |" for k, v in e["mae"].items()],
-        "",
-        "![latents](latents.png)",
-        "",
-        "## Closed-loop tracking",
-        "| controller | RMS error (rad) | step (us) |",
-        "|---|---|---|",
-        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} |"
-          for k, v in tr["results"].items()],
-        "",
-    ]
-    return "\n".join(lines)
+    _print_tracking(report["tracking"])
+    print(f"penndyn run: report: {args.out / 'report.md'}", flush=True)
+    write_json(args.json, report)
+    return 0

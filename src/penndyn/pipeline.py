@@ -1,0 +1,159 @@
+"""The main job as a library function: simulate an arm, train TS-PENN, evaluate it on
+unseen motion, close the control loop with it, and write a report folder.
+
+>>> from penndyn import pipeline
+>>> report = pipeline.run("penndyn-run", pipeline.RunSettings(epochs=5))  # doctest: +SKIP
+
+``penndyn run`` parses its flags into ``RunSettings``, calls ``run`` and prints.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from penndyn import _folders, robots, sim, train
+from penndyn._checks import number
+from penndyn._io import atomic_write_text
+from penndyn.control import compare_tracking
+from penndyn.data import Dataset, plot_dataset
+from penndyn.errors import PenndynError
+from penndyn.eval import evaluate, plot_latents
+from penndyn.models import ModelConfig
+
+#: Seeds of the run's other motions, offset from ``RunSettings.seed``: the unseen
+#: evaluation motion and the closed-loop reference.
+EVAL_SEED_OFFSET = 999
+TRACKING_SEED_OFFSET = 4242
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What the main job does. Times in s, rates in Hz; ``epochs`` per TS-PENN step."""
+
+    robot: str = robots.DEFAULT_ROBOT
+    seconds: float = 20.0
+    trajectories: int = 40
+    rate: float = 50.0
+    epochs: int = 150
+    eval_seconds: float = 20.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        number("seconds", self.seconds, low=0, low_open=True)
+        number("trajectories", self.trajectories, low=1, integer=True)
+        number("rate", self.rate, low=0, low_open=True)
+        number("epochs", self.epochs, low=1, integer=True)
+        number("eval_seconds", self.eval_seconds, low=0, low_open=True)
+        number("seed", self.seed, low=0, integer=True)
+
+
+def run(out: str | Path, settings: RunSettings = RunSettings(), force: bool = False,
+        say: Callable[[str], None] = lambda text: None, progress: bool = False
+        ) -> dict[str, Any]:
+    """Run the main job into the folder ``out`` and return its report (the figures of
+    summary.json). The work is built beside ``out`` and swapped in when it succeeded; an
+    earlier run there is replaced only with ``force``; a folder penndyn did not write is
+    refused. ``say`` gets one line per stage."""
+    out = Path(out)
+    with _folders.lock(out):
+        if _folders.ownership(out, "run") == "ours" and not force:
+            raise PenndynError(f"{out} holds an earlier penndyn run; use --force to replace "
+                               "it (after the new one is done) or another --out")
+        work = _folders.staging_path(out)
+        if work.exists():  # a run that was stopped: penndyn's own, started over
+            _folders.ownership(work, "run")
+            shutil.rmtree(work)
+        work.mkdir(parents=True)
+        _folders.write_manifest(work, "run", status="running")
+        try:
+            report = _run_into(settings, work, say, progress)
+        except BaseException:  # nothing half-written is left; out was never touched
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        _folders.write_manifest(work, "run", asdict(settings))
+        _folders.swap_in(work, out)
+    return report
+
+
+def _run_into(s: RunSettings, work: Path, say: Callable[[str], None], progress: bool
+              ) -> dict[str, Any]:
+    """The main job's work, written into ``work`` (swapped in by the caller)."""
+    robot = robots.load(s.robot)
+    say(f"simulating {s.trajectories} x {s.seconds:g} s of {robot.name} at "
+        f"{s.rate:g} Hz")
+    # Random-walk via points with short holds: many static poses for TS-PENN's step 1.
+    refs = sim.random_trajectories(robot, s.trajectories, s.seconds, "mixed", s.seed,
+                                   **sim.MANY_STATIC_POSES)
+    data = sim.simulate(robot, refs, s.seconds, s.rate, seed=s.seed,
+                        progress=progress)
+    data.save(work / "data.npz")
+    plot_dataset(data, work / "data.png")
+    summary = data.summary()
+    say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
+        f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({s.epochs} epochs)")
+    tc = train.TrainConfig(epochs=s.epochs, static_epochs=s.epochs,
+                           refine_epochs=s.epochs, seed=s.seed)
+    result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=work / "model",
+                         progress=progress)
+    # the model's lock file: the run's own lock (beside --out) already covers this folder
+    (work / ".model.lock").unlink(missing_ok=True)
+    say(f"alpha {result.metrics['alpha']:g}, test torque error "
+        f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
+    seed = s.seed + EVAL_SEED_OFFSET
+    ref = sim.random_trajectories(robot, 1, s.eval_seconds, "sinusoid", seed=seed)
+    unseen = sim.simulate(robot, ref, s.eval_seconds, s.rate, seed=seed)
+    scores = evaluate(result.model, unseen)
+    plot_latents(result.model, unseen, work / "latents.png")
+    tracking = compare_tracking(robot, {"TS-PENN": result.model}, seconds=s.eval_seconds,
+                                seed=s.seed + TRACKING_SEED_OFFSET)
+    report = {"data": summary, "training": result.metrics, "evaluation": scores,
+              "tracking": tracking}
+    atomic_write_text(work / "summary.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(work / "report.md", _run_report(robot, data, report))
+    return report
+
+
+def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
+    s, m, e, tr = report["data"], report["training"], report["evaluation"], report["tracking"]
+    lines = [
+        f"# penndyn run: {robot.name}",
+        "",
+        "## Data",
+        f"{s['samples']} samples at {s.get('rate_hz')} Hz in {s['trajectories']} trajectories "
+        f"({s['duration_s']:.3g} s), {s['static_samples']} static; computed-torque tracking RMS "
+        f"error {s['tracking_rms_rad']:.3g} rad.",
+        "",
+        "![data](data.png)",
+        "",
+        "## TS-PENN",
+        f"alpha {m['alpha']:g} ({m['alpha_source']}); validation error "
+        f"{m['validation_error_percent']:.3f} %, test error {m['test_error_percent']:.3f} % "
+        f"(100 ||tau_hat - tau_m|| / ||tau_m||); trained in {m['train_seconds']:.0f} s.",
+        "",
+        f"On {e['samples']} samples of unseen motion: torque error "
+        f"{e['torque_error_percent']:.3f} %; worst joint {e['worst_joint']}.",
+        "",
+        "| joint | torque error % | RMS tau_m (N m) |",
+        "|---|---|---|",
+        *[f"| {j} | {err:.3f} | {rms:.4g} |" for j, (err, rms) in enumerate(zip(
+            e["torque_error_percent_per_joint"], e["rms_tau_m_per_joint"], strict=True))],
+        "",
+        "| term | MAE (N m) |",
+        "|---|---|",
+        *[f"| {k} | {v:.4g} |" for k, v in e["mae"].items()],
+        "",
+        "![latents](latents.png)",
+        "",
+        "## Closed-loop tracking",
+        "| controller | RMS error (rad) | step (us) |",
+        "|---|---|---|",
+        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} |"
+          for k, v in tr["results"].items()],
+        "",
+    ]
+    return "\n".join(lines)
