@@ -291,11 +291,31 @@ def _train_in(data, train_set, val_set, test_set, model_config, config, out_dir,
         torch.set_num_threads(previous_threads)
 
 
-def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str, Any]]:
+@dataclass
+class Phase:
+    """One step of training: which parameters, on which samples, against which target.
+
+    target: ``torque`` (the virtual torque of every sample) or ``gravity`` (g' on static
+    samples, TS-PENN's step 1). ``frozen_gravity``: the gravity network gets no gradient
+    (TS-PENN's step 2). ``anchor``: static samples whose gravity loss is added to every
+    batch (step 3 keeps step 1's separation of g and f).
+    """
+
+    name: str
+    params: list[torch.nn.Parameter]
+    train: Dataset
+    val: Dataset | None
+    epochs: int
+    target: str = "torque"
+    learning_rate: float | None = None
+    frozen_gravity: bool = False
+    anchor: Dataset | None = None
+
+
+def _phases(model: LagrangianModel, train_set, val_set, config) -> list[Phase]:
     c = model.config
     if c.kind != "tspenn":
-        return [{"name": "joint", "params": list(model.parameters()), "train": train_set,
-                 "val": val_set, "epochs": config.epochs, "target": "torque"}]
+        return [Phase("joint", list(model.parameters()), train_set, val_set, config.epochs)]
     static = train_set.static_mask(config.speed_tol, config.accel_tol)
     found = int(static.sum())
     if found < config.min_static:
@@ -308,15 +328,12 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[dict[str
     val_static = val_set.static_mask(config.speed_tol, config.accel_tol)
     gravity_val = val_set.select(val_static) if val_static.sum() >= 10 else None
     return [
-        {"name": "gravity", "params": list(model.gravity_net.parameters()),
-         "train": train_set.select(static), "val": gravity_val, "epochs": config.static_epochs,
-         "target": "gravity"},
-        {"name": "dynamics",
-         "params": [*model.mass_net.parameters(), *model.friction_parameters()],
-         "train": train_set, "val": val_set, "epochs": config.epochs, "target": "torque"},
-        {"name": "refine", "params": list(model.parameters()), "train": train_set,
-         "val": val_set, "epochs": config.refine_epochs, "target": "torque",
-         "learning_rate": config.refine_learning_rate, "anchor": train_set.select(static)},
+        Phase("gravity", list(model.gravity_net.parameters()), train_set.select(static),
+              gravity_val, config.static_epochs, target="gravity"),
+        Phase("dynamics", [*model.mass_net.parameters(), *model.friction_parameters()],
+              train_set, val_set, config.epochs, frozen_gravity=True),
+        Phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
+              learning_rate=config.refine_learning_rate, anchor=train_set.select(static)),
     ]
 
 
@@ -340,7 +357,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
     alpha = model_config.alpha
     for p_index in range(start_phase, len(phases)):
         phase = phases[p_index]
-        if phase["epochs"] == 0:
+        if phase.epochs == 0:
             continue
         first_epoch = start_epoch if p_index == start_phase else 0
         ph_state = state if (state is not None and p_index == start_phase) else None
@@ -359,8 +376,8 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         **_errors(model, test_set, "test"),
         "train_seconds": train_seconds,
         "compile_seconds": compile_seconds,
-        "epochs_run": {ph["name"]: sum(1 for r in log if r["phase"] == ph["name"])
-                       for ph in phases if ph["epochs"] > 0},
+        "epochs_run": {ph.name: sum(1 for r in log if r["phase"] == ph.name)
+                       for ph in phases if ph.epochs > 0},
         "resumed": resumed,
         "friction_law": model.friction_law(),
     }
@@ -412,40 +429,41 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
     dtype = next(model.parameters()).dtype
     if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
         for p in model.gravity_net.parameters():
-            p.requires_grad_(phase["name"] != "dynamics")
+            p.requires_grad_(not phase.frozen_gravity)
     torque_scale = _virtual_torque_scale(model, dtype)
-    q, qd, qdd, tau = _tensors(phase["train"], dtype)
+    q, qd, qdd, tau = _tensors(phase.train, dtype)
     tau = tau * torque_scale
     val = None
-    if phase["val"] is not None:
-        vq, vqd, vqdd, vtau = _tensors(phase["val"], dtype)
+    if phase.val is not None:
+        vq, vqd, vqdd, vtau = _tensors(phase.val, dtype)
         val = (vq, vqd, vqdd, vtau * torque_scale)
-    params = phase["params"]
-    lr_start = phase.get("learning_rate", config.learning_rate)
+    params = phase.params
+    lr_start = phase.learning_rate or config.learning_rate
     lr_end = min(config.final_learning_rate, lr_start)
     optimizer = torch.optim.Adam(params, lr=lr_start, weight_decay=config.weight_decay,
                                  fused=True)
-    epochs = phase["epochs"]
+    epochs = phase.epochs
     best_loss, best_epoch, bad = math.inf, -1, 0
     best_weights = None
     if state is not None:
         _load_optimizer(optimizer, state)
         best_loss, best_epoch, bad = state["best_loss"], state["best_epoch"], state["bad"]
         best_weights = {k: v.clone() for k, v in state["tensors"]["best"].items()}
-    loss_fn = _loss_fn(model, phase["target"], config.compile)
+    loss_fn = _loss_fn(model, phase.target, config.compile)
     compile_seconds = 0.0
-    if config.compile and phase["target"] == "torque":
+    if config.compile and phase.target == "torque":
         t0 = time.perf_counter()
         n_warm = min(config.batch_size, q.shape[0])
         loss_fn(q[:n_warm], qd[:n_warm], qdd[:n_warm], tau[:n_warm]).backward()
         optimizer.zero_grad(set_to_none=True)
         compile_seconds = time.perf_counter() - t0
-    anchor = None
-    if phase.get("anchor") is not None:  # step 1's loss on the static samples stays on
-        aq, _, _, atau = _tensors(phase["anchor"], dtype)
-        anchor = (aq, atau * torque_scale, _loss_fn(model, "gravity", False))
+    anchor_q = anchor_tau = None
+    if phase.anchor is not None:  # step 1's loss on the static samples stays on
+        anchor_q, _, _, anchor_tau = _tensors(phase.anchor, dtype)
+        anchor_tau = anchor_tau * torque_scale
+        gravity_loss = _loss_fn(model, "gravity", False)
     n = q.shape[0]
-    bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase['name']})",
+    bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase.name})",
                disable=not progress, leave=False, unit="epoch")
     for epoch in bar:
         lr = lr_end + 0.5 * (lr_start - lr_end) * (1 + math.cos(math.pi * epoch / epochs))
@@ -460,9 +478,9 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
             sl = slice(i, i + config.batch_size)
             optimizer.zero_grad(set_to_none=True)
             loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
-            if anchor is not None:
-                pick = torch.randint(0, anchor[0].shape[0], (config.batch_size,), generator=gen)
-                loss = loss + anchor[2](anchor[0][pick], None, None, anchor[1][pick])
+            if anchor_q is not None:
+                pick = torch.randint(0, anchor_q.shape[0], (config.batch_size,), generator=gen)
+                loss = loss + gravity_loss(anchor_q[pick], None, None, anchor_tau[pick])
             loss.backward()
             optimizer.step()
             size = min(config.batch_size, n - i)
@@ -471,7 +489,7 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
         train_loss = total / count
         if val is not None:
             with torch.no_grad():
-                val_loss = float(_loss_fn(model, phase["target"], False)(*val))
+                val_loss = float(_loss_fn(model, phase.target, False)(*val))
         else:
             val_loss = train_loss
         if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
@@ -482,7 +500,7 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
             best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             bad += 1
-        record = {"phase": phase["name"], "phase_index": p_index, "epoch": epoch,
+        record = {"phase": phase.name, "phase_index": p_index, "epoch": epoch,
                   "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "best": improved}
         log.append(record)
         if out_dir is not None:
@@ -519,7 +537,7 @@ def _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir):
                                                "diverged_at_epoch": epoch})
             where = f"; kept the last good weights (epoch {best_epoch}) in {out_dir}"
     raise TrainingDiverged(
-        f"training diverged in phase {phase['name']!r} at epoch {epoch} (loss is NaN or inf)"
+        f"training diverged in phase {phase.name!r} at epoch {epoch} (loss is NaN or inf)"
         f"{where}; lower the learning rate (now {config.learning_rate:g}) or check the data"
     )
 
