@@ -137,12 +137,9 @@ def test_bad_numbers_are_one_line_usage_errors(argv, message, tmp_path, monkeypa
     from penndyn.cli import main
 
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as exit_info:  # argparse's usage error
-        rc = main(argv)
-        raise SystemExit(rc)
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert message in err[-1] and "Traceback" not in "\n".join(err)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("penndyn: error: ") and err.count("\n") == 1 and message in err
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 

@@ -7,8 +7,10 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -500,3 +502,57 @@ def test_random_search_exact_median_matches_sampling():
         assert abs(random_search_median(n, k) - np.median(first)) <= max(1, 0.05 * n / k)
     with pytest.raises(ValueError):
         random_search_median(10, 0)
+
+
+def writing_child(data_path, arch, dof, friction_hidden, budget, seed, folder):
+    """Each trial better than the last (its seed is the search's plus the trial id), and
+    a child folder that says which trial it was."""
+    out = {"error_percent": 100.0 / seed, "seconds": 0.0}
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    (Path(folder) / "child.json").write_text(json.dumps({"seed": seed, **out}))
+    return out
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL."""
+
+
+@pytest.mark.parametrize("cut", ["before", "between", "after"])
+def test_best_follows_the_journal_after_a_kill_in_its_swap(search_data, tmp_path, monkeypatch,
+                                                           cut):
+    from penndyn import _folders
+
+    c = Constraint("stm32f4", 3, 1e9)
+    kw = dict(constraint=c, space=SMALL_SPACE, method="random", trials=14, seed=3,
+              child_fn=writing_child)
+    real_swap, calls = _folders.swap_in, {"n": 0}
+
+    def counting(staging, folder):
+        calls["n"] += 1
+        real_swap(staging, folder)
+
+    monkeypatch.setattr(_folders, "swap_in", counting)
+    reference = search(search_data, tmp_path / "ref", **kw)
+    last, calls["n"] = calls["n"], 0
+    assert last >= 2  # best/ is replaced at least once
+
+    def swap(staging, folder):
+        calls["n"] += 1
+        if calls["n"] < last:  # the last new best is cut
+            return real_swap(staging, folder)
+        if cut == "between":
+            os.replace(folder, tempfile.mkdtemp(prefix=".best.old-", dir=folder.parent))
+        elif cut == "after":
+            real_swap(staging, folder)
+        raise Killed
+
+    monkeypatch.setattr(_folders, "swap_in", swap)
+    with pytest.raises(Killed):
+        search(search_data, tmp_path / "cut", **kw)
+    monkeypatch.setattr(_folders, "swap_in", real_swap)
+    resumed = search(search_data, tmp_path / "cut", resume=True, **kw)
+    assert resumed.best["trial"] == reference.best["trial"]
+    child = json.loads((tmp_path / "cut" / "best" / "child.json").read_text())
+    assert child["seed"] == 3 + reference.best["trial"]  # best/ is the journal's best
+    hidden = sorted(p.name for p in (tmp_path / "cut").iterdir() if p.name.startswith(".best"))
+    assert hidden == []

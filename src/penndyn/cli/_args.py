@@ -10,6 +10,18 @@ from penndyn._checks import number
 from penndyn.errors import PenndynError
 
 
+class UsageError(PenndynError):
+    """A command line that argparse refused (an unknown flag, a bad value)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, with its refusals raised as one-line ``UsageError``s (exit 2 like every
+    bad input) instead of a usage dump; ``--help`` still prints the usage."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
 def _parser(convert: Callable[[str], float | int], integer: bool, **bounds
             ) -> Callable[[str], float | int]:
     def parse(text: str) -> float | int:

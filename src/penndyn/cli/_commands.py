@@ -11,13 +11,13 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
-from penndyn.cli._args import count, positive, real
+from penndyn.cli._args import Parser, count, positive, real
 from penndyn.data import Dataset, read_csv
 from penndyn.errors import DataError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="penndyn",
         description="Physics-embedded neural networks for robot dynamics.",
     )

@@ -201,6 +201,48 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+BEST, BEST_STAGING = "best", ".best.tmp"
+
+
+def _install_best(out: Path, children: Path, trial_id: int) -> bool:
+    """Copy child ``trial_id`` into ``out/best``: built in .best.tmp, its manifest (which
+    names the trial) written last as the mark that the copy is whole, then swapped in by
+    rename. False when the child folder is gone."""
+    src = children / f"{trial_id:05d}"
+    if not src.is_dir():
+        return False
+    tmp = out / BEST_STAGING
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    (tmp / _folders.MANIFEST).unlink(missing_ok=True)
+    _folders.write_manifest(tmp, "model", {"search_trial": trial_id})
+    _folders.swap_in(tmp, out / BEST)
+    return True
+
+
+def _best_trial(folder: Path) -> int | None:
+    manifest = _folders.read_manifest(folder) if folder.is_dir() else None
+    if not manifest or manifest.get("status") != "complete":
+        return None
+    return (manifest.get("settings") or {}).get("search_trial")
+
+
+def _restore_best(out: Path, children: Path, best: dict | None) -> None:
+    """After a kill: finish a swap of best/ that was cut between its renames, drop a
+    copy that was cut short, and copy the journal's best child in if best/ lags it."""
+    tmp = out / BEST_STAGING
+    if tmp.exists():
+        if not (out / BEST).exists() and _best_trial(tmp) is not None:
+            os.replace(tmp, out / BEST)  # the copy was whole: the cut came between renames
+        else:
+            shutil.rmtree(tmp)
+    for old in out.glob(f".{BEST}.old-*"):  # swap_in's own names: the replaced best/
+        shutil.rmtree(old, ignore_errors=True)
+    if best is not None and best.get("status") == "ok" \
+            and _best_trial(out / BEST) != best["trial"]:
+        _install_best(out, children, best["trial"])
+
+
 def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
            constraint: Constraint, space: SearchSpace | None = None, method: str = "rl",
            trials: int = 50, workers: int = 1, seed: int = 0,
@@ -213,8 +255,18 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     are known before training (the latency model), get reward -penalty and are not
     trained. Searchers do not repeat an architecture until the space is exhausted; a
     proposal already trained is answered from the journal (status cached).
-    ``ray_address``: run the children on that Ray cluster (the searcher stays here)."""
+    ``ray_address``: run the children on that Ray cluster (the searcher stays here).
+    One search per folder at a time (a lock beside it)."""
     out = Path(out)
+    with _folders.lock(out):
+        return _search(data_path, out, constraint=constraint, space=space, method=method,
+                       trials=trials, workers=workers, seed=seed, budget=budget,
+                       reward=reward, resume=resume, progress=progress, child_fn=child_fn,
+                       ray_address=ray_address)
+
+
+def _search(data_path, out: Path, *, constraint, space, method, trials, workers, seed,
+            budget, reward, resume, progress, child_fn, ray_address) -> SearchResult:
     space = space or SearchSpace()
     budget = budget or ChildBudget()
     if reward is None:
@@ -242,8 +294,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         if changed:
             raise SearchError(f"--resume with different settings: {changed}")
     out.mkdir(parents=True, exist_ok=True)
-    if _folders.read_manifest(out) is None:
-        _folders.write_manifest(out, "search", status="running")
+    _folders.write_manifest(out, "search", status="running")  # until this run ends
     atomic_write_text(out / SETTINGS, json.dumps(settings, indent=2) + "\n")
     result = SearchResult(folder=out)
     journal = out / JOURNAL
@@ -262,6 +313,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         if _is_better(record, result.best):
             result.best = record
     children = out / "children"
+    _restore_best(out, children, result.best)
     # ids after the largest journaled one: a skipped line never makes two trials share one
     next_id = max((int(r.get("trial", -1)) for r in result.trials), default=-1) + 1
 
@@ -280,13 +332,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
             seen[arch] = rec
         if _is_better(rec, result.best):  # only a trained child can be strictly better
             result.best = rec
-            src = children / f"{trial_id:05d}"
-            if src.exists():
-                tmp = out / ".best.tmp"
-                shutil.rmtree(tmp, ignore_errors=True)
-                shutil.copytree(src, tmp)
-                shutil.rmtree(out / "best", ignore_errors=True)
-                tmp.rename(out / "best")
+            _install_best(out, children, trial_id)
         if status == "ok":
             shutil.rmtree(children / f"{trial_id:05d}", ignore_errors=True)
         if progress:
@@ -332,4 +378,5 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     else:
         _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, children)
     shutil.rmtree(children, ignore_errors=True)
+    _folders.write_manifest(out, "search", settings)
     return result
