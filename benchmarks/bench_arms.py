@@ -1,5 +1,5 @@
 """Per-joint torque error on arms that are not the paper's: the paper's scalar alpha
-against penndyn's per-joint scaling (``--alpha auto`` against ``--alpha per-joint``).
+against penndyn's per-joint scaling (``--alpha scalar`` against ``--alpha per-joint``).
 
     python benchmarks/bench_arms.py [--arms ur5,robot-7dof] [--models penn,tspenn]
                                     [--epochs 300] [--quick] [--json FILE]
@@ -63,7 +63,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--arms", default="ur5,robot-7dof")
     p.add_argument("--models", default="penn")
-    p.add_argument("--scalings", default="auto,per-joint")
+    p.add_argument("--scalings", default="scalar,per-joint")
     p.add_argument("--epochs", type=int, default=train.TrainConfig.epochs)
     p.add_argument("--limit", type=float, default=1.6, help="joint range +-RAD (0: the model's)")
     p.add_argument("--threads", type=int, default=2)

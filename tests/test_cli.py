@@ -120,7 +120,8 @@ def test_train_evaluate_control(capsys, tmp_path):
     assert status == 2 and "joint(s) 2 is all zero" in err and len(err.strip().splitlines()) == 1
     status, out, _ = run(capsys, "train", str(dead), "--model", "penn", "--epochs", "1",
                          "--hidden", "8", "--out", str(tmp_path / "y"))
-    assert status == 0 and "(auto:" in out and "test error per joint" in out
+    assert status == 0 and "(auto (joint torque spread inf): scalar:" in out
+    assert "test error per joint" in out
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text("{not json")

@@ -84,7 +84,7 @@ def test_a_joint_without_torque_cannot_be_scaled(small_data):
     tau = small_data.tau_m.copy()
     tau[:, 1] = 0.0
     dead = dataclasses.replace(small_data, tau_m=tau)
-    with pytest.raises(DataError, match=r"joint\(s\) 1 is all zero.*--alpha auto"):
+    with pytest.raises(DataError, match=r"joint\(s\) 1 is all zero.*--alpha scalar"):
         train.choose_joint_scaling(dead)
     # the scalar alpha still trains it
     result = train.train(dead, ModelConfig("penn", 3, **SMALL), FAST)
@@ -217,10 +217,28 @@ def test_arms_benchmark_quick_reports_every_joint(tmp_path):
     subprocess.run([sys.executable, str(script), "--quick", "--arms", "robot-5dof",
                     "--threads", "1", "--json", str(out)], check=True, capture_output=True)
     rows = json.loads(out.read_text())["rows"]
-    assert [r["alpha"] for r in rows] == ["auto", "per-joint"]
+    assert [r["alpha"] for r in rows] == ["scalar", "per-joint"]
     for r in rows:
         assert len(r["error_percent_per_joint"]) == 5
         assert r["worst_joint"] == int(np.argmax(r["error_percent_per_joint"]))
         assert r["meets_bar"] == (r["error_percent"] <= 1 and
                                   max(r["error_percent_per_joint"]) <= 3)
     assert rows[0]["joint_scale"] is None and len(rows[1]["joint_scale"]) == 5
+
+
+def test_auto_scales_per_joint_only_when_the_joints_torques_differ_100_fold(small_data):
+    one = dataclasses.replace(FAST, epochs=1)
+    spread = train.torque_spread(small_data.tau_m)
+    assert spread < train.AUTO_SPREAD
+    alike = train.train(small_data, ModelConfig("penn", 3, **SMALL), one).metrics
+    assert alike["joint_scale"] is None and "scalar" in alike["alpha_source"]
+    tau = small_data.tau_m.copy()
+    tau[:, 2] *= 1e-3  # a joint whose torques are 1000x smaller
+    apart = dataclasses.replace(small_data, tau_m=tau)
+    assert train.torque_spread(apart.tau_m) >= train.AUTO_SPREAD
+    m = train.train(apart, ModelConfig("penn", 3, **SMALL), one).metrics
+    part = train.split_for_training(apart, one)[0]  # the scale comes from the training split
+    rms = np.sqrt(np.mean(part.tau_m ** 2, axis=0))
+    k = np.array(m["joint_scale"])  # exponent 1: alpha k_j RMS(tau_j) equal on every joint
+    np.testing.assert_allclose(k * rms / np.mean(k * rms), 1.0, rtol=2e-3)
+    assert m["alpha_source"].startswith("auto (joint torque spread")

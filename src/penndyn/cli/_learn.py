@@ -25,9 +25,10 @@ def add_parsers(sub) -> None:
     p.add_argument("data", type=Path, help="data set (.npz)")
     p.add_argument("--model", required=True, choices=["lnn", "penn", "tspenn"])
     p.add_argument("--alpha", default="auto",
-                   help="torque scaling: auto (the paper's one alpha, chosen from the data), "
-                   "per-joint (a scale per joint and input normalization, chosen from the "
-                   "data) or a number (that scalar alpha)")
+                   help="torque scaling: auto (per joint when the joints' RMS torques differ "
+                   "100-fold or more, else scalar), scalar (the paper's one alpha, chosen from "
+                   "the data), per-joint (a scale per joint and input normalization, chosen "
+                   "from the data) or a number (that scalar alpha)")
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
     p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
     p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")
@@ -186,12 +187,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     data = Dataset.load(args.data)
     alpha: float | str = args.alpha
-    if alpha not in ("auto", "per-joint"):
+    if alpha not in ("auto", "scalar", "per-joint"):
         try:
             alpha = float(alpha)
         except ValueError:
-            raise PenndynError(f"--alpha takes auto, per-joint or a number, got {args.alpha!r}"
-                               ) from None
+            raise PenndynError("--alpha takes auto, scalar, per-joint or a number, got "
+                               f"{args.alpha!r}") from None
         if not (math.isfinite(alpha) and alpha > 0):
             raise PenndynError(f"--alpha must be finite and > 0, got {args.alpha!r}")
     config = ModelConfig(

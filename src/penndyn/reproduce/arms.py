@@ -207,7 +207,9 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
             raise PenndynError(f"unknown split {s!r}; use {', '.join(SPLITS)}")
     budget = ArmBudget.quick() if quick else ArmBudget()
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-                "friction_head": friction_head, "threads": threads}
+                "friction_head": friction_head, "threads": threads,
+                "auto_scaling": {"spread": train.AUTO_SPREAD,
+                                 "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "arms.jsonl"
     done: dict[tuple[str, str, str], dict[str, Any]] = {}

@@ -68,7 +68,7 @@ def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool
         refine = min(refine, budget.epochs)
         slug = name.lower().replace(" ", "-").replace("(", "").replace(")", "")
         result = train(data, CONFIGS[config_name], replace(config, refine_epochs=refine),
-                       out=out / "models" / slug, alpha="auto", force=True)
+                       out=out / "models" / slug, alpha="scalar", force=True)
         models[name] = result.model
         results[name] = {**evaluate(result.model, test), "alpha": result.metrics["alpha"],
                          "train_seconds": result.metrics["train_seconds"],

@@ -34,7 +34,7 @@ from penndyn.robots import load
 from penndyn.train import TrainConfig, load_model, train
 
 ROBOTS = {3: "robot-friction", 5: "robot-5dof", 7: "robot-7dof"}
-ALPHA = "auto"
+ALPHA = "scalar"
 PAPER_LOSS = (0.95, 1.48)  # percentage points, the paper's Fig. 6a range
 TARGET_LOSS = 0.5  # penndyn's bar (percentage points)
 DEADLINE_MS = 5.0

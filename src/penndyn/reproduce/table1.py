@@ -51,7 +51,7 @@ def reproduce_table1(
         magnitude = robots.magnitudes(robots.load(name)).mass_matrix
         lnn = train(data, ModelConfig("lnn", 3), config, alpha=1.0)
         bar.update()
-        auto = train(data, PENN_CONFIG, config, alpha="auto")
+        auto = train(data, PENN_CONFIG, config, alpha="scalar")
         bar.update()
         sweep = {}
         for alpha in alphas:

@@ -19,6 +19,8 @@ from penndyn.train._baselines import (
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._train import (
     ALPHA_TARGET_RMS,
+    AUTO_JOINT_SCALE_EXPONENT,
+    AUTO_SPREAD,
     JOINT_SCALE_EXPONENT,
     JointScaling,
     TrainConfig,
@@ -27,11 +29,14 @@ from penndyn.train._train import (
     choose_alpha,
     choose_joint_scaling,
     split_for_training,
+    torque_spread,
     train,
 )
 
 __all__ = [
     "ALPHA_TARGET_RMS",
+    "AUTO_JOINT_SCALE_EXPONENT",
+    "AUTO_SPREAD",
     "JOINT_SCALE_EXPONENT",
     "JointScaling",
     "LeastSquaresModel",
@@ -48,6 +53,7 @@ __all__ = [
     "parameter_count",
     "parameter_names",
     "save_model",
+    "torque_spread",
     "split_for_training",
     "train",
     "train_mlp",

@@ -29,6 +29,12 @@ ALPHA_TARGET_RMS = 10.0
 #: How far alpha="per-joint" evens out the joints' torque scales (see choose_joint_scaling;
 #: the measurements behind 0.5 are in docs/models.md).
 JOINT_SCALE_EXPONENT = 0.5
+#: alpha="auto" scales per joint (exponent AUTO_JOINT_SCALE_EXPONENT) when the joints' RMS
+#: torques differ by this factor or more, else it is the paper's scalar alpha ("scalar").
+#: Measured in docs/models.md: the arms benchmark's 3-DoF arms (spread 3.7 and 20) fit
+#: better with the scalar, its 6- and 7-DoF arms (205 to 973) with the per-joint scale.
+AUTO_SPREAD = 100.0
+AUTO_JOINT_SCALE_EXPONENT = 1.0
 
 
 class TrainingDiverged(PenndynError):
@@ -111,6 +117,12 @@ def choose_alpha(tau_m: np.ndarray) -> float:
     return float(f"{alpha:.2g}")
 
 
+def torque_spread(tau_m: np.ndarray) -> float:
+    """max over min of the joints' RMS torques (dimensionless; inf if a joint's is 0)."""
+    rms = np.sqrt(np.mean(np.square(np.asarray(tau_m, np.float64)), axis=0))
+    return float(rms.max() / rms.min()) if rms.min() > 0 else math.inf
+
+
 @dataclass(frozen=True)
 class JointScaling:
     """The data-chosen scaling of ``alpha="per-joint"``: alpha, the per-joint change of
@@ -151,7 +163,7 @@ def choose_joint_scaling(data: Dataset, exponent: float = JOINT_SCALE_EXPONENT
     if dead.size:
         raise DataError(
             f"tau_m of joint(s) {', '.join(str(j) for j in dead)} is all zero in the training "
-            "data: no torque scale can be chosen for them; use --alpha auto or a number (one "
+            "data: no torque scale can be chosen for them; use --alpha scalar or a number (one "
             "scalar scale) or record motion that loads every joint"
         )
     geo = float(np.exp(np.mean(np.log(rms))))
@@ -200,10 +212,12 @@ def train(
 ) -> TrainResult:
     """Train a model on ``data`` and write the model folder to ``out`` (if given).
 
-    alpha: ``"auto"`` (the paper's one alpha, chosen from the training split's tau_m,
+    alpha: ``"scalar"`` (the paper's one alpha, chosen from the training split's tau_m,
     see ``choose_alpha``), ``"per-joint"`` (per-joint scaling and input normalization
-    chosen from the training split, see ``choose_joint_scaling``), a number (that scalar
-    alpha), or ``None`` to keep ``model_config``'s scaling. ``resume`` continues from
+    chosen from the training split, see ``choose_joint_scaling``), ``"auto"`` (per joint,
+    exponent ``AUTO_JOINT_SCALE_EXPONENT``, when the joints' RMS torques differ by
+    ``AUTO_SPREAD`` or more, else scalar), a number (that scalar alpha), or ``None`` to
+    keep ``model_config``'s scaling. ``resume`` continues from
     the checkpoint in ``out``. ``out`` must be new, empty or a model folder penndyn
     wrote; a finished model there is replaced only with ``force``, by a rename after the
     new one is trained (``penndyn._folders``). One writer per folder at a time.
@@ -216,15 +230,25 @@ def train(
     out_dir = None if out is None else Path(out)
     train_set, val_set, test_set = split_for_training(data, config)
     alpha_source = "config"
+    exponent = JOINT_SCALE_EXPONENT
+    if alpha == "auto":
+        spread = torque_spread(train_set.tau_m)
+        # a joint without torque has no scale of its own: the scalar alpha still trains it
+        alpha, exponent = (("per-joint", AUTO_JOINT_SCALE_EXPONENT)
+                           if AUTO_SPREAD <= spread < math.inf else ("scalar", exponent))
+    else:
+        spread = None
+    why = "" if spread is None else f"auto (joint torque spread {spread:.3g}): "
     if alpha == "per-joint":
-        model_config = choose_joint_scaling(train_set).apply(model_config)
-        alpha_source = (f"per joint: {ALPHA_TARGET_RMS:g} N m / G, k = (G / RMS(tau_j))^"
-                        f"{JOINT_SCALE_EXPONENT:g}")
-    elif alpha == "auto":
+        model_config = choose_joint_scaling(train_set, exponent).apply(model_config)
+        alpha_source = (f"{why}per joint: {ALPHA_TARGET_RMS:g} N m / G, k = (G / RMS(tau_j))^"
+                        f"{exponent:g}")
+    elif alpha == "scalar":
         model_config = model_config.with_alpha(choose_alpha(train_set.tau_m))
-        alpha_source = f"auto: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
+        alpha_source = f"{why}scalar: {ALPHA_TARGET_RMS:g} N m / RMS(tau_m)"
     elif isinstance(alpha, str):
-        raise PenndynError(f"alpha takes 'auto', 'per-joint', a number or None, got {alpha!r}")
+        raise PenndynError("alpha takes 'auto', 'scalar', 'per-joint', a number or None, got "
+                           f"{alpha!r}")
     elif alpha is not None:
         model_config = model_config.with_alpha(float(alpha))
         alpha_source = "given"
