@@ -556,3 +556,44 @@ def test_best_follows_the_journal_after_a_kill_in_its_swap(search_data, tmp_path
     assert child["seed"] == 3 + reference.best["trial"]  # best/ is the journal's best
     hidden = sorted(p.name for p in (tmp_path / "cut").iterdir() if p.name.startswith(".best"))
     assert hidden == []
+
+
+def sleeping_child(data_path, arch, dof, friction_hidden, budget, seed, folder):
+    """Writes its process id beside the search folder, then trains for a minute."""
+    (Path(folder).parents[1].parent / f"worker-{os.getpid()}.pid").write_text("")
+    time.sleep(60)
+    return {"error_percent": 1.0, "seconds": 60.0}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_workers_die_with_a_killed_search(search_data, tmp_path):
+    script = tmp_path / "run_search.py"
+    script.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from test_nas import sleeping_child, SMALL_SPACE\n"
+        "from penndyn.nas import Constraint, search\n"
+        "if __name__ == '__main__':\n"
+        f"    search({str(search_data)!r}, {str(tmp_path / 's')!r}, "
+        "constraint=Constraint('stm32f4', 3, 1e9), space=SMALL_SPACE, method='random', "
+        "trials=2, workers=2, child_fn=sleeping_child)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(tmp_path.glob("worker-*.pid"))) < 2:
+        time.sleep(0.2)
+    workers = [int(p.stem.split("-")[1]) for p in tmp_path.glob("worker-*.pid")]
+    assert len(workers) == 2
+    proc.kill()  # SIGKILL the search alone, not its process group
+    proc.wait()
+
+    def alive(pid):
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0]
+        except (FileNotFoundError, IndexError):
+            return False
+        return state not in "ZX"
+
+    deadline = time.time() + 10
+    while time.time() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not any(alive(p) for p in workers)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -100,7 +101,8 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
     # wall time of a resumed build: the journaled runs' training time over the workers
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                             initializer=_worker_init) as pool:
+                             initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(child_fn, str(data_path), a.to_dict(), r.dof,
                                list(constraint.friction_hidden), asdict(budget), seed + k,
                                str(work / f"child{i}")): (a, k)

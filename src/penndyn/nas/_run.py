@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
 import os
 import shutil
+import signal
+import sys
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -38,10 +41,21 @@ class ChildBudget:
 _DATA_CACHE: dict[str, Any] = {}
 
 
-def _worker_init() -> None:
+#: prctl(2) option: the signal a process gets when its parent dies (Linux).
+PR_SET_PDEATHSIG = 1
+
+
+def _worker_init(parent: int | None = None) -> None:
+    """A worker: one torch thread, and (on Linux) killed when its parent dies, so that a
+    SIGKILL of the search leaves no worker training on."""
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(1)
+    if parent is not None and sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        if os.getppid() != parent:  # the parent died before the line above
+            os._exit(1)
 
 
 def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int],
@@ -147,7 +161,8 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
     the pool with it: every trial running then is retried once, then marked failed."""
     data_path, dof, friction_hidden, budget, seed = child_args
     context = get_context("spawn")
-    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                               initargs=(os.getpid(),))
     pending: dict[Any, tuple[int, Architecture, float, int]] = {}
 
     def submit(trial_id, arch, latency, attempt):
@@ -191,7 +206,8 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
                 pending.clear()
                 in_flight[0] = 0
                 pool.shutdown(wait=False, cancel_futures=True)
-                pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init)
+                pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
+                               initargs=(os.getpid(),))
                 for trial_id, arch, latency, attempt in sorted(broken, key=lambda b: b[0]):
                     if attempt == 0:
                         submit(trial_id, arch, latency, 1)
