@@ -417,9 +417,9 @@ def test_compare_on_a_synthetic_table(tmp_path, capsys):
     assert saved["random_over_rl"] is None and "nan" not in out
     exact = saved["random_exact_median"] / saved["methods"]["rl"]["median"]
     assert f"exact random median / rl: {exact:.2f}" in out
-    for bad, says in ((["--seeds", "0"], "seeds must be"),
-                      (["--max-trials", "0"], "max_trials must be"),
-                      (["--tolerance", "-0.1"], "tolerance must be")):
+    for bad, says in ((["--seeds", "0"], "--seeds: must be >= 1"),
+                      (["--max-trials", "0"], "--max-trials: must be >= 1"),
+                      (["--tolerance", "-0.1"], "--tolerance: must be >= 0")):
         assert main(["nas-bench", "compare", "--table", str(path), *bad]) == 2
         assert says in capsys.readouterr().err
 
