@@ -116,7 +116,7 @@ def test_weights_that_do_not_fit_the_config_are_refused_before_allocation(data, 
     folder = tmp_path / "m"
     shutil.copytree(whole.folder, folder)
     meta = json.loads((folder / "config.json").read_text())
-    meta["model"]["hidden"] = [200_000, 200_000]  # 160 GB of float32 if it were built
+    meta["model"]["hidden"] = [16384, 16384]  # 1 GB of float32 if it were built
     (folder / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ModelConfigError, match="has shape"):
         _folder.load_model(folder)

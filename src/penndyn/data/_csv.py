@@ -154,8 +154,15 @@ def write_csv(data: Dataset, path: str | os.PathLike[str]) -> Path:
 
 
 def _read_table(source: Path) -> tuple[list[str], np.ndarray]:
-    with source.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with source.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{source.name}: not UTF-8 text (byte {exc.start}: "
+                        f"{exc.object[exc.start:exc.start + 1]!r}); save the log as UTF-8 "
+                        "CSV") from None
+    except csv.Error as exc:
+        raise DataError(f"{source.name}: not a readable CSV ({exc})") from None
     rows = [r for r in rows if r and any(cell.strip() for cell in r)]
     if len(rows) < 2:
         raise DataError(f"{source.name}: needs a header row and at least one data row")

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from penndyn.errors import PenndynError
 
 KINDS = ("lnn", "penn", "tspenn")
+#: Bounds of a configuration read from a file: beyond them a typo or a hostile file.
+MAX_DOF, MAX_LAYERS, MAX_WIDTH = 64, 32, 16384
 #: Configuration fields that hold one number per joint.
 PER_JOINT = ("joint_scale", "q_mean", "q_std", "qd_std")
 ACTIVATIONS = ("softplus", "tanh")
@@ -79,6 +82,7 @@ class ModelConfig:
     diagonal_epsilon: float = 1e-4
 
     def __post_init__(self) -> None:
+        self._check_types()
         for name in ("hidden", "gravity_hidden", "friction_hidden"):
             value = getattr(self, name)
             if value is not None:
@@ -91,6 +95,7 @@ class ModelConfig:
                 except (TypeError, ValueError):
                     raise ModelConfigError(
                         f"{name} must be a list of numbers, got {value!r}") from None
+        object.__setattr__(self, "dof", int(self.dof))
         if self.kind not in KINDS:
             raise ModelConfigError(f"unknown model kind {self.kind!r}; use one of {KINDS}")
         if self.dof < 1:
@@ -148,6 +153,40 @@ class ModelConfig:
             object.__setattr__(self, "friction_hidden", (32, 32, 32))
         if self.kind == "tspenn" and not self.gravity_hidden:
             object.__setattr__(self, "gravity_hidden", (32, 32, 32, 32))
+
+    def _check_types(self) -> None:
+        """Types and bounds before anything is computed from them (a configuration may
+        come from a file that is not penndyn's)."""
+        def fail(name: str, what: str) -> None:
+            raise ModelConfigError(f"{name} must be {what}, got {getattr(self, name)!r}")
+
+        if not isinstance(self.kind, str):
+            fail("kind", "a string")
+        if isinstance(self.dof, bool) or not isinstance(self.dof, numbers.Integral) \
+                or not 1 <= self.dof <= MAX_DOF:
+            fail("dof", f"an integer from 1 to {MAX_DOF}")
+        for name in ("hidden", "gravity_hidden", "friction_hidden"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not isinstance(value, list | tuple) or len(value) > MAX_LAYERS or not all(
+                    isinstance(v, numbers.Integral) and not isinstance(v, bool)
+                    and 1 <= v <= MAX_WIDTH
+                    for v in value):
+                fail(name, f"a list of at most {MAX_LAYERS} integers from 1 to {MAX_WIDTH}")
+        for name in ("friction_head", "activation"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, str):
+                fail(name, "a string")
+        for name in ("alpha", "diagonal_shift", "diagonal_epsilon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                    or not math.isfinite(value):
+                fail(name, "a finite number")
+        for name in PER_JOINT:
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, list | tuple):
+                fail(name, "a list of numbers")
 
     def with_alpha(self, alpha: float) -> ModelConfig:
         return replace(self, alpha=float(alpha))
