@@ -14,12 +14,21 @@ latency model before training, get reward -penalty and are not trained.
 from penndyn.nas._bench import BENCH_SPACE, DEFAULT_TABLE, build_table, compare_methods
 from penndyn.nas._ray import check_reachable
 from penndyn.nas._run import ChildBudget, SearchResult, read_journal, search, train_child
-from penndyn.nas._searchers import METHODS, RandomSearch, RLController, TPESearch, make_searcher
+from penndyn.nas._searchers import (
+    METHODS,
+    RandomSearch,
+    RLController,
+    Searcher,
+    StatefulSearcher,
+    TPESearch,
+    make_searcher,
+)
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 __all__ = [
     "BENCH_SPACE", "DEFAULT_TABLE", "METHODS", "Architecture", "ChildBudget", "Constraint",
     "RLController", "RandomSearch", "Reward", "SearchError", "SearchResult", "SearchSpace",
+    "Searcher", "StatefulSearcher",
     "TPESearch", "build_table", "check_reachable", "compare_methods", "make_searcher",
     "read_journal", "search",
     "train_child",

@@ -20,7 +20,7 @@ from typing import Any
 
 from penndyn import _folders
 from penndyn._io import append_json_line, atomic_write_text, read_json_lines
-from penndyn.nas._searchers import make_searcher
+from penndyn.nas._searchers import StatefulSearcher, make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 JOURNAL = "journal.jsonl"
@@ -119,7 +119,7 @@ def read_journal_file(path: Path) -> list[dict]:
 
 def _save_controller(searcher, out: Path, trials: int) -> None:
     """The controller's state after ``trials`` journaled trials (atomic)."""
-    if not hasattr(searcher, "state_tensors"):
+    if not isinstance(searcher, StatefulSearcher):
         return
     from safetensors.torch import save  # noqa: PLC0415
 
@@ -135,7 +135,7 @@ def _load_controller(searcher, out: Path, trials: int) -> bool:
     (else the journal is replayed into a fresh controller: its state is a deterministic
     function of the seed and the trials)."""
     path = out / CONTROLLER
-    if not (hasattr(searcher, "load_state_tensors") and path.exists() and trials):
+    if not (isinstance(searcher, StatefulSearcher) and path.exists() and trials):
         return False
     from safetensors import safe_open  # noqa: PLC0415
 

@@ -15,12 +15,44 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
 from penndyn.nas._space import Architecture, SearchSpace
+
+
+@runtime_checkable
+class Searcher(Protocol):
+    """What the search runner asks of a searcher (random, TPE, the RL controller)."""
+
+    def settings(self) -> dict:
+        """What defines it (JSON), compared on resume."""
+
+    def propose(self) -> Architecture:
+        """The next architecture to try."""
+
+    def observe(self, arch: Architecture, reward: float) -> None:
+        """Learn from a trial's reward."""
+
+    def replay(self, arch: Architecture, reward: float) -> None:
+        """Rebuild the state from a journaled trial on resume (as ``observe`` would)."""
+
+
+@runtime_checkable
+class StatefulSearcher(Searcher, Protocol):
+    """A searcher whose state is saved between trials (the RL controller), so a resume
+    need not replay the journal."""
+
+    def state_tensors(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        """Tensors and string metadata of its state."""
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor], meta: dict[str, str]
+                           ) -> None:
+        """Restore a state written by ``state_tensors`` (raises if it does not fit)."""
+
 
 # Increased when a searcher's algorithm changes, so that a search journaled by another
 # version is not resumed as if it were the same (2: no repeats before exhaustion;
