@@ -25,8 +25,8 @@ def check_reachable(address: str, timeout: float = 3.0) -> None:
                           "'ray start --head' or check the address") from None
 
 
-def run_on_ray(address: str, next_trial, finish, in_flight, child_fn, child_args,
-               children: str) -> None:
+def run_on_ray(address: str, run, child_fn, child_args, children: str) -> None:
+    """Train the children of ``run`` (a ``_SearchRun``) on the Ray cluster at ``address``."""
     check_reachable(address)
     try:
         import ray  # noqa: PLC0415
@@ -45,21 +45,21 @@ def run_on_ray(address: str, next_trial, finish, in_flight, child_fn, child_args
             self.running: dict[str, tuple[int, Architecture, float]] = {}
 
         def suggest(self, trial_id: str):
-            nxt = next_trial()
+            nxt = run.next_trial()
             if nxt is None:
                 return Searcher.FINISHED
             self.running[trial_id] = nxt
-            in_flight[0] = len(self.running)
+            run.in_flight = len(self.running)
             number, arch, _ = nxt
             return {"arch": arch.to_dict(), "number": number}
 
         def on_trial_complete(self, trial_id: str, result=None, error: bool = False):
             number, arch, latency = self.running.pop(trial_id)
-            in_flight[0] = len(self.running)
+            run.in_flight = len(self.running)
             if error or not result or "error_percent" not in result:
-                finish(number, arch, latency, None, "the trial failed on Ray (after a retry)")
+                run.finish(number, arch, latency, None, "the trial failed on Ray (after a retry)")
             else:
-                finish(number, arch, latency, {"error_percent": result["error_percent"],
+                run.finish(number, arch, latency, {"error_percent": result["error_percent"],
                                                "seconds": result.get("seconds", 0.0)})
 
     def trainable(config):

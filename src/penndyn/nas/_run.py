@@ -20,7 +20,7 @@ from typing import Any
 
 from penndyn import _folders
 from penndyn._io import append_json_line, atomic_write_text, read_json_lines
-from penndyn.nas._searchers import StatefulSearcher, make_searcher
+from penndyn.nas._searchers import Searcher, StatefulSearcher, make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 JOURNAL = "journal.jsonl"
@@ -156,7 +156,7 @@ def _is_better(trial: dict, best: dict | None) -> bool:
         best is None or trial["error_percent"] < best["error_percent"])
 
 
-def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, children) -> None:
+def _run_local(workers, run: _SearchRun, child_fn, child_args, children) -> None:
     """Spawned worker processes (one torch thread each, reused). A worker that dies takes
     the pool with it: every trial running then is retried once, then marked failed."""
     data_path, dof, friction_hidden, budget, seed = child_args
@@ -173,12 +173,12 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
             fut = Future()  # is rebuilt below, and this trial handled as one that ran
             fut.set_exception(exc)
         pending[fut] = (trial_id, arch, latency, attempt)
-        in_flight[0] = len(pending)
+        run.in_flight = len(pending)
 
     try:
         while True:
             while len(pending) < workers:
-                nxt = next_trial()
+                nxt = run.next_trial()
                 if nxt is None:
                     break
                 submit(*nxt, 0)
@@ -188,7 +188,7 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
             broken = []
             for fut in done:
                 trial_id, arch, latency, attempt = pending.pop(fut)
-                in_flight[0] = len(pending)
+                run.in_flight = len(pending)
                 try:
                     value = fut.result()
                 except BrokenProcessPool:
@@ -198,13 +198,13 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
                     if attempt == 0:
                         submit(trial_id, arch, latency, 1)
                     else:
-                        finish(trial_id, arch, latency, None, str(exc))
+                        run.finish(trial_id, arch, latency, None, str(exc))
                     continue
-                finish(trial_id, arch, latency, value)
+                run.finish(trial_id, arch, latency, value)
             if broken:
                 broken += list(pending.values())
                 pending.clear()
-                in_flight[0] = 0
+                run.in_flight = 0
                 pool.shutdown(wait=False, cancel_futures=True)
                 pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
                                initargs=(os.getpid(),))
@@ -212,7 +212,7 @@ def _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, chi
                     if attempt == 0:
                         submit(trial_id, arch, latency, 1)
                     else:
-                        finish(trial_id, arch, latency, None, "the worker process died twice")
+                        run.finish(trial_id, arch, latency, None, "the worker process died twice")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -291,14 +291,36 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
         raise SearchError("trials and workers must be >= 1")
     if reward.use_latency:
         constraint.check(space)
-    searcher = make_searcher(method, space, seed)
     settings = {"method": method, "seed": seed, "space": asdict(space),
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
                 "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
-                "trials": trials, "searcher": searcher.settings(),
+                "trials": trials, "searcher": make_searcher(method, space, seed).settings(),
                 "child_split_seed": seed}
-    # penndyn's own search folder or a new one; anything else is refused, never changed
+    _open_folder(out, settings, resume)
+    run = _SearchRun(out, constraint, reward, method, trials, progress,
+                     _restored_searcher(out, method, space, seed))
+    # every child of a search is validated on the same split (the search's seed); its
+    # initial weights come from seed + trial. With a split per trial, the search would
+    # reward the luck of the split: before this, the three searches of fig8 all found
+    # their best at trial 16, whose split was an easy one.
+    child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
+                  {**asdict(budget), "split_seed": seed}, seed)
+    if ray_address is not None:
+        from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
+
+        run_on_ray(ray_address, run, child_fn, child_args, str(run.children.resolve()))
+    else:
+        _run_local(workers, run, child_fn, child_args, run.children)
+    shutil.rmtree(run.children, ignore_errors=True)
+    _folders.write_manifest(out, "search", settings)
+    return run.result
+
+
+def _open_folder(out: Path, settings: dict, resume: bool) -> None:
+    """Check that ``out`` may hold this search (penndyn's own search folder with the same
+    settings on resume, or a new one; anything else is refused, never changed), then mark
+    it running and write the settings."""
     _folders.ownership(out, "search")
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
@@ -312,87 +334,98 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
     out.mkdir(parents=True, exist_ok=True)
     _folders.write_manifest(out, "search", status="running")  # until this run ends
     atomic_write_text(out / SETTINGS, json.dumps(settings, indent=2) + "\n")
-    result = SearchResult(folder=out)
-    journal = out / JOURNAL
-    seen: dict[Architecture, dict] = {}
+
+
+def _restored_searcher(out: Path, method: str, space: SearchSpace, seed: int
+                       ) -> tuple[Searcher, list[dict], bool]:
+    """The searcher as the journal left it: its saved state when that is the state after
+    exactly the journaled trials, else a fresh one (replayed by the caller)."""
     records = read_journal(out)
+    searcher = make_searcher(method, space, seed)
     restored = _load_controller(searcher, out, len(records))
     if not restored:  # a failed load may have changed it: replay into a fresh one
         searcher = make_searcher(method, space, seed)
-    for record in records:
-        arch = Architecture.from_dict(record)
-        if not restored:
-            searcher.replay(arch, record["reward"])
-        result.trials.append(record)
-        if record["status"] == "ok":
-            seen[arch] = record
-        if _is_better(record, result.best):
-            result.best = record
-    children = out / "children"
-    _restore_best(out, children, result.best)
-    # ids after the largest journaled one: a skipped line never makes two trials share one
-    next_id = max((int(r.get("trial", -1)) for r in result.trials), default=-1) + 1
+    return searcher, records, restored
 
-    def record(trial_id, arch, status, error, latency, seconds=0.0):
-        over = latency > constraint.deadline_s
-        r = reward(error, over) if status != "failed" else -reward.penalty
+
+class _SearchRun:
+    """One run of a search: the searcher, the journal, the trials so far and the best.
+
+    The runners (``_run_local``, ``run_on_ray``) ask ``next_trial()`` for work, report
+    with ``finish(...)`` and keep ``in_flight`` (trials being trained) up to date; every
+    trial, trained or not, goes through ``record``, which appends it to the journal first.
+    """
+
+    def __init__(self, out: Path, constraint: Constraint, reward: Reward, method: str,
+                 trials: int, progress, restored: tuple[Searcher, list[dict], bool]):
+        self.out, self.constraint, self.reward, self.method = out, constraint, reward, method
+        self.trials, self.progress = trials, progress
+        self.searcher, records, replay = restored[0], restored[1], not restored[2]
+        self.result = SearchResult(folder=out)
+        self.journal = out / JOURNAL
+        self.children = out / "children"
+        self.seen: dict[Architecture, dict] = {}
+        self.in_flight = 0
+        for record in records:
+            arch = Architecture.from_dict(record)
+            if replay:
+                self.searcher.replay(arch, record["reward"])
+            self._remember(record, arch)
+        _restore_best(out, self.children, self.result.best)
+        # ids after the largest journaled one: a skipped line never makes two trials
+        # share one
+        self.next_id = max((int(r.get("trial", -1)) for r in self.result.trials),
+                           default=-1) + 1
+
+    def _remember(self, rec: dict, arch: Architecture) -> bool:
+        """Add a trial to the result; True when it is the new best."""
+        self.result.trials.append(rec)
+        if rec["status"] == "ok":
+            self.seen[arch] = rec
+        if _is_better(rec, self.result.best):  # only a trained child can be better
+            self.result.best = rec
+            return True
+        return False
+
+    def record(self, trial_id, arch, status, error, latency, seconds=0.0) -> None:
+        over = latency > self.constraint.deadline_s
+        r = self.reward(error, over) if status != "failed" else -self.reward.penalty
         rec = {"trial": trial_id, **arch.to_dict(), "latency_ms": 1e3 * latency,
                "over_deadline": over, "error_percent": error, "reward": r,
                "trained": status == "ok", "status": status, "seconds": seconds,
-               "method": method}
-        append_line(journal, rec)
-        searcher.observe(arch, r)
-        result.trials.append(rec)
-        _save_controller(searcher, out, len(result.trials))
+               "method": self.method}
+        append_line(self.journal, rec)
+        self.searcher.observe(arch, r)
+        best = self._remember(rec, arch)
+        _save_controller(self.searcher, self.out, len(self.result.trials))
+        if best:
+            _install_best(self.out, self.children, trial_id)
         if status == "ok":
-            seen[arch] = rec
-        if _is_better(rec, result.best):  # only a trained child can be strictly better
-            result.best = rec
-            _install_best(out, children, trial_id)
-        if status == "ok":
-            shutil.rmtree(children / f"{trial_id:05d}", ignore_errors=True)
-        if progress:
-            progress(rec, result)
+            shutil.rmtree(self.children / f"{trial_id:05d}", ignore_errors=True)
+        if self.progress:
+            self.progress(rec, self.result)
 
-    def next_trial():
+    def next_trial(self):
         """The next proposal that needs training, recording over-deadline and repeated
         proposals on the way; None when the trial budget is spent."""
-        nonlocal next_id
-        while len(result.trials) + in_flight[0] < trials:
-            arch = searcher.propose()
-            latency = constraint.latency(arch)
-            trial_id = next_id
-            next_id += 1
-            if reward.use_latency and latency > constraint.deadline_s:
-                record(trial_id, arch, "over_deadline", None, latency)
-            elif arch in seen:
-                record(trial_id, arch, "cached", seen[arch]["error_percent"], latency)
+        while len(self.result.trials) + self.in_flight < self.trials:
+            arch = self.searcher.propose()
+            latency = self.constraint.latency(arch)
+            trial_id = self.next_id
+            self.next_id += 1
+            if self.reward.use_latency and latency > self.constraint.deadline_s:
+                self.record(trial_id, arch, "over_deadline", None, latency)
+            elif arch in self.seen:
+                self.record(trial_id, arch, "cached", self.seen[arch]["error_percent"],
+                            latency)
             else:
                 return trial_id, arch, latency
         return None
 
-    def finish(trial_id, arch, latency, value=None, error=None):
+    def finish(self, trial_id, arch, latency, value=None, error=None) -> None:
         err = None if value is None else value["error_percent"]
         if err is None or not math.isfinite(err):
-            record(trial_id, arch, "failed", None, latency)
-            result.trials[-1]["error"] = (error or "non-finite error")[:200]
+            self.record(trial_id, arch, "failed", None, latency)
+            self.result.trials[-1]["error"] = (error or "non-finite error")[:200]
         else:
-            record(trial_id, arch, "ok", err, latency, value["seconds"])
-
-    in_flight = [0]
-    # every child of a search is validated on the same split (the search's seed); its
-    # initial weights come from seed + trial. With a split per trial, the search would
-    # reward the luck of the split: before this, the three searches of fig8 all found
-    # their best at trial 16, whose split was an easy one.
-    child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
-                  {**asdict(budget), "split_seed": seed}, seed)
-    if ray_address is not None:
-        from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
-
-        run_on_ray(ray_address, next_trial, finish, in_flight, child_fn, child_args,
-                   str(children.resolve()))
-    else:
-        _run_local(workers, next_trial, finish, in_flight, child_fn, child_args, children)
-    shutil.rmtree(children, ignore_errors=True)
-    _folders.write_manifest(out, "search", settings)
-    return result
+            self.record(trial_id, arch, "ok", err, latency, value["seconds"])
