@@ -18,6 +18,7 @@ import torch
 
 from penndyn import robots, sim
 from penndyn.cli import main
+from penndyn.errors import PenndynError
 from penndyn.nas import (
     Architecture,
     Constraint,
@@ -597,3 +598,25 @@ def test_workers_die_with_a_killed_search(search_data, tmp_path):
     while time.time() < deadline and any(alive(p) for p in workers):
         time.sleep(0.1)
     assert not any(alive(p) for p in workers)
+
+
+def test_force_replaces_penndyns_search_only_and_only_after_it_ended(search_data, tmp_path):
+    from penndyn import _folders
+
+    c = Constraint("stm32f4", 3, 1e9)
+    kw = dict(constraint=c, space=SMALL_SPACE, method="random", trials=4,
+              child_fn=writing_child)
+    out = tmp_path / "s"
+    search(search_data, out, seed=1, **kw)
+    assert json.loads((out / _folders.MANIFEST).read_text())["status"] == "complete"
+    assert (out / "summary.json").exists() and (out / "search.png").exists()
+    with pytest.raises(SearchError, match="--force"):
+        search(search_data, out, seed=2, **kw)
+    replaced = search(search_data, out, seed=2, force=True, **kw)
+    assert replaced.folder == out and json.loads((out / "search.json").read_text())["seed"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".s.lock", "s"]  # nothing beside
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(PenndynError, match="notes.txt"):
+        search(search_data, out, seed=3, force=True, **kw)
+    assert (out / "notes.txt").read_text() == "mine"
+    assert json.loads((out / "search.json").read_text())["seed"] == 2

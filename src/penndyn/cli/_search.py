@@ -7,7 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-from penndyn._io import atomic_write_text
 from penndyn.cli._args import count, positive, real
 from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
@@ -34,6 +33,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--resume", nargs="?", const=True, default=False, metavar="DIR",
                    help="continue the search in DIR (its saved settings) or in --out")
     p.add_argument("--out", type=Path)
+    p.add_argument("--force", action="store_true", help="replace an earlier search in --out "
+                   "(after the new one ended; a folder penndyn did not write is never changed)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_search)
 
@@ -132,10 +133,9 @@ def cmd_search(args: argparse.Namespace) -> int:
     result = search(args.data, args.out, constraint=constraint, space=space,
                     method=args.method, trials=args.trials, workers=args.workers,
                     seed=args.seed, budget=ChildBudget(epochs=args.epochs), reward=reward,
-                    resume=args.resume, progress=show, ray_address=args.ray)
+                    resume=args.resume, progress=show, ray_address=args.ray,
+                    force=args.force)
     summary = result.summary()
-    atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    _plot_search(result.trials, args.out / "search.png", args.deadline_ms)
     best = summary["best"]
     print(f"{summary['trials']} trials ({summary['trained']} trained, "
           f"{summary['over_deadline']} over the deadline and not trained, "
@@ -147,27 +147,6 @@ def cmd_search(args: argparse.Namespace) -> int:
     write_json(args.json, summary)
     return 0
 
-
-def _plot_search(trials: list[dict], path: Path, deadline_ms: float) -> None:
-    from penndyn._plotting import pyplot, save_png  # noqa: PLC0415
-
-    done = [t for t in trials if t["error_percent"] is not None]
-    if not done:
-        return
-    plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    a.scatter([t["latency_ms"] for t in done], [t["error_percent"] for t in done], s=12)
-    a.axvline(deadline_ms, color="r", ls="--", label="deadline")
-    a.set_xlabel("latency (ms)")
-    a.set_ylabel("validation error (%)")
-    a.set_yscale("log")
-    a.legend()
-    b.plot([t["trial"] for t in done], [t["error_percent"] for t in done], ".", label="error %")
-    b.set_yscale("log")
-    b.set_xlabel("trial")
-    b.set_ylabel("validation error (%)")
-    fig.tight_layout()
-    save_png(fig, path)
 
 
 def cmd_bench_build(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ from penndyn._io import append_json_line, atomic_write_text, read_json_lines
 from penndyn.nas._searchers import Searcher, StatefulSearcher, make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
+SUMMARY = "summary.json"
 JOURNAL = "journal.jsonl"
 SETTINGS = "search.json"
 CONTROLLER = "controller.safetensors"
@@ -264,7 +265,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
            trials: int = 50, workers: int = 1, seed: int = 0,
            budget: ChildBudget | None = None, reward: Reward | None = None,
            resume: bool = False, progress=None, child_fn=train_child,
-           ray_address: str | None = None) -> SearchResult:
+           ray_address: str | None = None, force: bool = False) -> SearchResult:
     """Search ``space`` for the most accurate child meeting ``constraint``.
 
     Counting rule: every proposal is a trial, including those over the deadline, which
@@ -272,13 +273,25 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     trained. Searchers do not repeat an architecture until the space is exhausted; a
     proposal already trained is answered from the journal (status cached).
     ``ray_address``: run the children on that Ray cluster (the searcher stays here).
-    One search per folder at a time (a lock beside it)."""
+    One search per folder at a time (a lock beside it). ``force`` replaces an earlier
+    search in ``out`` (only penndyn's, and only by a rename after the new one ended)."""
     out = Path(out)
     with _folders.lock(out):
-        return _search(data_path, out, constraint=constraint, space=space, method=method,
-                       trials=trials, workers=workers, seed=seed, budget=budget,
-                       reward=reward, resume=resume, progress=progress, child_fn=child_fn,
-                       ray_address=ray_address)
+        work = out
+        if force and not resume and (out / SETTINGS).exists():
+            _folders.ownership(out, "search")  # refuses a folder with anything else in it
+            work = _folders.staging_path(out)
+            if work.exists():  # a replacement that was stopped: penndyn's own
+                _folders.ownership(work, "search")
+                shutil.rmtree(work)
+        result = _search(data_path, work, constraint=constraint, space=space, method=method,
+                         trials=trials, workers=workers, seed=seed, budget=budget,
+                         reward=reward, resume=resume, progress=progress, child_fn=child_fn,
+                         ray_address=ray_address)
+        if work != out:
+            _folders.swap_in(work, out)
+            result.folder = out
+        return result
 
 
 def _search(data_path, out: Path, *, constraint, space, method, trials, workers, seed,
@@ -313,7 +326,10 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
     else:
         _run_local(workers, run, child_fn, child_args, run.children)
     shutil.rmtree(run.children, ignore_errors=True)
-    _folders.write_manifest(out, "search", settings)
+    summary = run.result.summary()
+    atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2) + "\n")
+    plot_search(run.result.trials, out / "search.png", 1e3 * constraint.deadline_s)
+    _folders.write_manifest(out, "search", settings)  # complete: every file listed
     return run.result
 
 
@@ -324,8 +340,8 @@ def _open_folder(out: Path, settings: dict, resume: bool) -> None:
     _folders.ownership(out, "search")
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
-            raise SearchError(f"{out} holds a search; use --resume to continue it or another "
-                              "--out")
+            raise SearchError(f"{out} holds a search; use --resume to continue it, --force "
+                              "to replace it, or another --out")
         saved = json.loads((out / SETTINGS).read_text())
         now = json.loads(json.dumps(settings))
         changed = [k for k in now if k not in ("data", "trials") and saved.get(k) != now[k]]
@@ -429,3 +445,26 @@ class _SearchRun:
             self.result.trials[-1]["error"] = (error or "non-finite error")[:200]
         else:
             self.record(trial_id, arch, "ok", err, latency, value["seconds"])
+
+
+def plot_search(trials: list[dict], path: Path, deadline_ms: float) -> None:
+    """Error against latency of every trial with an error, and the error by trial (PNG)."""
+    from penndyn._plotting import pyplot, save_png  # noqa: PLC0415
+
+    done = [t for t in trials if t["error_percent"] is not None]
+    if not done:
+        return
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    a.scatter([t["latency_ms"] for t in done], [t["error_percent"] for t in done], s=12)
+    a.axvline(deadline_ms, color="r", ls="--", label="deadline")
+    a.set_xlabel("latency (ms)")
+    a.set_ylabel("validation error (%)")
+    a.set_yscale("log")
+    a.legend()
+    b.plot([t["trial"] for t in done], [t["error_percent"] for t in done], ".", label="error %")
+    b.set_yscale("log")
+    b.set_xlabel("trial")
+    b.set_ylabel("validation error (%)")
+    fig.tight_layout()
+    save_png(fig, path)
