@@ -7,6 +7,8 @@ torch's, which is what a controller calling the model every millisecond pays.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from penndyn._checks import states
@@ -114,7 +116,7 @@ class NumpyTorque:
         if self.head is not None:
             tau -= friction_head(self.head, qd)
         tau = tau * self.out_scale if self.scaled else tau / self.alpha
-        if not np.isfinite(tau).all():  # one check of the result covers every input
+        if not math.isfinite(tau.sum()):  # one check of the result covers every input
             states(self.dof, "the model", q=q, qd=qd, qdd=qdd)
             raise DataError("the torque overflowed (inputs far outside the training range)")
         return tau
