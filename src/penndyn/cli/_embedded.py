@@ -81,14 +81,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_latency(args: argparse.Namespace) -> int:
-    from penndyn.embedded import (  # noqa: PLC0415
-        check_fits,
-        fit_latency_models,
-        generate,
-        get_target,
-        load_latency_models,
-        measure,
-    )
+    from penndyn.embedded import fit_latency_models, measure_targets  # noqa: PLC0415
 
     targets = _targets(args.target)
     if args.fit:
@@ -110,23 +103,20 @@ def cmd_latency(args: argparse.Namespace) -> int:
         raise PenndynError("give a model folder, or --fit")
     model = train.load_model(args.model)
     calibration = _calibration(args, model)
-    fitted = load_latency_models()
-    rows = []
     print(f"{args.model} ({'int8' if args.int8 else 'float32'}), one torque evaluation:")
     print(f"  {'target':<13} {'cycles':>12} {'kind':<6} {'ms':>9} {'eq.16 ms':>9} "
           f"{'flash B':>8} {'SRAM B':>7} fits  <=5ms")
-    sources = generate(model, args.int8, calibration)
-    for name in targets:
-        check_fits(sources, name)
-        m = measure(sources, get_target(name), reps=args.reps)
-        lm = fitted.get((name, args.int8))
-        eq16 = None if lm is None else 1e3 * lm.eq16(model.config)
-        row = {**m.to_dict(), "eq16_ms": eq16}
-        rows.append(row)
-        print(f"  {name:<13} {m.cycles:>12.0f} {'exact' if m.cycles_exact else 'est.':<6} "
-              f"{m.latency_ms:>9.3f} {'-' if eq16 is None else f'{eq16:.3f}':>9} "
-              f"{m.flash_bytes:>8} {m.sram_bytes:>7} {'yes' if m.fits else 'no':<5} "
-              f"{'yes' if m.latency_ms <= 5 else 'no'}")
+
+    def show(r: dict) -> None:
+        eq16 = r["eq16_ms"]
+        print(f"  {r['target']:<13} {r['cycles']:>12.0f} "
+              f"{'exact' if r['cycles_exact'] else 'est.':<6} {r['latency_ms']:>9.3f} "
+              f"{'-' if eq16 is None else f'{eq16:.3f}':>9} {r['flash_bytes']:>8} "
+              f"{r['sram_bytes']:>7} {'yes' if r['fits'] else 'no':<5} "
+              f"{'yes' if r['latency_ms'] <= 5 else 'no'}", flush=True)
+
+    rows = measure_targets(model, targets, args.int8, calibration, reps=args.reps,
+                           progress=show)
     print("cycles: exact (simavr) or estimated from QEMU's exact instruction counts with the "
           "core's instruction timings; see the assumptions in --json")
     write_json(args.json, rows)

@@ -13,6 +13,7 @@ from penndyn.embedded._api import (
     fit_latency_models,
     generate,
     measure_latency,
+    measure_targets,
     random_model,
 )
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
@@ -31,5 +32,6 @@ __all__ = [
     "FIT_WIDTHS", "HOST", "TARGETS", "HostTorque", "LatencyModel", "Measurement", "Sources",
     "Target", "TargetError", "ToolchainError", "architecture_cost", "check_fits", "eq16_seconds",
     "export", "fit_latency", "fit_latency_models", "generate", "generate_float", "generate_int8",
-    "get_target", "load_latency_models", "measure", "measure_latency", "random_model",
+    "get_target", "load_latency_models", "measure", "measure_latency", "measure_targets",
+    "random_model",
 ]

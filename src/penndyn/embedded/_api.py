@@ -13,7 +13,12 @@ import torch
 
 from penndyn import _folders
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
-from penndyn.embedded._latency import LatencyModel, architecture_cost, fit_latency
+from penndyn.embedded._latency import (
+    LatencyModel,
+    architecture_cost,
+    fit_latency,
+    load_latency_models,
+)
 from penndyn.embedded._measure import Measurement, measure
 from penndyn.embedded._targets import TARGETS, TargetError, get_target
 from penndyn.errors import PenndynError
@@ -101,6 +106,25 @@ def measure_latency(model, target: str, int8: bool = True, calibration=None,
     sources = generate(model, int8, calibration)
     check_fits(sources, target)
     return measure(sources, t, reps=reps)
+
+
+def measure_targets(model, targets, int8: bool = True, calibration=None, reps: int = 3,
+                    progress=None) -> list[dict]:
+    """One torque of ``model`` measured on each of ``targets`` (the C generated once): per
+    target the ``Measurement``'s figures and ``eq16_ms``, the fitted latency model's
+    estimate (None without one). ``progress(row)`` is called as each target is done."""
+    fitted = load_latency_models()
+    sources = generate(model, int8, calibration)
+    rows = []
+    for name in targets:
+        check_fits(sources, name)
+        m = measure(sources, get_target(name), reps=reps)
+        lm = fitted.get((name, int8))
+        row = {**m.to_dict(), "eq16_ms": None if lm is None else 1e3 * lm.eq16(model.config)}
+        rows.append(row)
+        if progress:
+            progress(row)
+    return rows
 
 
 #: Architectures measured to fit the latency models (mass-network widths of a PENN).
