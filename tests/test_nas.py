@@ -101,13 +101,13 @@ def test_rl_controller_learns_the_best_architecture():
     for seed in range(3):
         rl = make_searcher("rl", space, seed=seed)
         with torch.no_grad():
-            assert abs(float(rl._run(code)[1].exp()) - 1 / 36) < 0.02  # near uniform
+            assert abs(float(rl.log_probability(code).exp()) - 1 / 36) < 0.02  # near uniform
         for _ in range(300):
             a = rl.propose()
             rl.observe(a, 100.0 - 30 * sum(x != y for x, y in zip(space.encode(a), code,
                                                                    strict=True)))
         with torch.no_grad():
-            p_best.append(float(rl._run(code)[1].exp()))
+            p_best.append(float(rl.log_probability(code).exp()))
     # the policy's probability of the best (uniform: 1/36); benchmarks/nas_tune.py asks
     # 0.5 of a setting on 6 seeds
     assert np.mean(p_best) > 0.5, p_best
@@ -116,7 +116,7 @@ def test_rl_controller_learns_the_best_architecture():
 def _marginal(rl, space, keep):
     """The policy's probability of the architectures for which ``keep`` holds."""
     with torch.no_grad():
-        return sum(float(rl._run(space.encode(a))[1].exp())
+        return sum(float(rl.log_probability(space.encode(a)).exp())
                    for a in space.architectures() if keep(a))
 
 
@@ -134,7 +134,7 @@ def test_rl_controller_decides_alpha_first_or_last(alpha_first):
     total = sum(_alpha_marginal(rl, space, a) for a in space.alphas)
     assert total == pytest.approx(1.0, abs=1e-5)
     assert rl.settings()["alpha_first"] is alpha_first
-    indices, _, _ = rl._run()
+    indices = rl.sample_indices()
     assert space.decode(indices) in set(space.architectures())
     first_slot = len(rl.slots) - 1 if alpha_first else 0
     with torch.no_grad():
@@ -183,7 +183,7 @@ def test_rl_controller_incumbent_term_pulls_the_widths_not_alpha():
     assert pulled.incumbent[1] == space.encode(first)
     code = space.encode(first)
     with torch.no_grad():
-        p_plain, p_pulled = (float(rl._run(code, True)[1].exp()) for rl in (plain, pulled))
+        p_plain, p_pulled = (float(rl.log_probability(code, True).exp()) for rl in (plain, pulled))
     assert p_pulled > 1.5 * p_plain, (p_plain, p_pulled)
 
 

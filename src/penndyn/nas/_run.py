@@ -314,9 +314,8 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
     run = _SearchRun(out, constraint, reward, method, trials, progress,
                      _restored_searcher(out, method, space, seed))
     # every child of a search is validated on the same split (the search's seed); its
-    # initial weights come from seed + trial. With a split per trial, the search would
-    # reward the luck of the split: before this, the three searches of fig8 all found
-    # their best at trial 16, whose split was an easy one.
+    # initial weights come from seed + trial: a split per trial would reward the luck of
+    # the split (docs/nas.md)
     child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
                   {**asdict(budget), "split_seed": seed}, seed)
     if ray_address is not None:

@@ -222,6 +222,17 @@ class RLController(nn.Module):
             indices[slot] = a
         return indices, logp, entropy
 
+    def log_probability(self, decisions: list[int], widths_only: bool = False
+                        ) -> torch.Tensor:
+        """log p of the decision indices ``decisions`` (``SearchSpace.encode``) under the
+        policy; ``widths_only``: of the width decisions alone, given alpha."""
+        return self._run(list(decisions), widths_only)[1]
+
+    def sample_indices(self) -> list[int]:
+        """The decision indices of one sample of the policy (among untried ones)."""
+        with torch.no_grad():
+            return self._run()[0]
+
     def settings(self) -> dict:
         """What defines the controller's behaviour (a resumed search must match it)."""
         return {"name": self.name, "version": SEARCHER_VERSION, **self.hyper}

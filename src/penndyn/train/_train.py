@@ -55,8 +55,7 @@ class TrainConfig:
     the static samples kept beside the torque loss: motion data alone cannot tell a
     constant offset between g and f, the static samples pin it, and the dynamic data
     remove the error g keeps from a limited set of static poses. 0 is the paper's two
-    steps exactly. On robot-friction (Fig. 5) the third step took the g error from 0.024
-    to 0.004 N m and the torque error from 8 to 1.7 times PENN's.
+    steps exactly (what the third step measured: docs/models.md).
     """
 
     epochs: int = 300
