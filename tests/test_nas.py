@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -551,7 +552,12 @@ def test_best_follows_the_journal_after_a_kill_in_its_swap(search_data, tmp_path
     with pytest.raises(Killed):
         search(search_data, tmp_path / "cut", **kw)
     monkeypatch.setattr(_folders, "swap_in", real_swap)
+    mine = tmp_path / "cut" / ".best.old-mine"  # a name like swap_in's, not penndyn's
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
     resumed = search(search_data, tmp_path / "cut", resume=True, **kw)
+    assert (mine / "notes.txt").read_text() == "mine"
+    shutil.rmtree(mine)
     assert resumed.best["trial"] == reference.best["trial"]
     child = json.loads((tmp_path / "cut" / "best" / "child.json").read_text())
     assert child["seed"] == 3 + reference.best["trial"]  # best/ is the journal's best

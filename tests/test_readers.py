@@ -37,6 +37,13 @@ def _one_line(exc: PenndynError) -> None:
     assert "\n" not in str(exc).strip()
 
 
+def _refused(call, *args, **kwargs) -> None:
+    """``call`` must raise a one-line PenndynError."""
+    with pytest.raises(PenndynError) as info:
+        call(*args, **kwargs)
+    _one_line(info.value)
+
+
 @FAST
 @given(st.lists(st.binary(max_size=40) | JSON.map(lambda v: json.dumps(v).encode()),
                 max_size=8),
@@ -67,9 +74,7 @@ def test_a_model_configuration_is_built_or_refused_in_one_line(d):
 @FAST
 @given(st.binary(max_size=300))
 def test_any_bytes_as_a_data_set_are_refused_in_one_line(data):
-    with pytest.raises(PenndynError) as info:
-        Dataset.load(_file(data, ".npz"))
-    _one_line(info.value)
+    _refused(Dataset.load, _file(data, ".npz"))
 
 
 @FAST
@@ -97,6 +102,4 @@ def test_any_csv_is_read_or_refused_in_one_line(data):
 @FAST
 @given(st.binary(max_size=200))
 def test_any_bytes_as_a_checkpoint_are_refused_in_one_line(data):
-    with pytest.raises(PenndynError) as info:
-        _folder.read_checkpoint(_file(data, ".safetensors"))
-    _one_line(info.value)
+    _refused(_folder.read_checkpoint, _file(data, ".safetensors"))

@@ -231,8 +231,7 @@ def _install_best(out: Path, children: Path, trial_id: int) -> bool:
     tmp = out / BEST_STAGING
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
-    (tmp / _folders.MANIFEST).unlink(missing_ok=True)
-    _folders.write_manifest(tmp, "model", {"search_trial": trial_id})
+    _folders.write_manifest(tmp, "model", {"search_trial": trial_id})  # replaces the child's
     _folders.swap_in(tmp, out / BEST)
     return True
 
@@ -253,8 +252,11 @@ def _restore_best(out: Path, children: Path, best: dict | None) -> None:
             os.replace(tmp, out / BEST)  # the copy was whole: the cut came between renames
         else:
             shutil.rmtree(tmp)
-    for old in out.glob(f".{BEST}.old-*"):  # swap_in's own names: the replaced best/
-        shutil.rmtree(old, ignore_errors=True)
+    for old in out.glob(f".{BEST}.old-*"):  # swap_in's names: the empty folder it made
+        # or the best/ it replaced (a model of penndyn's); anything else is left alone
+        manifest = _folders.read_manifest(old) if old.is_dir() else None
+        if old.is_dir() and (not any(old.iterdir()) or (manifest or {}).get("kind") == "model"):
+            shutil.rmtree(old)
     if best is not None and best.get("status") == "ok" \
             and _best_trial(out / BEST) != best["trial"]:
         _install_best(out, children, best["trial"])
@@ -311,8 +313,9 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
                 "trials": trials, "searcher": make_searcher(method, space, seed).settings(),
                 "child_split_seed": seed}
     _open_folder(out, settings, resume)
-    run = _SearchRun(out, constraint, reward, method, trials, progress,
-                     _restored_searcher(out, method, space, seed))
+    searcher, records, restored = _restored_searcher(out, method, space, seed)
+    run = _SearchRun(out, constraint, reward, method, trials, progress, searcher, records,
+                     replay=not restored)
     # every child of a search is validated on the same split (the search's seed); its
     # initial weights come from seed + trial: a split per trial would reward the luck of
     # the split (docs/nas.md)
@@ -372,10 +375,12 @@ class _SearchRun:
     """
 
     def __init__(self, out: Path, constraint: Constraint, reward: Reward, method: str,
-                 trials: int, progress, restored: tuple[Searcher, list[dict], bool]):
+                 trials: int, progress, searcher: Searcher, records: list[dict],
+                 replay: bool):
+        """``records``: the journal so far; ``replay``: feed them to ``searcher`` (whose
+        saved state could not be restored)."""
         self.out, self.constraint, self.reward, self.method = out, constraint, reward, method
-        self.trials, self.progress = trials, progress
-        self.searcher, records, replay = restored[0], restored[1], not restored[2]
+        self.trials, self.progress, self.searcher = trials, progress, searcher
         self.result = SearchResult(folder=out)
         self.journal = out / JOURNAL
         self.children = out / "children"

@@ -98,9 +98,8 @@ def random_trajectories(
     """
     if kind not in ("sinusoid", "via", "mixed"):
         raise SimulationError(f"unknown trajectory kind {kind!r}; use sinusoid, via or mixed")
-    if count < 1:
-        raise SimulationError(f"need at least one trajectory, got {count}")
-    number("count", count, low=1, integer=True)
+    if not (isinstance(count, int | np.integer) and count >= 1):
+        raise SimulationError(f"need at least one trajectory, got {count!r}")
     number("seconds", seconds, low=0, low_open=True, high=MAX_SECONDS)
     number("hold", hold, low=0, high=MAX_SECONDS)
     number("move", move, low=0, low_open=True, high=MAX_SECONDS)
