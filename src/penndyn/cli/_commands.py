@@ -12,7 +12,9 @@ import numpy as np
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
 from penndyn.cli._args import Parser, count, positive, real
-from penndyn.data import Dataset, read_csv
+from penndyn.data import Dataset, Preprocessing, parse_scale, preprocess, read_bag, read_csv
+from penndyn.data._bag import STAMPS
+from penndyn.data._prep import DEFAULT_CUTOFF_FRACTION, DEFAULT_GAP_STEPS, DERIVATIVES
 from penndyn.errors import DataError
 
 
@@ -55,20 +57,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", type=Path)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(handler=cmd_data_info)
-    p = dsub.add_parser("import", help="import a CSV log of a real robot")
-    p.add_argument("file", type=Path)
-    p.add_argument("--robot-dof", type=count(1, 64), required=True, help="number of joints")
-    p.add_argument("--robot", help="check the DoF against this robot")
-    p.add_argument(
+    p = dsub.add_parser(
+        "import", help="import a log of a real robot: a ROS bag (ROS 1, ROS 2 sqlite3 or "
+        "MCAP) or a CSV file")
+    p.add_argument("file", type=Path, help="a .bag, a ROS 2 bag folder, .mcap, .db3 or .csv")
+    p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
+    bag = p.add_argument_group("bags")
+    bag.add_argument("--topic", default="/joint_states",
+                     help="the sensor_msgs/JointState topic (default /joint_states)")
+    bag.add_argument("--joints", help="joint names in the model's order, comma-separated "
+                     "(default: the URDF's actuated joints)")
+    bag.add_argument("--urdf", help="a URDF or robot name: the joints' names and order")
+    bag.add_argument("--stamps", choices=STAMPS, default="header",
+                     help="time from the message header or from the bag's record time")
+    bag.add_argument("--torque-topic", help="torques from this topic instead of the "
+                     "messages' effort: a JointState or a Float64MultiArray in --joints order")
+    bag.add_argument("--torque-scale", metavar="FACTOR",
+                     help="factor (or one per joint) from the torque topic's values to N m")
+    bag.add_argument("--max-gap", type=positive(1e6), metavar="S",
+                     help="a longer step splits the log into trajectories (default "
+                     f"{DEFAULT_GAP_STEPS:g} median steps)")
+    bag.add_argument("--scale", action="append", default=[], metavar="SIGNAL=UNIT",
+                     help="q=deg, qd=deg, tau=0.12 or tau=k1,k2,...: to rad, rad/s, N m")
+    bag.add_argument("--cutoff", action="append", default=[], metavar="SIGNAL=HZ",
+                     help="low-pass cut-off per signal (q, qd, tau), or 'none'; default "
+                     f"{DEFAULT_CUTOFF_FRACTION:g} x rate for each")
+    bag.add_argument("--no-filter", action="store_true", help="filter no signal")
+    bag.add_argument("--derive", choices=("auto", "always"), default="auto",
+                     help="qd from q only when not logged (auto) or always")
+    bag.add_argument("--derivative", choices=DERIVATIVES, default="savgol",
+                     help="Savitzky-Golay, or central differences of the filtered q")
+    csv_args = p.add_argument_group("CSV files")
+    csv_args.add_argument("--robot-dof", type=count(1, 64), help="number of joints (CSV)")
+    csv_args.add_argument("--robot", help="check the DoF against this robot (CSV)")
+    csv_args.add_argument(
         "--map", action="append", default=[], metavar="FIELD=PATTERN",
         help="column pattern per field, {i} is the joint number, e.g. q=pos_{i}, t=time",
     )
-    p.add_argument("--index-base", type=count(0), default=1, help="number of the first joint")
+    csv_args.add_argument("--index-base", type=count(0), default=1,
+                          help="number of the first joint")
     p.add_argument("--rate", type=positive(1e6),
-                   help="sample rate (Hz) when there is no time column")
+                   help="bags: the grid's rate in Hz (default the log's); CSV: the rate when "
+                   "there is no time column")
     p.add_argument("--savgol-window", type=count(3), default=15)
     p.add_argument("--savgol-order", type=count(0), default=3)
-    p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     p.set_defaults(handler=cmd_data_import)
     _learn.add_parsers(sub)
     _embedded.add_parsers(sub)
@@ -193,6 +225,22 @@ def cmd_data_info(args: argparse.Namespace) -> int:
 
 
 def cmd_data_import(args: argparse.Namespace) -> int:
+    if args.file.suffix.lower() == ".csv":
+        data = _import_csv(args)
+    else:
+        data = _import_bag(args)
+    data.save(args.out)
+    _print_summary(data.summary(), args.out)
+    counts = data.metadata.get("import", {}).get("counts")
+    if counts:
+        print("  messages: " + ", ".join(f"{k.replace('_', ' ')} {v}"
+                                          for k, v in counts.items()))
+    return 0
+
+
+def _import_csv(args: argparse.Namespace) -> Dataset:
+    if args.robot_dof is None:
+        raise DataError("a CSV log needs --robot-dof (the number of joints)")
     columns = {}
     for item in args.map:
         key, sep, pattern = item.partition("=")
@@ -208,13 +256,66 @@ def cmd_data_import(args: argparse.Namespace) -> int:
                 f"with {robot.dof} joints"
             )
         meta["robot"] = robot.name
-    data = read_csv(
+    return read_csv(
         args.file, args.robot_dof, columns, args.index_base, args.rate, args.savgol_window,
         args.savgol_order, metadata=meta,
     )
-    data.save(args.out)
-    _print_summary(data.summary(), args.out)
-    return 0
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise DataError(f"{flag} takes SIGNAL=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _import_bag(args: argparse.Namespace) -> Dataset:
+    meta: dict[str, Any] = {}
+    if args.joints:
+        joints = [j.strip() for j in args.joints.split(",") if j.strip()]
+        if args.urdf:
+            robot = robots.load(args.urdf)
+            if robot.dof != len(joints):
+                raise DataError(f"--joints names {len(joints)} joints; {robot.name} has "
+                                f"{robot.dof}")
+            meta["robot"] = robot.name
+    elif args.urdf:
+        robot = robots.load(args.urdf)
+        joints = robot.joint_names
+        meta["robot"] = robot.name
+    else:
+        raise DataError("name the joints (--joints j1,j2,...) or give the URDF (--urdf)")
+    log = read_bag(args.file, args.topic, joints, args.stamps, args.torque_topic)
+    scale: dict[str, Any] = _pairs(args.scale, "--scale")
+    if args.torque_scale is not None:
+        if args.torque_topic is None:
+            raise DataError("--torque-scale applies to --torque-topic; use --scale tau=... "
+                            "for the messages' effort")
+        scale["tau"] = args.torque_scale
+    scale = {k: parse_scale(v, len(joints)) if k in ("q", "qd", "tau") else v
+             for k, v in scale.items()}
+    cutoff: dict[str, float | None] | str = "auto"
+    if args.no_filter:
+        cutoff = {}
+    elif args.cutoff:  # the signals not named keep the default
+        cutoff = {"q": "auto", "qd": "auto", "tau": "auto"}
+        for name, value in _pairs(args.cutoff, "--cutoff").items():
+            cutoff[name] = None if value == "none" else _hz(value, name)
+    prep = Preprocessing(rate=args.rate, max_gap=args.max_gap, cutoff=cutoff,
+                         derive=args.derive, derivative=args.derivative,
+                         savgol_window=args.savgol_window, savgol_order=args.savgol_order,
+                         scale=scale)
+    return preprocess(log, prep, metadata=meta)
+
+
+def _hz(text: str, name: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise DataError(f"--cutoff {name}={text!r}: give Hz or 'none'") from None
 
 
 # -- printing ---------------------------------------------------------------------------

@@ -4,11 +4,15 @@
 >>> data = Dataset.load("robot.npz")           # doctest: +SKIP
 >>> train, val, test = data.split(seed=0)      # by trajectory    # doctest: +SKIP
 >>> rest = data.static(speed_tol=1e-3)         # samples at rest  # doctest: +SKIP
+>>> log = read_bag("run.mcap", "/joint_states", ["j1", "j2"])     # doctest: +SKIP
+>>> data = preprocess(log, Preprocessing(rate=100.0))              # doctest: +SKIP
 """
 
+from penndyn.data._bag import JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
 from penndyn.data._plot import plot_dataset
+from penndyn.data._prep import Preprocessing, parse_scale, preprocess
 
 __all__ = [
     "DEFAULT_COLUMNS",
@@ -17,6 +21,12 @@ __all__ = [
     "SIGNALS",
     "UNITS",
     "Dataset",
+    "JointLog",
+    "Preprocessing",
+    "bag_storage",
+    "parse_scale",
+    "preprocess",
+    "read_bag",
     "plot_dataset",
     "read_csv",
     "write_csv",

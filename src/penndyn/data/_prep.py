@@ -1,0 +1,254 @@
+"""From a raw joint log to a data set: units, a uniform grid, zero-phase filtering, qd
+and qdd.
+
+``preprocess(log, Preprocessing(...))`` runs, in this order:
+
+1. **units**: ``scale`` multiplies q, qd or tau (``deg`` for degrees, a number or one
+   number per joint: current x torque constant x gear ratio for tau, say);
+2. **grid**: the log is cut where a step exceeds ``max_gap`` (each piece becomes a
+   trajectory) and each piece is sampled at ``rate`` Hz from its first stamp by cubic
+   splines through the logged values (exact at the logged stamps);
+3. **filter**: a Butterworth low-pass of order ``FILTER_ORDER`` run forwards and
+   backwards (``scipy.signal.sosfiltfilt``: zero phase, so torque and motion stay
+   aligned), with a cut-off per signal in Hz;
+4. **derivatives**: qd (when not logged, or when ``derive="always"``) and qdd from q by
+   Savitzky-Golay (``derivative="savgol"``) or by central differences of the filtered q
+   (``"gradient"``).
+
+Every choice and every count lands in the data set's ``metadata["import"]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.signal import butter, savgol_filter, sosfiltfilt
+
+from penndyn.data._bag import JointLog
+from penndyn.data._dataset import Dataset
+from penndyn.errors import DataError
+
+FILTER_ORDER = 4
+#: The default cut-off of every signal, as a fraction of the rate (10 Hz at 100 Hz).
+DEFAULT_CUTOFF_FRACTION = 0.1
+#: The default largest step inside one trajectory, in median steps of the log.
+DEFAULT_GAP_STEPS = 5.0
+SCALED = ("q", "qd", "tau")
+FILTERED = ("q", "qd", "tau")
+UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
+DERIVATIVES = ("savgol", "gradient")
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """How ``preprocess`` turns a log into a data set (see the module docstring).
+
+    rate: Hz of the grid; None: the log's own (1 / median step, to 3 digits).
+    max_gap: s; None: ``DEFAULT_GAP_STEPS`` median steps.
+    cutoff: Hz per signal (q, qd, tau), None (or left out) for no filter on it, ``"auto"``
+        for ``DEFAULT_CUTOFF_FRACTION`` x rate; ``"auto"`` alone (the default) is that for
+        every signal, ``{}`` filters nothing.
+    derive: ``auto`` (qd from q only when not logged) or ``always``.
+    scale: per signal, ``deg``, ``rad``, a number, or one number per joint.
+    """
+
+    rate: float | None = None
+    max_gap: float | None = None
+    cutoff: Mapping[str, float | None] | str = "auto"
+    derive: str = "auto"
+    derivative: str = "savgol"
+    savgol_window: int = 15
+    savgol_order: int = 3
+    scale: Mapping[str, Any] = field(default_factory=dict)
+
+
+def parse_scale(value: str, dof: int) -> float | list[float]:
+    """``deg``/``rad``, a number or ``dof`` comma-separated numbers, checked."""
+    text = value.strip()
+    if text in UNITS:
+        return UNITS[text]
+    try:
+        numbers = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise DataError(f"unknown unit {value!r}: use {', '.join(UNITS)}, a factor or one "
+                        f"factor per joint ({dof}, comma-separated)") from None
+    if len(numbers) not in (1, dof):
+        raise DataError(f"a scale takes 1 or {dof} factors (one per joint), got {len(numbers)}")
+    if not all(math.isfinite(v) and v != 0 for v in numbers):
+        raise DataError(f"scale factors must be finite and non-zero, got {value!r}")
+    return numbers[0] if len(numbers) == 1 else numbers
+
+
+def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
+               metadata: Mapping[str, Any] | None = None) -> Dataset:
+    """The data set of ``log`` on a uniform grid, filtered, with qd and qdd."""
+    if prep.derive not in ("auto", "always"):
+        raise DataError(f"derive must be 'auto' or 'always', got {prep.derive!r}")
+    if prep.derivative not in DERIVATIVES:
+        raise DataError(f"derivative must be one of {', '.join(DERIVATIVES)}, got "
+                        f"{prep.derivative!r}")
+    if prep.savgol_window % 2 == 0 or prep.savgol_window <= prep.savgol_order:
+        raise DataError(f"the Savitzky-Golay window must be odd and > its order, got "
+                        f"{prep.savgol_window}, {prep.savgol_order}")
+    if log.tau is None:
+        raise DataError("the log has no torque (tau)")
+    n = log.dof
+    signals = {"q": log.q, "qd": log.qd, "tau": log.tau}
+    factors = {}
+    for name, value in prep.scale.items():
+        if name not in SCALED:
+            raise DataError(f"cannot scale {name!r}; scales apply to {', '.join(SCALED)}")
+        factor = value if not isinstance(value, str) else parse_scale(value, n)
+        factors[name] = np.broadcast_to(np.asarray(factor, np.float64), (n,)).tolist()
+        if signals[name] is not None:
+            signals[name] = signals[name] * np.asarray(factors[name])
+    t = np.asarray(log.t, np.float64)
+    if t.size < 2:
+        raise DataError(f"the log has {t.size} sample(s); it needs many more")
+    steps = np.diff(t)
+    if not np.all(steps > 0):
+        raise DataError("the log's time stamps must increase strictly")
+    median = float(np.median(steps))
+    rate = float(prep.rate) if prep.rate is not None else float(f"{1.0 / median:.3g}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise DataError(f"the rate must be a positive number of Hz, got {prep.rate}")
+    max_gap = DEFAULT_GAP_STEPS * median if prep.max_gap is None else float(prep.max_gap)
+    if not (max_gap > 1.0 / rate):
+        raise DataError(f"max_gap ({max_gap:g} s) must exceed the grid step 1/rate "
+                        f"({1.0 / rate:g} s)")
+    cutoff = _cutoffs(prep.cutoff, rate)
+    need = max(prep.savgol_window, _filter_length() if any(cutoff.values()) else 0, 4)
+    cuts = np.flatnonzero(steps > max_gap)
+    bounds = list(zip(np.r_[0, cuts + 1], np.r_[cuts + 1, t.size], strict=True))
+    pieces, dropped = [], 0
+    for start, stop in bounds:
+        grid = _grid(t[start], t[stop - 1], rate)
+        if grid.size < need:
+            dropped += 1
+            continue
+        pieces.append((start, stop, grid))
+    if not pieces:
+        longest = max(_grid(t[a], t[b - 1], rate).size for a, b in bounds)
+        raise DataError(f"no stretch of the log between gaps (> {max_gap:g} s) has the "
+                        f"{need} samples at {rate:g} Hz that the filter and the derivatives "
+                        f"need; the longest has {longest}")
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "q", "qd", "qdd", "tau", "id")}
+    for start, stop, grid in pieces:
+        local = t[start:stop]
+        values = {}
+        for name in ("q", "qd"):
+            if signals[name] is not None:
+                values[name] = _resample(local, signals[name][start:stop], grid)
+        if log.tau_t is None:
+            values["tau"] = _resample(local, signals["tau"][start:stop], grid)
+        else:  # the torque topic's stamps: only the part of the grid they cover
+            inside = (grid >= log.tau_t[0]) & (grid <= log.tau_t[-1])
+            if inside.sum() < need:
+                dropped += 1
+                continue
+            grid = grid[inside]
+            values = {k: v[inside] for k, v in values.items()}
+            values["tau"] = _resample(log.tau_t, signals["tau"], grid)
+        for name, hz in cutoff.items():
+            if hz is not None and name in values:
+                values[name] = _lowpass(values[name], hz, rate)
+        qd, qdd = _derivatives(values["q"], rate, prep)
+        if "qd" in values and prep.derive == "auto":
+            qd = values["qd"]
+        out["t"].append(grid)
+        out["q"].append(values["q"])
+        out["qd"].append(qd)
+        out["qdd"].append(qdd)
+        out["tau"].append(values["tau"])
+        out["id"].append(np.full(grid.size, len(out["id"]), np.int64))
+    if not out["t"]:
+        raise DataError("the torque topic does not overlap any stretch of the joint states "
+                        "long enough to use")
+    derived = ["qdd"] + (["qd"] if log.qd is None or prep.derive == "always" else [])
+    gaps = steps[cuts].tolist()
+    inner = steps[steps <= max_gap]
+    record = {
+        **{k: v for k, v in log.source.items()},
+        "joints": list(log.joints),
+        "counts": {**log.counts, "gaps": len(gaps), "trajectories": len(out["t"]),
+                   "dropped_short_stretches": dropped},
+        "raw": {"samples": int(t.size), "median_step_s": median,
+                "step_jitter_s": float(np.std(inner)) if inner.size else 0.0,
+                "longest_gap_s": max(gaps) if gaps else None},
+        "rate_hz": rate, "max_gap_s": max_gap, "interpolation": "cubic spline",
+        "scale": factors,
+        "filter": {"kind": "butterworth", "order": FILTER_ORDER, "zero_phase": True,
+                   "cutoff_hz": cutoff},
+        "derived": {name: ({"method": "savgol", "window": prep.savgol_window,
+                            "order": prep.savgol_order} if prep.derivative == "savgol"
+                           else {"method": "gradient of the filtered q"}) for name in derived},
+        "preprocessing": {k: (dict(v) if isinstance(v, Mapping) else v)
+                          for k, v in asdict(prep).items()},
+    }
+    meta = {**(metadata or {}), "rate_hz": rate, "joints": list(log.joints), "import": record}
+    return Dataset(t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
+                   qd=np.concatenate(out["qd"]), qdd=np.concatenate(out["qdd"]),
+                   tau_m=np.concatenate(out["tau"]), trajectory=np.concatenate(out["id"]),
+                   metadata=meta)
+
+
+def _cutoffs(spec, rate: float) -> dict[str, float | None]:
+    if spec == "auto":
+        return {name: DEFAULT_CUTOFF_FRACTION * rate for name in FILTERED}
+    if isinstance(spec, str) or not isinstance(spec, Mapping):
+        raise DataError(f"cutoff takes 'auto' or a mapping of signal to Hz, got {spec!r}")
+    out: dict[str, float | None] = {name: None for name in FILTERED}
+    for name, hz in spec.items():
+        if name not in FILTERED:
+            raise DataError(f"cannot filter {name!r}; the filter applies to "
+                            f"{', '.join(FILTERED)}")
+        if hz is None:
+            continue
+        hz = DEFAULT_CUTOFF_FRACTION * rate if hz == "auto" else float(hz)
+        if not (math.isfinite(hz) and hz > 0):
+            raise DataError(f"the cut-off of {name} must be a positive number of Hz, got {hz}")
+        if hz >= rate / 2:
+            raise DataError(f"the cut-off of {name} ({hz:g} Hz) is at or above the Nyquist "
+                            f"frequency ({rate / 2:g} Hz at {rate:g} Hz); lower it or raise "
+                            "the rate")
+        out[name] = hz
+    return out
+
+
+def _filter_length() -> int:
+    """Fewest samples ``sosfiltfilt`` takes with its default padding (3 x (2 sections
+    + 1)), plus one."""
+    sections = (FILTER_ORDER + 1) // 2
+    return 3 * (2 * sections + 1) + 1
+
+
+def _grid(start: float, stop: float, rate: float) -> np.ndarray:
+    count = int(math.floor((stop - start) * rate + 1e-6)) + 1
+    return start + np.arange(count) / rate
+
+
+def _resample(t: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Cubic spline through (t, values) at ``grid`` (inside [t0, t_end]); exact at t."""
+    if t.size < 4:
+        return np.stack([np.interp(grid, t, v) for v in values.T], axis=1)
+    return CubicSpline(t, values, axis=0)(np.clip(grid, t[0], t[-1]))
+
+
+def _lowpass(values: np.ndarray, hz: float, rate: float) -> np.ndarray:
+    sos = butter(FILTER_ORDER, hz, fs=rate, output="sos")
+    return sosfiltfilt(sos, values, axis=0)
+
+
+def _derivatives(q: np.ndarray, rate: float, prep: Preprocessing):
+    step = 1.0 / rate
+    if prep.derivative == "savgol":
+        return tuple(savgol_filter(q, prep.savgol_window, prep.savgol_order, deriv=d,
+                                   delta=step, axis=0) for d in (1, 2))
+    qd = np.gradient(q, step, axis=0)
+    return qd, np.gradient(qd, step, axis=0)
+

@@ -1,0 +1,275 @@
+"""ROS bags in: bags written with rosbags' own writers from a simulated arm, read back by
+name, put on a uniform grid, filtered; every bad input a one-line error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from penndyn import robots, sim, train
+from penndyn.cli import main
+from penndyn.data import Dataset, Preprocessing, preprocess, read_bag
+from penndyn.errors import DataError
+from penndyn.metrics import torque_error_percent
+from penndyn.models import ModelConfig, predict
+
+STORAGES = ("ros2-sqlite3", "ros2-mcap", "ros1")
+
+
+def write_bag(path: Path, storage: str, data: Dataset, names: list[str], *,
+              order=None, jitter=0.0, drop=(), duplicate=(), swap=(), effort=True,
+              velocity=True, torque_topic=None, extra_joint=None, t0=100.0, seed=0) -> Path:
+    """A bag of ``data``'s samples as JointState messages on /joint_states.
+
+    order: the joints' order in the messages (indices into names); jitter: uniform
+    +-jitter s on the header stamps; drop: sample indices left out (a gap); duplicate:
+    sample indices sent twice; swap: sample indices sent after their successor;
+    effort=False: empty effort (the torque then goes to ``torque_topic`` as a
+    Float64MultiArray when named)."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+    from rosbags.typesys import Stores, get_typestore
+
+    rng = np.random.default_rng(seed)
+    ros1 = storage == "ros1"
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    state_type = store.types["sensor_msgs/msg/JointState"]
+    header, stamp = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    array_type = store.types["std_msgs/msg/Float64MultiArray"]
+    layout = store.types["std_msgs/msg/MultiArrayLayout"]
+    serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
+    order = list(range(len(names))) if order is None else list(order)
+    sequence = [i for i in range(len(data)) if i not in set(drop)]
+    for i in swap:
+        k = sequence.index(i)
+        sequence[k], sequence[k + 1] = sequence[k + 1], sequence[k]
+    for i in duplicate:
+        sequence.insert(sequence.index(i), i)
+    times = t0 + data.t + np.where(jitter > 0, rng.uniform(-jitter, jitter, len(data)), 0.0)
+    if ros1:
+        writer = Writer1(path)
+    else:
+        writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP
+                         if storage == "ros2-mcap" else StoragePlugin.SQLITE3)
+    with writer:
+        joints = writer.add_connection("/joint_states", state_type.__msgtype__, typestore=store)
+        other = writer.add_connection("/tf_static", array_type.__msgtype__, typestore=store)
+        torque = (writer.add_connection(torque_topic, array_type.__msgtype__, typestore=store)
+                  if torque_topic else None)
+        step = float(np.median(np.diff(data.t)))
+        for k, i in enumerate(sequence):  # the bag records in arrival order
+            ns = round(times[i] * 1e9)
+            head = (header(seq=i, stamp=stamp(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="")
+                    if ros1 else
+                    header(stamp=stamp(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=""))
+            msg_names = [names[j] for j in order] + ([extra_joint] if extra_joint else [])
+            pad = [0.0] if extra_joint else []
+            msg = state_type(
+                header=head, name=msg_names,
+                position=np.array([data.q[i, j] for j in order] + pad),
+                velocity=np.array([data.qd[i, j] for j in order] + pad if velocity else [],
+                                  np.float64),
+                effort=np.array([data.tau_m[i, j] for j in order] + pad if effort else [],
+                                np.float64))
+            bag_ns = round((t0 + data.t[0] + k * step) * 1e9) + 500_000
+            writer.write(joints, bag_ns, serialize(msg, state_type.__msgtype__))
+            if torque is not None:
+                arr = array_type(layout=layout(dim=[], data_offset=0), data=data.tau_m[i].copy())
+                writer.write(torque, bag_ns, serialize(arr, array_type.__msgtype__))
+        empty = array_type(layout=layout(dim=[], data_offset=0), data=np.zeros(1))
+        writer.write(other, round(t0 * 1e9), serialize(empty, array_type.__msgtype__))
+    return path
+
+
+def bag_path(tmp_path: Path, storage: str, name: str = "log") -> Path:
+    return tmp_path / (f"{name}.bag" if storage == "ros1" else name)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return robots.load("robot-a")
+
+
+@pytest.fixture(scope="module")
+def log_data(arm):
+    """One trajectory of 6 s at 100 Hz."""
+    refs = sim.random_trajectories(arm, 1, 6.0, "mixed", seed=4)
+    return sim.simulate(arm, refs, 6.0, rate=100.0, seed=4)
+
+
+NO_FILTER = Preprocessing(cutoff={})
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_bag_gives_back_the_trajectory_by_name(storage, arm, log_data, tmp_path):
+    """Shuffled joint order, duplicates, swapped messages, a foreign joint: q, qd, tau come
+    back exactly at the logged stamps (grid = stamps), matched by name."""
+    names = arm.joint_names
+    path = write_bag(bag_path(tmp_path, storage), storage, log_data, names, order=[2, 0, 1],
+                     duplicate=[10, 200], swap=[50, 300], extra_joint="gripper")
+    log = read_bag(path, "/joint_states", names)
+    assert log.counts["duplicates"] == 2 and log.counts["out_of_order"] == 2
+    assert log.counts["used"] == len(log_data)
+    data = preprocess(log, Preprocessing(rate=100.0, cutoff={}, derive="auto"))
+    assert len(data) == len(log_data) and data.trajectory_ids.size == 1
+    np.testing.assert_allclose(data.q, log_data.q, atol=1e-9)
+    np.testing.assert_allclose(data.qd, log_data.qd, atol=1e-9)
+    np.testing.assert_allclose(data.tau_m, log_data.tau_m, atol=1e-9)
+    np.testing.assert_allclose(data.t, log_data.t, atol=1e-9)
+    inner = slice(20, -20)  # qdd by Savitzky-Golay from q: close to the simulator's
+    err = np.sqrt(np.mean((data.qdd[inner] - log_data.qdd[inner]) ** 2))
+    assert err < 0.05 * np.sqrt(np.mean(log_data.qdd[inner] ** 2))
+    meta = data.metadata["import"]
+    assert meta["joints"] == names and meta["storage"] == storage
+    assert data.metadata["rate_hz"] == 100.0
+
+
+def test_jitter_and_a_gap_are_resampled_and_split(arm, log_data, tmp_path):
+    """Stamps jittered by +-2 ms and a 0.3 s gap: two trajectories on the 100 Hz grid,
+    q within the cubic interpolation error of the simulated trajectory."""
+    names = arm.joint_names
+    path = write_bag(tmp_path / "j", "ros2-mcap", log_data, names, jitter=0.002,
+                     drop=range(300, 330), seed=1)
+    log = read_bag(path, "/joint_states", names)
+    data = preprocess(log, Preprocessing(rate=100.0, cutoff={}))
+    assert data.trajectory_ids.size == 2
+    assert data.metadata["import"]["counts"]["gaps"] == 1
+    # compare with the truth at the grid's times: the simulated q between its samples
+    t_abs = data.t + log.source["t0_s"] - 100.0  # back onto the simulation's clock
+    truth = np.stack([np.interp(t_abs, log_data.t, log_data.q[:, j]) for j in range(3)], 1)
+    # the stamps lie by up to 2 ms, so q is off by about qd x jitter (the spline through
+    # points at slightly wrong times can overshoot that: twice it is the bound)
+    bound = 2 * 0.002 * np.max(np.abs(log_data.qd), axis=0) + 1e-3
+    assert np.all(np.abs(data.q - truth) <= bound)
+    assert 1e-4 < data.metadata["import"]["raw"]["step_jitter_s"] < 2e-3
+
+
+def test_torque_from_its_own_topic_and_empty_effort(arm, log_data, tmp_path):
+    names = arm.joint_names
+    path = write_bag(tmp_path / "t", "ros2-sqlite3", log_data, names, effort=False,
+                     torque_topic="/motor_current")
+    with pytest.raises(DataError, match="no effort.*--torque-topic"):
+        read_bag(path, "/joint_states", names)
+    with pytest.raises(DataError, match="no header stamps: use --stamps bag"):
+        read_bag(path, "/joint_states", names, torque_topic="/motor_current")
+    log = read_bag(path, "/joint_states", names, stamps="bag", torque_topic="/motor_current")
+    data = preprocess(log, Preprocessing(rate=100.0, cutoff={},
+                                         scale={"tau": "2.0"}))
+    np.testing.assert_allclose(data.tau_m, 2.0 * log_data.tau_m, atol=1e-9)
+    assert data.metadata["import"]["scale"]["tau"] == [2.0, 2.0, 2.0]
+
+
+def test_filter_is_zero_phase_and_removes_noise(arm, log_data):
+    """A 10 Hz Butterworth run forwards and backwards: the noise on tau drops, the
+    signal keeps its phase (no lag against the clean torque)."""
+    from penndyn.data import JointLog
+
+    rng = np.random.default_rng(0)
+    noisy = log_data.tau_m + 0.02 * rng.standard_normal(log_data.tau_m.shape)
+    log = JointLog(tuple(arm.joint_names), log_data.t, log_data.q, log_data.qd, noisy)
+    raw = preprocess(log, Preprocessing(cutoff={}))
+    filtered = preprocess(log, Preprocessing(cutoff={"tau": 10.0}))
+    inner = slice(30, -30)
+    err = lambda d: np.sqrt(np.mean((d.tau_m[inner] - log_data.tau_m[inner]) ** 2))  # noqa: E731
+    assert err(filtered) < 0.5 * err(raw)
+    lags = range(-5, 6)
+    x = filtered.tau_m[inner, 1] - filtered.tau_m[inner, 1].mean()
+    y = log_data.tau_m[inner, 1] - log_data.tau_m[inner, 1].mean()
+    best = max(lags, key=lambda k: float(np.dot(np.roll(x, k), y)))
+    assert best == 0
+    assert filtered.metadata["import"]["filter"]["cutoff_hz"]["tau"] == 10.0
+
+
+def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
+    """PENN trained from ROS 2 bags (shuffled joints, no filter) and from the simulator's
+    npz, same budget: the same held-out torque error within 20 %. (PENN, not TS-PENN: on
+    a test's budget of data TS-PENN's step 1 has too few static poses to be stable.)"""
+    refs = sim.random_trajectories(arm, 4, 6.0, "mixed", seed=7)
+    data = sim.simulate(arm, refs, 6.0, rate=100.0, seed=7)
+    held = sim.simulate(arm, sim.random_trajectories(arm, 1, 6.0, "mixed", seed=70), 6.0,
+                        rate=100.0, seed=70)
+    parts = []
+    for tid in data.trajectory_ids:  # one bag per trajectory, imported, then joined
+        one = data.select(data.trajectory == tid)
+        path = write_bag(tmp_path / f"b{tid}", "ros2-mcap", one, arm.joint_names,
+                         order=[1, 2, 0])
+        parts.append(preprocess(read_bag(path, "/joint_states", arm.joint_names),
+                                NO_FILTER))
+    from_bag = Dataset(t=np.concatenate([p.t for p in parts]),
+                       q=np.concatenate([p.q for p in parts]),
+                       qd=np.concatenate([p.qd for p in parts]),
+                       qdd=np.concatenate([p.qdd for p in parts]),
+                       tau_m=np.concatenate([p.tau_m for p in parts]),
+                       trajectory=np.concatenate([np.full(len(p), i) for i, p in
+                                                  enumerate(parts)]))
+    config = train.TrainConfig(epochs=150, patience=150, batch_size=64)
+    errors = []
+    for d in (data, from_bag):
+        model = train.train(d, ModelConfig("penn", 3, hidden=(64, 64)), config).model
+        pred = predict(model, held.q, held.qd, held.qdd)["total"]
+        errors.append(torque_error_percent(pred, held.tau_m))
+    assert errors[0] < 20  # a model that learned something, so the comparison means one
+    assert errors[1] <= 1.2 * errors[0] + 0.2, errors
+
+
+BAD = [
+    (["--topic", "/nope"], "no topic '/nope'; the bag has: /joint_states"),
+    (["--topic", "/tf_static"], "no joint states"),
+    (["--joints", "joint1,elbow,joint3"], "names joint(s) elbow"),
+    (["--cutoff", "q=60"], "Nyquist"),
+    (["--scale", "q=furlong"], "unknown unit 'furlong'"),
+    (["--rate", "1", "--max-gap", "10"], "samples at 1 Hz"),
+]
+
+
+@pytest.mark.parametrize(("extra", "message"), BAD)
+def test_bad_bag_input_is_one_line_and_writes_nothing(extra, message, arm, log_data,
+                                                      tmp_path, capsys):
+    path = write_bag(tmp_path / "bag", "ros2-mcap", log_data, arm.joint_names)
+    out = tmp_path / "d.npz"
+    args = ["data", "import", str(path), "--topic", "/joint_states", "--joints",
+            ",".join(arm.joint_names), "--out", str(out)]
+    for i in range(0, len(extra), 2):
+        if extra[i] in args:
+            args[args.index(extra[i]) + 1] = extra[i + 1]
+        else:
+            args += extra[i:i + 2]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "unknown"])
+def test_damaged_or_unknown_bags_are_one_line(damage, arm, log_data, tmp_path, capsys):
+    if damage == "truncated":
+        path = write_bag(tmp_path / "x.bag", "ros1", log_data, arm.joint_names)
+        path.write_bytes(path.read_bytes()[: 400])
+    else:
+        path = tmp_path / "x.rec"
+        path.write_bytes(b"not a bag")
+    out = tmp_path / "d.npz"
+    assert main(["data", "import", str(path), "--topic", "/joint_states", "--joints",
+                 ",".join(arm.joint_names), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ("damaged" in err or "known storage" in err
+                                    or "cannot read" in err), err
+    assert not out.exists()
+
+
+def test_cli_imports_a_bag_with_the_urdf_order(arm, log_data, tmp_path, capsys):
+    """Without --joints the URDF's (here the preset's) joint names, in its order."""
+    path = write_bag(tmp_path / "bag", "ros2-sqlite3", log_data, arm.joint_names,
+                     order=[2, 1, 0], jitter=0.001)
+    out = tmp_path / "d.npz"
+    assert main(["data", "import", str(path), "--topic", "/joint_states", "--urdf", "robot-a",
+                 "--rate", "100", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "600 samples" in printed or "599 samples" in printed
+    data = Dataset.load(out)
+    assert data.metadata["import"]["joints"] == arm.joint_names
+    assert data.metadata["robot"] == "robot-a"
+    assert np.max(np.abs(data.q - log_data.q[: len(data)])) < 0.02
