@@ -273,3 +273,57 @@ def test_cli_imports_a_bag_with_the_urdf_order(arm, log_data, tmp_path, capsys):
     assert data.metadata["import"]["joints"] == arm.joint_names
     assert data.metadata["robot"] == "robot-a"
     assert np.max(np.abs(data.q - log_data.q[: len(data)])) < 0.02
+    import json
+
+    model = tmp_path / "model"  # the model folder says how its data were made
+    assert main(["train", str(out), "--model", "penn", "--epochs", "1", "--out",
+                 str(model)]) == 0
+    config = json.loads((model / "config.json").read_text())
+    assert config["data"]["import"]["joints"] == arm.joint_names
+    assert config["data"]["import"]["filter"]["cutoff_hz"]["tau"] == 10.0
+
+
+def test_info_diagnoses_what_training_will_meet(arm, tmp_path, capsys):
+    """A log without holds and with noisy qdd: the warnings name the static thresholds
+    that would give TS-PENN enough poses and the noisy joints; the PNG is written."""
+    refs = sim.random_trajectories(arm, 3, 5.0, "sinusoid", seed=2)
+    noisy = sim.simulate(arm, refs, 5.0, rate=100.0, seed=2,
+                         noise=sim.Noise(qdd=2.0))
+    path = noisy.save(tmp_path / "n.npz")
+    png = tmp_path / "n.png"
+    assert main(["data", "info", str(path), "--robot", "robot-a", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "static samples" in out and "TS-PENN needs about 143" in out
+    assert "is noisy (estimated noise > 20 %" in out
+    assert png.stat().st_size > 10_000
+    from penndyn.data import diagnose, qdd_noise
+
+    report = diagnose(noisy, arm.lower_limits, arm.upper_limits)
+    clean = sim.simulate(arm, refs, 5.0, rate=100.0, seed=2)
+    noise = qdd_noise(noisy)
+    rms = np.sqrt(np.mean(noisy.qdd**2, axis=0))
+    assert np.all((0.8 < noise * rms / 2.0) & (noise * rms / 2.0 < 1.2))  # the 2.0 added
+    assert np.all(qdd_noise(clean) < 0.05)
+    assert report["joints"][0]["lower"] == arm.lower_limits[0]
+    assert 0 < report["joints"][0]["coverage"] <= 1
+
+
+def test_noise_study_quick(tmp_path, capsys):
+    """The study's quick mode: every level and filter fitted, scored against the ground
+    truth, journaled; a rerun refits nothing and gives the same table."""
+    out = tmp_path / "noise"
+    assert main(["reproduce", "noise", "--quick", "--out", str(out)]) == 0
+    first = capsys.readouterr().out
+    assert "quick mode" in first and "| 0.0001 | 0.002 | default |" in first
+    import json
+
+    payload = json.loads((out / "noise.json").read_text())
+    assert len(payload["rows"]) == 4
+    for row in payload["rows"]:
+        assert set(row["models"]) == {"PENN", "TS-PENN"}
+        assert all(m["mae"]["g"] > 0 for m in row["models"].values())
+    assert (out / "noise.png").stat().st_size > 10_000
+    lines = (out / "noise.jsonl").read_text().count("\n")
+    assert main(["reproduce", "noise", "--quick", "--out", str(out)]) == 0
+    assert capsys.readouterr().out == first  # resumed from the journal: nothing refitted
+    assert (out / "noise.jsonl").read_text().count("\n") == lines

@@ -12,10 +12,19 @@ import numpy as np
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
 from penndyn.cli._args import Parser, count, positive, real
-from penndyn.data import Dataset, Preprocessing, parse_scale, preprocess, read_bag, read_csv
+from penndyn.data import (
+    Dataset,
+    Preprocessing,
+    diagnose,
+    parse_scale,
+    plot_diagnosis,
+    preprocess,
+    read_bag,
+    read_csv,
+)
 from penndyn.data._bag import STAMPS
 from penndyn.data._prep import DEFAULT_CUTOFF_FRACTION, DEFAULT_GAP_STEPS, DERIVATIVES
-from penndyn.errors import DataError
+from penndyn.errors import DataError, PenndynError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,9 +62,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     data = sub.add_parser("data", help="inspect and import data sets")
     dsub = data.add_subparsers(title="data commands", metavar="COMMAND")
-    p = dsub.add_parser("info", help="summarise a data set (.npz)")
+    p = dsub.add_parser("info", help="summarise a data set (.npz) and say what training "
+                        "will make of it")
     p.add_argument("file", type=Path)
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--robot", help="preset, real arm or URDF: compare the range covered with "
+                   "its joint limits (default: the data set's robot, if known)")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="write the diagnostics as a PNG")
+    p.add_argument("--speed-tol", type=real(0), default=1e-3,
+                   help="static threshold on |qd| (rad/s)")
+    p.add_argument("--accel-tol", type=real(0), default=1e-2,
+                   help="static threshold on |qdd| (rad/s^2)")
+    p.add_argument("--min-static", type=count(1), default=100,
+                   help="static samples TS-PENN needs in its training split")
     p.set_defaults(handler=cmd_data_info)
     p = dsub.add_parser(
         "import", help="import a log of a real robot: a ROS bag (ROS 1, ROS 2 sqlite3 or "
@@ -216,12 +235,55 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_data_info(args: argparse.Namespace) -> int:
     data = Dataset.load(args.file)
-    summary = {**data.summary(), "metadata": data.metadata}
+    name = args.robot or data.metadata.get("robot")
+    lower = upper = None
+    if name:
+        try:
+            robot = robots.load(name)
+        except PenndynError:
+            if args.robot:
+                raise
+            robot = None  # a robot named in the data that this machine does not know
+        if robot is not None:
+            if robot.dof != data.dof:
+                raise DataError(f"{name} has {robot.dof} joints, the data set {data.dof}")
+            lower, upper = robot.lower_limits, robot.upper_limits
+    report = diagnose(data, lower, upper, args.speed_tol, args.accel_tol, args.min_static)
+    summary = {**data.summary(args.speed_tol, args.accel_tol), "metadata": data.metadata,
+               "diagnosis": report}
+    if args.plot:
+        plot_diagnosis(data, report, args.plot)
     if args.json:
         print(json.dumps(summary, indent=2))
-    else:
-        _print_summary(summary, args.file)
+        return 0
+    _print_summary(summary, args.file)
+    _print_diagnosis(report)
+    if args.plot:
+        print(f"  plot: {args.plot}")
     return 0
+
+
+def _print_diagnosis(report: dict[str, Any]) -> None:
+    jitter = report["step_jitter_relative"]
+    rate = report["rate_hz"]
+    print(f"  rate {rate:.4g} Hz, step jitter {100 * jitter:.2g} % (std/median)"
+          if rate else "  rate: one sample per trajectory")
+    if report.get("gaps") is not None:
+        longest = report.get("longest_gap_s")
+        print(f"  gaps in the log: {report['gaps']}"
+              + (f", longest {longest:.3g} s" if longest else ""))
+    print("  range covered (rad), share of the limits:")
+    for j, joint in enumerate(report["joints"]):
+        print(f"    joint {j + 1}: {joint['q_min']:+.3f} .. {joint['q_max']:+.3f}  "
+              f"{100 * joint['coverage']:5.1f} %")
+    print("  qdd noise (estimated std / RMS): "
+          + "  ".join(f"{100 * v:.2g} %" for v in report["qdd_noise_relative"]))
+    static = report["static"]
+    print(f"  static samples {static['samples']}, TS-PENN needs about {static['needed']}")
+    for warning in report["warnings"]:
+        print(f"  warning: {warning}")
+    if not report["warnings"]:
+        print("  no warnings")
 
 
 def cmd_data_import(args: argparse.Namespace) -> int:

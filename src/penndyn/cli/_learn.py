@@ -94,7 +94,7 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9", "arms"])
+    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9", "arms", "noise"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
@@ -265,6 +265,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         reproduce_fig5,
         reproduce_fig6,
         reproduce_fig8,
+        reproduce_noise,
         reproduce_table1,
     )
 
@@ -290,6 +291,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             tuple(args.methods.split(",")) if args.methods else METHODS, splits,
             seed=args.seed, threads=args.threads, friction_head=args.friction_head,
             progress=progress(), report_only=args.report_only)
+    elif args.what == "noise":
+        payload = reproduce_noise(out, args.quick, seed=args.seed, progress=progress(),
+                                  threads=args.threads)
     elif args.what == "fig6":
         payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
                                  threads=args.threads)

@@ -11,6 +11,7 @@
 from penndyn.data._bag import JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
+from penndyn.data._diagnose import diagnose, plot_diagnosis, qdd_noise
 from penndyn.data._plot import plot_dataset
 from penndyn.data._prep import Preprocessing, parse_scale, preprocess
 
@@ -24,6 +25,9 @@ __all__ = [
     "JointLog",
     "Preprocessing",
     "bag_storage",
+    "diagnose",
+    "plot_diagnosis",
+    "qdd_noise",
     "parse_scale",
     "preprocess",
     "read_bag",

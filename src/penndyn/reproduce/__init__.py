@@ -1,10 +1,12 @@
-"""Reproductions of the paper's figures (``penndyn reproduce table1|fig5|fig6|fig8|fig9``)
-and the benchmark of real arms (``penndyn reproduce arms``)."""
+"""Reproductions of the paper's figures (``penndyn reproduce table1|fig5|fig6|fig8|fig9``),
+the benchmark of real arms (``penndyn reproduce arms``) and the noise study
+(``penndyn reproduce noise``)."""
 
 from penndyn.reproduce.arms import reproduce_arms
 from penndyn.reproduce.fig5 import reproduce_fig5
 from penndyn.reproduce.fig6 import reproduce_fig6
 from penndyn.reproduce.fig8 import reproduce_fig8
+from penndyn.reproduce.noise import reproduce_noise
 from penndyn.reproduce.table1 import reproduce_table1
 
 __all__ = [
@@ -12,5 +14,6 @@ __all__ = [
     "reproduce_fig5",
     "reproduce_fig6",
     "reproduce_fig8",
+    "reproduce_noise",
     "reproduce_table1",
 ]

@@ -408,7 +408,9 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         folder.save_model(model, out_dir, {
             "train": _train_dict(config),
             "data": {"samples": len(data), "dof": data.dof,
-                     "robot": data.metadata.get("robot"), "split_seed": _split_seed(config)},
+                     "robot": data.metadata.get("robot"), "split_seed": _split_seed(config),
+                     # how a log was imported (bag, topic, joints, grid, filter, ...)
+                     "import": data.metadata.get("import")},
         })
         folder.write_json(out_dir / folder.METRICS, metrics)
         for name in folder.RUN_FILES:
