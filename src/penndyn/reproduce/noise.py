@@ -89,7 +89,8 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: boo
     test = evaluation_data(budget.eval_seconds)
     base = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
                        min_static=10 if quick else 100, threads=threads)
-    settings = {"quick": quick, "budget": budget.__dict__, "seed": seed, "levels": levels}
+    settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
+                "levels": [list(level) for level in levels]}  # as JSON gives it back
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "noise.jsonl"
     done = {(r["row"]["q_std"], r["row"]["preprocessing"]): r["row"]
