@@ -287,3 +287,47 @@ def test_firmware_torque_equals_the_host_reference(toolchain, target):
     ref = float64_torque(model, q[None].astype(float), qd[None].astype(float),
                          qdd[None].astype(float))[0]
     assert np.linalg.norm(np.float64(m.result) - ref) / np.linalg.norm(ref) < 1e-5
+
+
+# -- ONNX ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("config", [CONFIGS[3], CONFIGS[6]], ids=[CONFIG_IDS[3], CONFIG_IDS[6]])
+def test_onnx_torque_matches_the_float64_model(config, tmp_path):
+    """The exported graph, run by onnxruntime on 1000 states, within 1e-5 (relative to the
+    largest torque) of the float64 model; plain operators, a free batch size."""
+    import onnxruntime
+
+    from penndyn.embedded import export_onnx
+
+    model, _ = model_for(config, seed=5)
+    info = export_onnx(model, tmp_path / "m.onnx")
+    assert info["max_relative_error"] <= 1e-5
+    assert not {"Loop", "If", "Scan"} & set(info["operators"])  # straight-line graph
+    session = onnxruntime.InferenceSession(str(tmp_path / "m.onnx"))
+    q, qd, qdd = states(config.dof, count=1000, seed=9)
+    got = session.run(None, {"q": q.astype(np.float32), "qd": qd.astype(np.float32),
+                             "qdd": qdd.astype(np.float32)})[0]
+    want = float64_torque(model, q, qd, qdd)
+    assert got.shape == (1000, config.dof)
+    assert np.max(np.abs(got - want)) <= 1e-5 * np.max(np.abs(want))
+    one = session.run(None, {"q": q[:1].astype(np.float32), "qd": qd[:1].astype(np.float32),
+                             "qdd": qdd[:1].astype(np.float32)})[0]
+    np.testing.assert_allclose(one, got[:1], rtol=1e-6, atol=1e-6)
+
+
+def test_onnx_export_cli_and_its_refusals(tmp_path, capsys):
+    model, _ = model_for(CONFIGS[1], seed=2)
+    folder = save_model(model, tmp_path / "model")
+    out = tmp_path / "m.onnx"
+    assert main(["export", str(folder), "--format", "onnx", "--out", str(out)]) == 0
+    assert "onnxruntime vs torch on 1000 states" in capsys.readouterr().out
+    first = out.read_bytes()
+    for extra, message in ((["--out", str(out)], "exists; use --force"),
+                           (["--out", str(tmp_path / "m.txt")], "named *.onnx"),
+                           (["--out", str(tmp_path / "x.onnx"), "--int8"], "drop --int8"),
+                           (["--out", str(tmp_path / "y.onnx"), "--format", "zip"],
+                            "invalid choice")):
+        assert main(["export", str(folder), "--format", "onnx", *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert out.read_bytes() == first
+    assert not (tmp_path / "x.onnx").exists() and not (tmp_path / "m.txt").exists()

@@ -17,13 +17,17 @@ TARGET_HELP = "arduino-mega, mkr1000, stm32f4, rpi-zero"
 
 
 def add_parsers(sub) -> None:
-    p = sub.add_parser("export", help="generate self-contained C for a trained model")
+    p = sub.add_parser("export", help="generate self-contained C for a trained model, or "
+                       "an ONNX graph of its torque")
     p.add_argument("model", type=Path, help="model folder")
-    p.add_argument("--target", required=True, help=f"{TARGET_HELP} or host")
+    p.add_argument("--format", choices=("files", "onnx"), default="files",
+                   help="files: C sources for --target; onnx: the torque as an ONNX graph "
+                   "(--out FILE.onnx), checked with onnxruntime")
+    p.add_argument("--target", help=f"{TARGET_HELP} or host (C formats)")
     p.add_argument("--int8", action="store_true", help="int8 networks (needs --data)")
     p.add_argument("--data", type=Path, help="calibration data set (.npz), e.g. the training "
                    "set")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (onnx: file)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_export)
@@ -66,8 +70,22 @@ def _calibration(args, model):
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from penndyn.embedded import HOST, export, get_target  # noqa: PLC0415
+    from penndyn.embedded import HOST, export, export_onnx, get_target  # noqa: PLC0415
 
+    if args.format == "onnx":
+        if args.int8 or args.target:
+            raise PenndynError("--format onnx writes the float32 torque for any machine; "
+                               "drop --int8 and --target")
+        model = train.load_model(args.model)
+        info = export_onnx(model, args.out, force=args.force)
+        print(f"{args.out}: ONNX opset {info['opset']}, {info['nodes']} nodes, "
+              f"{info['bytes']} bytes; inputs q, qd, qdd (batch, {model.config.dof}) float32, "
+              f"output tau; onnxruntime vs torch on {info['checked_states']} states: "
+              f"{info['max_relative_error']:.1e} relative")
+        write_json(args.json, info)
+        return 0
+    if not args.target:
+        raise PenndynError(f"--target is required for C ({TARGET_HELP} or host)")
     if args.target != HOST:
         get_target(args.target)
     model = train.load_model(args.model)

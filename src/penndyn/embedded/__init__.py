@@ -26,12 +26,14 @@ from penndyn.embedded._latency import (
     load_latency_models,
 )
 from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._onnx import export_onnx
 from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
 
 __all__ = [
     "FIT_WIDTHS", "HOST", "TARGETS", "HostTorque", "LatencyModel", "Measurement", "Sources",
     "Target", "TargetError", "ToolchainError", "architecture_cost", "check_fits", "eq16_seconds",
-    "export", "fit_latency", "fit_latency_models", "generate", "generate_float", "generate_int8",
+    "export", "export_onnx", "fit_latency", "fit_latency_models", "generate", "generate_float",
+    "generate_int8",
     "get_target", "load_latency_models", "measure", "measure_latency", "measure_targets",
     "random_model",
 ]
