@@ -98,6 +98,17 @@ def test_train_evaluate_control(capsys, tmp_path):
     status, out, _ = run(capsys, "control", str(model), "--robot", "robot-friction",
                          "--seconds", "2")
     assert status == 0 and "PD alone" in out
+    numpy_json, c_json = tmp_path / "np.json", tmp_path / "c.json"
+    run(capsys, "control", str(model), "--robot", "robot-friction", "--seconds", "2",
+        "--json", str(numpy_json))
+    status, out, _ = run(capsys, "control", str(model), "--robot", "robot-friction",
+                         "--seconds", "2", "--backend", "c", "--json", str(c_json))
+    assert status == 0
+    by_c, by_numpy = (json.loads(f.read_text()) for f in (c_json, numpy_json))
+    name = next(k for k in by_c["results"] if k.startswith("penn"))
+    assert by_c["backend"] == "c"  # the same model in the loop, float32 C: the same tracking
+    assert by_c["results"][name]["tracking_rms_rad"] == pytest.approx(
+        by_numpy["results"][name]["tracking_rms_rad"], rel=1e-3)
     status, _, err = run(capsys, "control", str(model), "--robot", "robot-7dof", "--seconds", "1")
     assert status == 2 and "has 3 joints" in err
     status, _, err = run(capsys, "train", str(data), "--model", "tspenn", "--epochs", "1",

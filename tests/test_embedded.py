@@ -139,6 +139,33 @@ def test_float32_c_matches_float64_model(config):
     assert np.max(per_sample) < 1e-5, np.max(per_sample)
 
 
+@pytest.mark.parametrize("config", [CONFIGS[1], CONFIGS[4]], ids=[CONFIG_IDS[1], CONFIG_IDS[4]])
+def test_fast_host_build_as_a_controller(config):
+    """host_dynamics (vectorized build, sums reassociated): float64 in and out, within
+    1e-5 of the float64 model on one state and on a batch; a NaN state is refused."""
+    from penndyn.embedded import host_dynamics
+    from penndyn.errors import PenndynError
+
+    model, _ = model_for(config, seed=3)
+    q, qd, qdd = states(config.dof, 50)
+    ref = float64_torque(model, q, qd, qdd)
+    dyn = host_dynamics(model)
+    batch = dyn(q, qd, qdd)
+    assert batch.dtype == np.float64 and batch.shape == q.shape
+    one = dyn(q[:1], qd[:1], qdd[:1])
+    assert one.shape == (1, config.dof)
+    np.testing.assert_allclose(dyn(q[3], qd[3], qdd[3]), batch[3], rtol=1e-6, atol=1e-6)
+    for got, want in ((batch, ref), (one, ref[:1])):
+        per_sample = np.linalg.norm(got - want, axis=1) / np.linalg.norm(want, axis=1)
+        assert np.max(per_sample) < 1e-5
+    bad = q[:1].copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(PenndynError, match="NaN or inf"):
+        dyn(bad, qd[:1], qdd[:1])
+    with pytest.raises(PenndynError, match="one state of"):
+        dyn.host.one(q[0, :-1], qd[0], qdd[0])
+
+
 @pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_int8_c_is_bit_exact_with_numpy_reference(config):
     model, _ = model_for(config, seed=4)

@@ -90,6 +90,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--robot", required=True)
     p.add_argument("--seconds", type=positive(1e6), default=50.0)
     p.add_argument("--seed", type=count(0), default=12345, help="seed of the unseen reference")
+    p.add_argument("--backend", choices=("numpy", "c"), default="numpy",
+                   help="the models' torque in the loop: a float64 numpy snapshot, or the "
+                   "generated C built for this machine (needs gcc)")
     p.add_argument("--json", type=Path, metavar="FILE")
     p.set_defaults(handler=cmd_control)
 
@@ -236,7 +239,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_control(args: argparse.Namespace) -> int:
-    from penndyn.control import compare_tracking  # noqa: PLC0415
+    from penndyn.control import compare_tracking, model_dynamics  # noqa: PLC0415
 
     robot = robots.load(args.robot)
     models = {}
@@ -246,7 +249,14 @@ def cmd_control(args: argparse.Namespace) -> int:
             raise PenndynError(f"model {folder} has {model.config.dof} joints, robot "
                                f"{robot.name} has {robot.dof}")
         models[f"{model.config.kind} ({folder.name})"] = model
-    result = compare_tracking(robot, models, seconds=args.seconds, seed=args.seed)
+    dynamics = model_dynamics
+    if args.backend == "c":
+        from penndyn.embedded import host_dynamics  # noqa: PLC0415
+
+        dynamics = host_dynamics
+    result = compare_tracking(robot, models, seconds=args.seconds, seed=args.seed,
+                              dynamics=dynamics)
+    result["backend"] = args.backend
     _print_tracking(result)
     write_json(args.json, result)
     return 0

@@ -4,7 +4,7 @@ dynamics drives the simulated robot, compared with the true model and PD alone."
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -63,9 +63,14 @@ def compare_tracking(
     seed: int = 12345,
     gains: Gains | None = None,
     rate: float = 200.0,
+    dynamics: Callable[[LagrangianModel], InverseDynamics] = model_dynamics,
 ) -> dict[str, Any]:
     """Tracking RMS error (rad) along one unseen trajectory (sinusoids, ``seed``) for the
-    true model, PD alone and each model, with the time of one controller step (us)."""
+    true model, PD alone and each model, with the time of one controller step (us).
+
+    dynamics: how a model becomes the controller's inverse dynamics: ``model_dynamics``
+    (the float64 numpy snapshot) or, say, ``embedded.host_dynamics`` (its generated C
+    built for this machine)."""
     gains = gains or Gains()
     number("seconds", seconds, low=0, low_open=True)
     number("rate", rate, low=0, low_open=True)
@@ -78,7 +83,7 @@ def compare_tracking(
         "true model": true_dynamics(robot),
         "PD alone": pd_dynamics(robot),
     }
-    controllers.update({name: model_dynamics(m) for name, m in models.items()})
+    controllers.update({name: dynamics(m) for name, m in models.items()})
     rows = {}
     for name, dyn in controllers.items():
         d = simulate(robot, reference, seconds, rate, gains=gains, controller_model=dyn)

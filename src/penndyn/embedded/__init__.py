@@ -12,12 +12,13 @@ from penndyn.embedded._api import (
     export,
     fit_latency_models,
     generate,
+    host_dynamics,
     measure_latency,
     measure_targets,
     random_model,
 )
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
-from penndyn.embedded._host import HostTorque, ToolchainError
+from penndyn.embedded._host import HostDynamics, HostTorque, ToolchainError
 from penndyn.embedded._latency import (
     LatencyModel,
     architecture_cost,
@@ -30,10 +31,32 @@ from penndyn.embedded._onnx import export_onnx
 from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
 
 __all__ = [
-    "FIT_WIDTHS", "HOST", "TARGETS", "HostTorque", "LatencyModel", "Measurement", "Sources",
-    "Target", "TargetError", "ToolchainError", "architecture_cost", "check_fits", "eq16_seconds",
-    "export", "export_onnx", "fit_latency", "fit_latency_models", "generate", "generate_float",
+    "FIT_WIDTHS",
+    "HOST",
+    "HostDynamics",
+    "HostTorque",
+    "LatencyModel",
+    "Measurement",
+    "Sources",
+    "TARGETS",
+    "Target",
+    "TargetError",
+    "ToolchainError",
+    "architecture_cost",
+    "check_fits",
+    "eq16_seconds",
+    "export",
+    "export_onnx",
+    "fit_latency",
+    "fit_latency_models",
+    "generate",
+    "generate_float",
     "generate_int8",
-    "get_target", "load_latency_models", "measure", "measure_latency", "measure_targets",
+    "get_target",
+    "host_dynamics",
+    "load_latency_models",
+    "measure",
+    "measure_latency",
+    "measure_targets",
     "random_model",
 ]

@@ -13,6 +13,7 @@ import torch
 
 from penndyn import _folders
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
+from penndyn.embedded._host import HostDynamics, HostTorque
 from penndyn.embedded._latency import (
     LatencyModel,
     architecture_cost,
@@ -41,6 +42,14 @@ def generate(model, int8: bool = False, calibration=None) -> Sources:
                                 "and qd): pass --data DATA.npz")
     q, qd = calibration
     return generate_int8(quantize(model, q, qd))
+
+
+def host_dynamics(model, int8: bool = False, calibration=None) -> HostDynamics:
+    """The model's generated C built for this machine (``HostTorque(..., fast=True)``) as a
+    controller's inverse dynamics: (q, qd, qdd) -> tau_m, float64 arrays, for
+    ``control.compare_tracking(..., dynamics=host_dynamics)``; needs gcc."""
+    return HostDynamics(HostTorque(generate(model, int8, calibration), model.config.dof,
+                                   fast=True))
 
 
 def check_fits(sources: Sources, target: str) -> None:

@@ -16,6 +16,12 @@ from penndyn.errors import PenndynError
 HOST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fno-strict-aliasing",
                "-fno-tree-loop-distribute-patterns", "-Wall",
               "-Wextra", "-Wno-unused-function", "-Werror")
+#: The fast host build (``fast=True``): this machine's vector instructions, and sums that
+#: may be reassociated so that the dot products vectorize; no finite-math assumption, so
+#: NaN still propagates. Not bit-exact with the firmware's float32, within 1e-6 of it.
+HOST_FAST_FLAGS = ("-std=c99", "-O3", "-march=native", "-fassociative-math",
+                   "-fno-signed-zeros", "-fno-trapping-math", "-fno-strict-aliasing", "-Wall",
+                   "-Wextra", "-Wno-unused-function", "-Werror")
 
 
 class ToolchainError(PenndynError):
@@ -46,24 +52,43 @@ def write_sources(sources: Sources, folder: Path) -> None:
 class HostTorque:
     """The generated torque, built with gcc for this machine and called through ctypes.
 
-    ``HostTorque(sources)(q, qd, qdd)`` takes (n,) or (B, n) arrays and returns float32
-    tau_m (N m). The shared library lives in a private temporary folder.
+    ``HostTorque(sources, dof)(q, qd, qdd)`` takes (n,) or (B, n) arrays and returns
+    float32 tau_m (N m). ``fast``: built with ``HOST_FAST_FLAGS`` (a controller's
+    backend, see ``host_dynamics``) instead of the bit-exact ``HOST_FLAGS``. The shared
+    library lives in a private temporary folder.
     """
 
-    def __init__(self, sources: Sources, dof: int):
+    def __init__(self, sources: Sources, dof: int, fast: bool = False):
         self.dof = dof
         self._dir = tempfile.TemporaryDirectory(prefix="penndyn-host-")
         folder = Path(self._dir.name)
         write_sources(sources, folder)
         lib = folder / "libpenndyn_model.so"
-        run_tool(["gcc", *HOST_FLAGS, "-shared", "-fPIC", "-o", str(lib),
-                  str(folder / "penndyn_model.c")], "host build of the generated C")
+        run_tool(["gcc", *(HOST_FAST_FLAGS if fast else HOST_FLAGS), "-shared", "-fPIC",
+                  "-o", str(lib), str(folder / "penndyn_model.c")],
+                 "host build of the generated C")
         self._lib = ctypes.CDLL(str(lib))
         fn = getattr(self._lib, ENTRY)
         ptr = ctypes.POINTER(ctypes.c_float)
         fn.argtypes = [ptr, ptr, ptr, ptr]
         fn.restype = None
         self._fn = fn
+        # one state's buffers, bound once: a controller step copies into them and calls
+        self._one = [np.zeros(dof, np.float32) for _ in range(4)]
+        self._one_ptrs = [a.ctypes.data_as(ptr) for a in self._one]
+
+    def one(self, q, qd, qdd) -> np.ndarray:
+        """tau_m (n,) float64 of one state (each of size n): the controller's fast path."""
+        a, b, c, out = self._one
+        try:
+            a[:] = np.ravel(q)
+            b[:] = np.ravel(qd)
+            c[:] = np.ravel(qdd)
+        except ValueError:
+            raise PenndynError(f"the generated torque takes one state of {self.dof} joints"
+                               ) from None
+        self._fn(*self._one_ptrs)
+        return out.astype(np.float64)
 
     def __call__(self, q, qd, qdd) -> np.ndarray:
         arrays = [np.ascontiguousarray(np.atleast_2d(v), dtype=np.float32) for v in (q, qd, qdd)]
@@ -74,3 +99,23 @@ class HostTorque:
         for b in range(len(out)):
             self._fn(*(a[b].ctypes.data_as(ptr) for a in arrays), out[b].ctypes.data_as(ptr))
         return out if np.ndim(q) == 2 else out[0]
+
+
+class HostDynamics:
+    """A controller's inverse dynamics (q, qd, qdd) -> tau_m (float64, same shape) through
+    the fast host build; one state goes through ``HostTorque.one`` without allocating
+    pointers. A NaN or inf result is refused (the check costs one sum)."""
+
+    def __init__(self, host: HostTorque):
+        self.host = host
+        self.dof = host.dof
+
+    def __call__(self, q, qd, qdd) -> np.ndarray:
+        if np.size(q) == self.dof:
+            tau = self.host.one(q, qd, qdd).reshape(np.shape(q))
+        else:
+            tau = self.host(q, qd, qdd).astype(np.float64)
+        if not np.isfinite(tau.sum()):
+            raise PenndynError("the generated torque is NaN or inf for this state (a NaN "
+                               "input, or a state far outside the model's range)")
+        return tau
