@@ -26,7 +26,15 @@ from penndyn.embedded import (
 from penndyn.embedded._host import HOST_FLAGS, write_sources
 from penndyn.embedded._targets import instruction_class
 from penndyn.models import ModelConfig
-from penndyn.quant import QuantizationError, fixed_point, int8_torque, quantize, requantize
+from penndyn.quant import (
+    QuantizationError,
+    fixed_point,
+    int8_friction,
+    int8_gravity,
+    int8_torque,
+    quantize,
+    requantize,
+)
 from penndyn.quant import _f32math as fm
 from penndyn.train import save_model
 
@@ -137,6 +145,33 @@ def test_float32_c_matches_float64_model(config):
     got = HostTorque(generate(model), config.dof)(q, qd, qdd).astype(np.float64)
     per_sample = np.linalg.norm(got - ref, axis=1) / np.linalg.norm(ref, axis=1)
     assert np.max(per_sample) < 1e-5, np.max(per_sample)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
+def test_gravity_and_friction_entry_points(config):
+    """penndyn_gravity and penndyn_friction: float32 C within 1e-5 of the float64 model's
+    g(q) and f(qd); int8 C bit-exact with the numpy references int8_gravity and
+    int8_friction (zero friction for LNN)."""
+    model, calib = model_for(config, seed=6)
+    q, qd, _ = states(config.dof, 300, seed=8)
+    m64 = model.double()
+    with torch.no_grad():
+        g_ref = m64.gravity(torch.as_tensor(q)).numpy()
+        f_ref = m64.friction(torch.as_tensor(qd)).numpy()
+    model.float()
+    host = HostTorque(generate(model), config.dof)
+    g, f = host.gravity(q).astype(np.float64), host.friction(qd).astype(np.float64)
+    assert np.linalg.norm(g - g_ref) <= 1e-5 * np.linalg.norm(g_ref)
+    if config.kind == "lnn":
+        assert np.all(f == 0) and np.all(f_ref == 0)
+    else:
+        assert np.linalg.norm(f - f_ref) <= 1e-5 * np.linalg.norm(f_ref)
+    qm = quantize(model, *calib)
+    host8 = HostTorque(generate(model, int8=True, calibration=calib), config.dof)
+    np.testing.assert_array_equal(host8.gravity(q), int8_gravity(qm, q))
+    np.testing.assert_array_equal(host8.friction(qd), int8_friction(qm, qd))
+    # one state in, one state out, the same as its row of the batch
+    np.testing.assert_array_equal(host.gravity(q[4]), host.gravity(q)[4])
 
 
 @pytest.mark.parametrize("config", [CONFIGS[1], CONFIGS[4]], ids=[CONFIG_IDS[1], CONFIG_IDS[4]])

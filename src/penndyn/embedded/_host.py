@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from penndyn.embedded._codegen import ENTRY, Sources
+from penndyn.embedded._codegen import ENTRY, FRICTION_ENTRY, GRAVITY_ENTRY, Sources
 from penndyn.errors import PenndynError
 
 HOST_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fno-strict-aliasing",
@@ -73,6 +73,12 @@ class HostTorque:
         fn.argtypes = [ptr, ptr, ptr, ptr]
         fn.restype = None
         self._fn = fn
+        self._latent = {}
+        for name in (GRAVITY_ENTRY, FRICTION_ENTRY):
+            entry = getattr(self._lib, name)
+            entry.argtypes = [ptr, ptr]
+            entry.restype = None
+            self._latent[name] = entry
         # one state's buffers, bound once: a controller step copies into them and calls
         self._one = [np.zeros(dof, np.float32) for _ in range(4)]
         self._one_ptrs = [a.ctypes.data_as(ptr) for a in self._one]
@@ -89,6 +95,25 @@ class HostTorque:
                                ) from None
         self._fn(*self._one_ptrs)
         return out.astype(np.float64)
+
+    def gravity(self, q) -> np.ndarray:
+        """``penndyn_gravity``: g(q) (N m), float32, (n,) or (B, n) as q."""
+        return self._rows(GRAVITY_ENTRY, q)
+
+    def friction(self, qd) -> np.ndarray:
+        """``penndyn_friction``: the friction estimate f(qd) (N m), float32."""
+        return self._rows(FRICTION_ENTRY, qd)
+
+    def _rows(self, entry: str, x) -> np.ndarray:
+        a = np.ascontiguousarray(np.atleast_2d(x), dtype=np.float32)
+        if a.shape[1] != self.dof:
+            raise PenndynError(f"the generated {entry} takes {self.dof} joints")
+        out = np.zeros_like(a)
+        ptr = ctypes.POINTER(ctypes.c_float)
+        fn = self._latent[entry]
+        for b in range(len(out)):
+            fn(a[b].ctypes.data_as(ptr), out[b].ctypes.data_as(ptr))
+        return out if np.ndim(x) == 2 else out[0]
 
     def __call__(self, q, qd, qdd) -> np.ndarray:
         arrays = [np.ascontiguousarray(np.atleast_2d(v), dtype=np.float32) for v in (q, qd, qdd)]

@@ -433,3 +433,34 @@ def int8_torque(qm: QuantizedModel, q, qd, qdd) -> np.ndarray:
         tau.append(t * (inv_alpha if qm.torque_output_scale is None
                          else qm.torque_output_scale[i]))
     return np.stack(tau, axis=1)
+
+
+def _output_scale(qm: QuantizedModel) -> np.ndarray:
+    return (F(1.0 / qm.alpha) if qm.torque_output_scale is None else qm.torque_output_scale)
+
+
+def int8_gravity(qm: QuantizedModel, q) -> np.ndarray:
+    """g(q) (N m), float32 (B, n), exactly as the generated int8 ``penndyn_gravity``."""
+    (q,) = (v.astype(F) for v in states(qm.dof, "the quantized model", q=q))
+    if qm.joint_input_scale is not None:
+        q = q * qm.joint_input_scale
+    if qm.gravity is None:
+        g = _net_forward(qm.mass, q)[0][:, qm.n_entries:qm.n_entries + qm.dof]
+    else:
+        g = _net_forward(qm.gravity, q)[0]
+    return g * _output_scale(qm)
+
+
+def int8_friction(qm: QuantizedModel, qd) -> np.ndarray:
+    """The friction estimate f(qd) (N m), float32 (B, n), exactly as the generated int8
+    ``penndyn_friction``; zeros for a model without friction."""
+    (qd,) = (v.astype(F) for v in states(qm.dof, "the quantized model", qd=qd))
+    if qm.joint_input_scale is not None:
+        qd = qd * qm.joint_input_scale
+    f = _net_forward(qm.friction, qd)[0] if qm.friction is not None else None
+    if qm.friction_head is not None:
+        h = friction_head_f32(qm.friction_head, qd)
+        f = h if f is None else f + h
+    if f is None:
+        return np.zeros_like(qd)
+    return f * _output_scale(qm)
