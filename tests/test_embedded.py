@@ -393,3 +393,96 @@ def test_onnx_export_cli_and_its_refusals(tmp_path, capsys):
         assert message in err and err.count("\n") == 1, err
     assert out.read_bytes() == first
     assert not (tmp_path / "x.onnx").exists() and not (tmp_path / "m.txt").exists()
+
+
+# -- deployable projects -----------------------------------------------------------------------
+def test_cmake_project_builds_and_runs_in_qemu(toolchain, tmp_path, capsys):
+    """export --format cmake: cmake + arm-none-eabi-gcc build it, QEMU's netduinoplus2 runs
+    it, and the torque it prints over the UART is the host reference (int8: bit for bit;
+    float32: within 1e-5 of float64). QEMU has no DWT, so its cycle count is not used."""
+    import shutil as sh
+
+    from penndyn.embedded._host import run_tool
+    from penndyn.embedded._projects import test_state
+
+    if sh.which("cmake") is None:
+        pytest.fail("cmake is needed to build the exported project")
+    model, calib = random_model(SMALL, seed=9)
+    q, qd, qdd = test_state(3)
+    qm = quantize(model, *calib)
+    for int8 in (True, False):
+        out = tmp_path / f"proj{int8}"
+        info = export(model, "stm32f4", out, int8=int8, calibration=calib, fmt="cmake")
+        readme = (out / "README.md").read_text()
+        assert "ms per torque" in readme and "cmake -S . -B build" in readme
+        assert info["measured"]["flash_bytes"] > 0
+        build = tmp_path / f"build{int8}"
+        run_tool(["cmake", "-S", str(out), "-B", str(build), "-DPENNDYN_QEMU=ON"], "cmake")
+        run_tool(["cmake", "--build", str(build)], "cmake build")
+        proc = run_tool(["qemu-system-arm", "-M", "netduinoplus2", "-nographic", "-monitor",
+                         "none", "-serial", "stdio", "-semihosting-config",
+                         "enable=on,target=native", "-kernel", str(build / "penndyn_demo")],
+                        "QEMU", timeout=120)
+        words = [line.split() for line in proc.stdout.splitlines() if line.startswith("tau ")]
+        tau = np.array([np.frombuffer(int(w[2], 16).to_bytes(4, "little"), np.float32)[0]
+                        for w in words])
+        assert tau.shape == (3,)
+        if int8:
+            np.testing.assert_array_equal(tau, int8_torque(qm, q, qd, qdd)[0])
+        else:
+            ref = float64_torque(model, q[None].astype(float), qd[None].astype(float),
+                                 qdd[None].astype(float))[0]
+            assert np.linalg.norm(tau - ref) / np.linalg.norm(ref) < 1e-5
+        assert "cycles 0" in proc.stdout  # the DWT counter that QEMU does not model
+
+
+@pytest.mark.parametrize("fmt", ["arduino", "platformio"])
+def test_arduino_and_platformio_libraries_compile(toolchain, fmt, tmp_path):
+    """The library layouts, the .zip of the Arduino library, and the library's C compiled
+    with avr-gcc for the Mega and arm-none-eabi-gcc for the MKR1000 (the sketches need the
+    Arduino core, which is not here)."""
+    import zipfile
+
+    from penndyn.embedded._host import run_tool
+
+    model, _ = random_model(SMALL, seed=3)
+    for target, cc, flags in (("arduino-mega", "avr-gcc", ["-mmcu=atmega2560"]),
+                              ("mkr1000", "arm-none-eabi-gcc", ["-mcpu=cortex-m0plus",
+                                                                "-mthumb"])):
+        out = tmp_path / f"{fmt}-{target}"
+        export(model, target, out, fmt=fmt)
+        for name in ("penndyn_model.c", "penndyn_model.h", "penndyn_rt.h"):
+            assert (out / "src" / name).is_file()
+        run_tool([cc, *flags, "-std=gnu99", "-O2", "-Wall", "-Werror", "-Wno-unused-function",
+                  "-c", "-o", str(tmp_path / "m.o"), str(out / "src" / "penndyn_model.c")],
+                 "library build")
+        header = (out / "src" / "penndyn_model.h").read_text()
+        assert 'extern "C"' in header and "penndyn_gravity" in header
+        if fmt == "arduino":
+            props = dict(line.split("=", 1) for line in
+                         (out / "library.properties").read_text().splitlines() if line)
+            assert props["name"] == "penndyn_model" and props["includes"] == "penndyn_model.h"
+            sketch = out / "examples" / "penndyn_model_serial" / "penndyn_model_serial.ino"
+            assert "penndyn_torque(q, qd, qdd, tau)" in sketch.read_text()
+            with zipfile.ZipFile(out / "extras" / "penndyn_model.zip") as z:
+                names = set(z.namelist())
+                assert "penndyn_model/src/penndyn_model.c" in names
+                assert (z.read("penndyn_model/src/penndyn_model.c")
+                        == (out / "src" / "penndyn_model.c").read_bytes())
+        else:
+            meta = json.loads((out / "library.json").read_text())
+            assert meta["name"] == "penndyn_model"
+            ini = (out / "examples" / "serial" / "platformio.ini").read_text()
+            assert "framework = arduino" in ini
+        assert "ms per torque" in (out / "README.md").read_text()
+
+
+def test_export_refuses_a_format_for_the_wrong_target(tmp_path, capsys):
+    model, _ = random_model(SMALL, seed=3)
+    folder = save_model(model, tmp_path / "m")
+    out = tmp_path / "o"
+    assert main(["export", str(folder), "--target", "rpi-zero", "--format", "arduino",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--format arduino is for arduino-mega, mkr1000, stm32f4" in err
+    assert not out.exists()

@@ -20,9 +20,11 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("export", help="generate self-contained C for a trained model, or "
                        "an ONNX graph of its torque")
     p.add_argument("model", type=Path, help="model folder")
-    p.add_argument("--format", choices=("files", "onnx"), default="files",
-                   help="files: C sources for --target; onnx: the torque as an ONNX graph "
-                   "(--out FILE.onnx), checked with onnxruntime")
+    p.add_argument("--format", choices=("files", "arduino", "platformio", "cmake", "onnx"),
+                   default="files",
+                   help="files: the C sources for --target; arduino, platformio: a library "
+                   "with an example; cmake: an STM32F4 project (QEMU-runnable); onnx: the "
+                   "torque as an ONNX graph (--out FILE.onnx), checked with onnxruntime")
     p.add_argument("--target", help=f"{TARGET_HELP} or host (C formats)")
     p.add_argument("--int8", action="store_true", help="int8 networks (needs --data)")
     p.add_argument("--data", type=Path, help="calibration data set (.npz), e.g. the training "
@@ -90,8 +92,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         get_target(args.target)
     model = train.load_model(args.model)
     info = export(model, args.target, args.out, int8=args.int8,
-                  calibration=_calibration(args, model), force=args.force)
-    print(f"{args.out}: {'int8' if args.int8 else 'float32'} torque for {args.target}, "
+                  calibration=_calibration(args, model), force=args.force, fmt=args.format)
+    measured = info.get("measured")
+    if measured:
+        print(f"measured on the simulated {args.target}: {measured['latency_ms']:.3f} ms per "
+              f"torque, {measured['flash_bytes']} bytes of flash, {measured['sram_bytes']} "
+              "bytes of SRAM (in the README)")
+    kind = "int8" if args.int8 else "float32"
+    print(f"{args.out}: {args.format}, {kind} torque for {args.target}, "
           f"{info['macs']} MACs, {info['constant_bytes']} bytes of constants, "
           f"{info['buffer_bytes']} bytes of buffers; entry point {info['entry_point']}")
     write_json(args.json, info)

@@ -13,7 +13,7 @@ import torch
 
 from penndyn import _folders
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
-from penndyn.embedded._host import HostDynamics, HostTorque
+from penndyn.embedded._host import HostDynamics, HostTorque, ToolchainError
 from penndyn.embedded._latency import (
     LatencyModel,
     architecture_cost,
@@ -21,6 +21,7 @@ from penndyn.embedded._latency import (
     load_latency_models,
 )
 from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._projects import check_format, project_files
 from penndyn.embedded._targets import TARGETS, TargetError, get_target
 from penndyn.errors import PenndynError
 from penndyn.models import ModelConfig, build
@@ -70,10 +71,17 @@ def check_fits(sources: Sources, target: str) -> None:
 
 
 def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
-           calibration=None, force: bool = False) -> dict:
-    """Write the C sources for ``target`` into the folder ``out`` (whole or not at all)."""
+           calibration=None, force: bool = False, fmt: str = "files") -> dict:
+    """Write the C sources for ``target`` into the folder ``out`` (whole or not at all).
+
+    fmt: ``files`` (the three C files), ``arduino`` (a library folder with an example
+    sketch and a .zip), ``platformio`` (library.json and an example project) or ``cmake``
+    (an STM32F4 project that builds with cmake and arm-none-eabi-gcc and runs in QEMU);
+    the projects carry a README with the latency and memory measured in the simulators
+    (when installed)."""
     if target != HOST:
         get_target(target)
+    check_format(fmt, target)
     out = Path(out)
     if _folders.ownership(out, "export") == "ours" and not force:
         raise PenndynError(f"{out} exists; use --force to replace it")
@@ -88,18 +96,33 @@ def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
         "build_flags": "-O2 -ffp-contract=off -fno-strict-aliasing "
                        "-fno-tree-loop-distribute-patterns"
                        + (f" {' '.join(TARGETS[target].cflags)}" if target in TARGETS else ""),
+        "format": fmt,
+        "other_entry_points": ["void penndyn_gravity(const float *q, float *g)",
+                               "void penndyn_friction(const float *qd, float *f)"],
     }
+    if fmt != "files":  # the README says what the board will take
+        try:
+            info["measured"] = measure(sources, get_target(target), reps=2).to_dict()
+        except ToolchainError as exc:
+            info["measured_note"] = str(exc).split(";")[0]
+    files = project_files(fmt, sources, target, info)
     with _folders.lock(out):
         _folders.ownership(out, "export")  # again, now that no one else writes it
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
         try:
-            for name, text in sources.files.items():
-                (tmp / name).write_text(text)
+            for name, data in files.items():
+                (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+                (tmp / name).write_bytes(data)
             (tmp / "export.json").write_text(json.dumps(info, indent=2) + "\n")
-            for path in tmp.iterdir():
-                with open(path, "rb") as fh:
-                    os.fsync(fh.fileno())
-            _folders.write_manifest(tmp, "export", {"target": target, "int8": int8})
+            for path in tmp.rglob("*"):
+                if path.is_file():
+                    with open(path, "rb") as fh:
+                        os.fsync(fh.fileno())
+            for path in tmp.rglob("*"):
+                if path.is_dir():
+                    os.chmod(path, 0o755)
+            _folders.write_manifest(tmp, "export", {"target": target, "int8": int8,
+                                                    "format": fmt})
             os.chmod(tmp, 0o755)
             _folders.swap_in(tmp, out)
         except BaseException:
