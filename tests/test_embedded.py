@@ -486,3 +486,51 @@ def test_export_refuses_a_format_for_the_wrong_target(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--format arduino is for arduino-mega, mkr1000, stm32f4" in err
     assert not out.exists()
+
+
+# -- processor in the loop ---------------------------------------------------------------------
+def test_firmware_in_the_loop_is_the_reference_and_counts_its_instructions(toolchain):
+    """FirmwareTorque: the int8 torque QEMU's STM32F4 sends back over the UART is
+    int8_torque bit for bit, and the SysTick-under-icount count of each call is the
+    instruction count measure() takes with its plugin (within 0.5 %)."""
+    from penndyn.embedded import FirmwareTorque
+
+    model, calib = random_model(SMALL, seed=9)
+    qm = quantize(model, *calib)
+    sources = generate(model, True, calib)
+    counted = measure(sources, get_target("stm32f4"), reps=2).instructions
+    q, qd, qdd = states(3, count=6, seed=3)
+    with FirmwareTorque(sources) as firmware:
+        for i in range(len(q)):
+            got = firmware(q[i], qd[i], qdd[i])
+            want = int8_torque(qm, q[i:i + 1], qd[i:i + 1], qdd[i:i + 1])[0]
+            np.testing.assert_array_equal(got.astype(np.float32), want)
+    assert len(firmware.instructions) == len(q)
+    # measure() counts bench_inputs' state; other states take a few other branches
+    assert all(abs(n - counted) <= 5e-3 * counted for n in firmware.instructions)
+
+
+def test_reproduce_fig1_pil_quick(toolchain, tmp_path, capsys):
+    """The PIL loop closes: 200 Hz without a missed deadline, the firmware's tracking
+    beside the Python model's; 1 kHz is reported against its 1 ms period."""
+    out = tmp_path / "f1"
+    assert main(["reproduce", "fig1-pil", "--quick", "--out", str(out)]) == 0
+    payload = json.loads((out / "fig1-pil.json").read_text())
+    slow, fast = payload["results"]["200"], payload["results"]["1000"]
+    assert slow["steps"] == 200 and fast["steps"] == 1000
+    assert slow["missed_deadlines"] == 0 and slow["period_ms"] == 5.0
+    assert fast["missed_deadlines"] == int(np.sum(np.array(
+        payload["per_step"]["1000"]["latency_ms"]) > 1.0))
+    assert np.isfinite(slow["tracking_rms_rad"]["firmware"])
+    assert (out / "fig1-pil.png").stat().st_size > 10_000
+
+
+def test_control_on_a_board_refuses_what_it_cannot_do(tmp_path, capsys):
+    model, _ = random_model(SMALL, seed=3)
+    folder = save_model(model, tmp_path / "m")
+    for extra, message in ((["--on", "arduino-mega"], "runs on stm32f4 for now"),
+                           (["--on", "stm32f4", "--int8"], "--int8 needs --data"),
+                           (["--int8"], "go with --on TARGET")):
+        assert main(["control", str(folder), "--robot", "robot-friction", *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err

@@ -90,6 +90,12 @@ def add_parsers(sub) -> None:
     p.add_argument("--robot", required=True)
     p.add_argument("--seconds", type=positive(1e6), default=50.0)
     p.add_argument("--seed", type=count(0), default=12345, help="seed of the unseen reference")
+    p.add_argument("--on", metavar="TARGET", help="processor in the loop: the torque "
+                   "computed by the firmware on this simulated board each period (stm32f4)")
+    p.add_argument("--int8", action="store_true", help="--on: the int8 firmware (needs --data)")
+    p.add_argument("--data", type=Path, help="--on --int8: calibration data set (.npz)")
+    p.add_argument("--rate", type=positive(1e5), default=200.0,
+                   help="--on: control rate (Hz); the period is the deadline")
     p.add_argument("--backend", choices=("numpy", "c"), default="numpy",
                    help="the models' torque in the loop: a float64 numpy snapshot, or the "
                    "generated C built for this machine (needs gcc)")
@@ -97,7 +103,8 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig5", "fig6", "fig8", "fig9", "arms", "noise"])
+    p.add_argument("what", choices=["table1", "fig1-pil", "fig5", "fig6", "fig8", "fig9",
+                                    "arms", "noise"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
@@ -242,6 +249,10 @@ def cmd_control(args: argparse.Namespace) -> int:
     from penndyn.control import compare_tracking, model_dynamics  # noqa: PLC0415
 
     robot = robots.load(args.robot)
+    if args.on:
+        return _control_in_the_loop(args, robot)
+    if args.int8 or args.data:
+        raise PenndynError("--int8 and --data go with --on TARGET (processor in the loop)")
     models = {}
     for folder in args.models:
         model = train.load_model(folder)
@@ -262,6 +273,50 @@ def cmd_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _control_in_the_loop(args: argparse.Namespace, robot) -> int:
+    from penndyn.embedded import PIL_TARGETS, pil_control  # noqa: PLC0415
+
+    if args.on not in PIL_TARGETS:
+        raise PenndynError(f"--on: processor-in-the-loop runs on {', '.join(PIL_TARGETS)} "
+                           f"for now, not {args.on!r}")
+    if len(args.models) != 1:
+        raise PenndynError("--on takes one model folder")
+    model = train.load_model(args.models[0])
+    calibration = None
+    if args.int8:
+        if args.data is None:
+            raise PenndynError("--int8 needs --data DATA.npz to calibrate the activations")
+        data = Dataset.load(args.data)
+        if data.dof != model.config.dof:
+            raise PenndynError(f"--data has {data.dof} joints, the model {model.config.dof}")
+        calibration = (data.q, data.qd)
+    if args.backend != "numpy":
+        raise PenndynError("--backend is for the loop in Python; --on runs the firmware")
+    result = pil_control(model, robot, args.on, args.int8, calibration, rate=args.rate,
+                         seconds=args.seconds, seed=args.seed, progress=progress())
+    print_pil(result.report)
+    write_json(args.json, result.report)
+    return 0
+
+
+def print_pil(r: dict[str, Any]) -> None:
+    """The figures of a processor-in-the-loop run, as ``penndyn control --on`` prints them."""
+    kind = "int8" if r["int8"] else "float32"
+    print(f"processor in the loop: {kind} firmware on the simulated {r['board']}, "
+          f"{r['rate_hz']:g} Hz ({r['period_ms']:.3g} ms deadline), {r['steps']} steps")
+    print(f"  channel: {r['channel']}")
+    for name, rms in r["tracking_rms_rad"].items():
+        print(f"  tracking RMS, {name:<20} {rms:.4g} rad")
+    print(f"  firmware / python float model: {r['tracking_ratio_firmware_over_python']:.2f}x")
+    ins, cyc = r["instructions"], r["cycles_estimated"]
+    print(f"  instructions per step: {ins['min']:.0f} .. {ins['max']:.0f} (counted in QEMU); "
+          f"cycles (estimated, {cyc['cycles_per_instruction']:.2f} per instruction) up to "
+          f"{cyc['max']:.0f}")
+    w = r["worst_step"]
+    print(f"  worst step {w['latency_ms']:.3f} ms at t = {w['t_s']:.3f} s against the "
+          f"{w['period_ms']:.3g} ms period; missed deadlines: {r['missed_deadlines']}")
+
+
 def _print_tracking(result: dict[str, Any]) -> None:
     print(f"tracking {result['robot']} for {result['seconds']:g} s on an unseen reference:")
     print(f"  {'controller':<28} {'RMS error (rad)':>16} {'step (us)':>10}")
@@ -272,6 +327,7 @@ def _print_tracking(result: dict[str, Any]) -> None:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from penndyn.reproduce import (  # noqa: PLC0415
         reproduce_arms,
+        reproduce_fig1_pil,
         reproduce_fig5,
         reproduce_fig6,
         reproduce_fig8,
@@ -301,6 +357,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             tuple(args.methods.split(",")) if args.methods else METHODS, splits,
             seed=args.seed, threads=args.threads, friction_head=args.friction_head,
             progress=progress(), report_only=args.report_only)
+    elif args.what == "fig1-pil":
+        payload = reproduce_fig1_pil(out, args.quick, seed=args.seed, progress=progress(),
+                                     threads=args.threads)
     elif args.what == "noise":
         payload = reproduce_noise(out, args.quick, seed=args.seed, progress=progress(),
                                   threads=args.threads)

@@ -28,15 +28,19 @@ from penndyn.embedded._latency import (
 )
 from penndyn.embedded._measure import Measurement, measure
 from penndyn.embedded._onnx import export_onnx
+from penndyn.embedded._pil import PIL_TARGETS, FirmwareTorque, PILResult, pil_control
 from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
 
 __all__ = [
     "FIT_WIDTHS",
+    "FirmwareTorque",
     "HOST",
     "HostDynamics",
     "HostTorque",
     "LatencyModel",
     "Measurement",
+    "PILResult",
+    "PIL_TARGETS",
     "Sources",
     "TARGETS",
     "Target",
@@ -58,5 +62,6 @@ __all__ = [
     "measure",
     "measure_latency",
     "measure_targets",
+    "pil_control",
     "random_model",
 ]

@@ -8,6 +8,7 @@
 (2000, 3)
 """
 
+from penndyn.sim._sampled import PeriodTorque, SampledRun, simulate_sampled
 from penndyn.sim._simulate import (
     MANY_STATIC_POSES,
     Gains,
@@ -25,6 +26,8 @@ __all__ = [
     "InverseDynamics",
     "MANY_STATIC_POSES",
     "Noise",
+    "PeriodTorque",
+    "SampledRun",
     "SinusoidTrajectory",
     "Trajectory",
     "ViaPointTrajectory",
@@ -32,4 +35,5 @@ __all__ = [
     "random_trajectories",
     "rigid_body_model",
     "simulate",
+    "simulate_sampled",
 ]
