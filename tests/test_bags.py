@@ -327,3 +327,5 @@ def test_noise_study_quick(tmp_path, capsys):
     assert main(["reproduce", "noise", "--quick", "--out", str(out)]) == 0
     assert capsys.readouterr().out == first  # resumed from the journal: nothing refitted
     assert (out / "noise.jsonl").read_text().count("\n") == lines
+    assert main(["reproduce", "noise", "--quick", "--report-only", "--out", str(out)]) == 0
+    assert capsys.readouterr().out == first

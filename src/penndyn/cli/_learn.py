@@ -109,8 +109,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
     p.add_argument("--methods", help="arms: a subset of tspenn, penn, mlp, least-squares")
-    p.add_argument("--report-only", action="store_true", help="arms: fit nothing, report "
-                   "every fit journaled in --out (runs of subsets add up)")
+    p.add_argument("--report-only", action="store_true", help="arms, noise: fit nothing, "
+                   "report every fit journaled in --out (runs of subsets add up)")
     p.add_argument("--splits", help="arms: extrapolation splits, a subset of speed, "
                    "workspace ('none': held-out motion only)")
     p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
@@ -362,7 +362,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                      threads=args.threads)
     elif args.what == "noise":
         payload = reproduce_noise(out, args.quick, seed=args.seed, progress=progress(),
-                                  threads=args.threads)
+                                  threads=args.threads, report_only=args.report_only)
     elif args.what == "fig6":
         payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
                                  threads=args.threads)

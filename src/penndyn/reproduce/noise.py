@@ -79,14 +79,14 @@ def _joined(parts: list[Dataset]) -> Dataset:
 
 
 def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
-                    threads: int = 2) -> dict[str, Any]:
+                    threads: int = 2, report_only: bool = False) -> dict[str, Any]:
     """Run the study; writes noise.{md,csv,json} and noise.png to ``out``. Each fit is
-    journaled (``noise.jsonl``): a killed run resumes with the fits it finished."""
+    journaled (``noise.jsonl``): a killed run resumes with the fits it finished.
+    ``report_only``: fit nothing, report the journaled fits (the levels not reached are
+    left out and the report says so)."""
     budget = study_budget(quick)
     levels = NOISE_LEVELS[:2] if quick else NOISE_LEVELS
     started = time.perf_counter()
-    clean = training_data(ROBOT, budget, seed)
-    test = evaluation_data(budget.eval_seconds)
     base = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
                        min_static=10 if quick else 100, threads=threads)
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
@@ -98,6 +98,13 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: boo
             if r.get("settings") == settings and "row" in r}
     rows = []
     jobs = [(lv, p) for lv in levels for p in PREPROCESSING]
+    if report_only:
+        jobs = [j for j in jobs if (j[0][0], j[1]) in done]
+        if not jobs:
+            raise PenndynError(f"{journal} holds no fits with these settings")
+    else:
+        clean = training_data(ROBOT, budget, seed)
+        test = evaluation_data(budget.eval_seconds)
     for (q_std, tau_std), prep_name in tqdm(jobs, desc="noise", disable=not progress):
         row = done.get((q_std, prep_name))
         if row is None:
@@ -137,7 +144,10 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: boo
     flat = [{"q_std": r["q_std"], "tau_std": r["tau_std"], "preprocessing": r["preprocessing"],
              **{f"{m}_{k}": r["models"].get(m, {}).get("mae", {}).get(k)
                 for m in MODELS for k in ("tau_m", "g", "f")}} for r in rows]
-    write_outputs(out, "noise", payload, flat, _markdown(rows, holds, quick))
+    missing = [f"q std {lv[0]:g} ({p})" for lv in levels for p in PREPROCESSING
+               if (lv[0], p) not in {(r["q_std"], r["preprocessing"]) for r in rows}]
+    payload["not_fitted"] = missing
+    write_outputs(out, "noise", payload, flat, _markdown(rows, holds, quick, missing))
     _plot(out / "noise.png", rows)
     return payload
 
@@ -178,7 +188,7 @@ def _trio(m: dict[str, Any]) -> str:
     return " / ".join(_f(m["mae"].get(k)) for k in ("tau_m", "g", "f"))
 
 
-def _markdown(rows, holds, quick: bool) -> str:
+def _markdown(rows, holds, quick: bool, missing: list[str]) -> str:
     lines = ["# Noise study: TS-PENN and PENN against measurement noise on q and tau"
              + (" (quick mode: tiny budget, no conclusions)" if quick else ""), "",
              f"{ROBOT}; q and tau_m measured with Gaussian noise, qd and qdd derived from q "
@@ -201,10 +211,13 @@ def _markdown(rows, holds, quick: bool) -> str:
             f"{_f(c.get('g_reduction_percent'), '.1f')}, {_f(c.get('f_reduction_percent'), '.1f')}"
             f" | {verdict} |")
     lines.append("")
-    top = max(r["q_std"] for r in rows)
+    if missing:
+        lines += ["", "Not fitted (the run was stopped before them; `--report-only` "
+                  "reports what the journal holds): " + ", ".join(missing) + "."]
     for prep, h in holds.items():
+        top = max((r["q_std"] for r in rows if r["preprocessing"] == prep), default=None)
         said = ", ".join(f"{k}: " + ("fails at the lowest level" if v is None else
-                                     f"holds at every level (up to q std {v:g} rad)"
+                                     f"holds at every level fitted (up to q std {v:g} rad)"
                                      if v == top else f"holds up to q std {v:g} rad")
                          for k, v in h.items())
         lines.append(f"- filter `{prep}`: {said}")
