@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 import subprocess
 import tempfile
@@ -128,19 +129,32 @@ class HostTorque:
 
 class HostDynamics:
     """A controller's inverse dynamics (q, qd, qdd) -> tau_m (float64, same shape) through
-    the fast host build; one state goes through ``HostTorque.one`` without allocating
-    pointers. A NaN or inf result is refused (the check costs one sum)."""
+    the fast host build. One state of shape (1, n), what the controller passes, is
+    copied into float32 buffers bound to the C once (no pointer made per call); other
+    shapes go through ``HostTorque``. A NaN or inf result is refused (one sum)."""
 
     def __init__(self, host: HostTorque):
         self.host = host
         self.dof = host.dof
+        self._one = [np.zeros((1, host.dof), np.float32) for _ in range(4)]
+        ptr = ctypes.POINTER(ctypes.c_float)
+        self._ptrs = [a.ctypes.data_as(ptr) for a in self._one]
 
     def __call__(self, q, qd, qdd) -> np.ndarray:
-        if np.size(q) == self.dof:
+        a, b, c, out = self._one
+        shape = a.shape
+        if (getattr(q, "shape", None) == shape and getattr(qd, "shape", None) == shape
+                and getattr(qdd, "shape", None) == shape):
+            np.copyto(a, q, casting="same_kind")
+            np.copyto(b, qd, casting="same_kind")
+            np.copyto(c, qdd, casting="same_kind")
+            self.host._fn(*self._ptrs)
+            tau = out.astype(np.float64)
+        elif np.size(q) == self.dof:
             tau = self.host.one(q, qd, qdd).reshape(np.shape(q))
         else:
             tau = self.host(q, qd, qdd).astype(np.float64)
-        if not np.isfinite(tau.sum()):
+        if not math.isfinite(tau.sum()):
             raise PenndynError("the generated torque is NaN or inf for this state (a NaN "
                                "input, or a state far outside the model's range)")
         return tau
