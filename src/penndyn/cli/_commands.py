@@ -268,6 +268,9 @@ def _print_diagnosis(report: dict[str, Any]) -> None:
     rate = report["rate_hz"]
     print(f"  rate {rate:.4g} Hz, step jitter {100 * jitter:.2g} % (std/median)"
           if rate else "  rate: one sample per trajectory")
+    if report.get("raw_step_jitter_s") is not None:
+        print(f"  the log before resampling: step jitter {1e3 * report['raw_step_jitter_s']:.3g} "
+              "ms (std)")
     if report.get("gaps") is not None:
         longest = report.get("longest_gap_s")
         print(f"  gaps in the log: {report['gaps']}"
