@@ -97,16 +97,7 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
                         f"{prep.savgol_window}, {prep.savgol_order}")
     if log.tau is None:
         raise DataError("the log has no torque (tau)")
-    n = log.dof
-    signals = {"q": log.q, "qd": log.qd, "tau": log.tau}
-    factors = {}
-    for name, value in prep.scale.items():
-        if name not in SCALED:
-            raise DataError(f"cannot scale {name!r}; scales apply to {', '.join(SCALED)}")
-        factor = value if not isinstance(value, str) else parse_scale(value, n)
-        factors[name] = np.broadcast_to(np.asarray(factor, np.float64), (n,)).tolist()
-        if signals[name] is not None:
-            signals[name] = signals[name] * np.asarray(factors[name])
+    signals, factors = _scaled(log, prep.scale)
     t = np.asarray(log.t, np.float64)
     if t.size < 2:
         raise DataError(f"the log has {t.size} sample(s); it needs many more")
@@ -139,45 +130,74 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
                         f"need; the longest has {longest}")
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "q", "qd", "qdd", "tau", "id")}
     for start, stop, grid in pieces:
-        local = t[start:stop]
-        values = {}
-        for name in ("q", "qd"):
-            if signals[name] is not None:
-                values[name] = _resample(local, signals[name][start:stop], grid)
-        if log.tau_t is None:
-            values["tau"] = _resample(local, signals["tau"][start:stop], grid)
-        else:  # the torque topic's stamps: only the part of the grid they cover
-            inside = (grid >= log.tau_t[0]) & (grid <= log.tau_t[-1])
-            if inside.sum() < need:
-                dropped += 1
-                continue
-            grid = grid[inside]
-            values = {k: v[inside] for k, v in values.items()}
-            values["tau"] = _resample(log.tau_t, signals["tau"], grid)
-        for name, hz in cutoff.items():
-            if hz is not None and name in values:
-                values[name] = _lowpass(values[name], hz, rate)
-        qd, qdd = _derivatives(values["q"], rate, prep)
-        if "qd" in values and prep.derive == "auto":
-            qd = values["qd"]
-        out["t"].append(grid)
-        out["q"].append(values["q"])
-        out["qd"].append(qd)
-        out["qdd"].append(qdd)
-        out["tau"].append(values["tau"])
-        out["id"].append(np.full(grid.size, len(out["id"]), np.int64))
+        piece = _piece(log, signals, t[start:stop], slice(start, stop), grid, need, cutoff,
+                       rate, prep)
+        if piece is None:  # the torque topic does not cover enough of it
+            dropped += 1
+            continue
+        for key, value in zip(("t", "q", "qd", "qdd", "tau"), piece, strict=True):
+            out[key].append(value)
+        out["id"].append(np.full(piece[0].size, len(out["id"]), np.int64))
     if not out["t"]:
         raise DataError("the torque topic does not overlap any stretch of the joint states "
                         "long enough to use")
+    record = _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors,
+                     {"trajectories": len(out["t"]), "dropped_short_stretches": dropped})
+    meta = {**(metadata or {}), "rate_hz": rate, "joints": list(log.joints), "import": record}
+    return Dataset(t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
+                   qd=np.concatenate(out["qd"]), qdd=np.concatenate(out["qdd"]),
+                   tau_m=np.concatenate(out["tau"]), trajectory=np.concatenate(out["id"]),
+                   metadata=meta)
+
+
+def _scaled(log: JointLog, scale: Mapping[str, Any]):
+    """The log's q, qd, tau with the unit scales applied, and the factors (per joint)."""
+    n = log.dof
+    signals = {"q": log.q, "qd": log.qd, "tau": log.tau}
+    factors = {}
+    for name, value in scale.items():
+        if name not in SCALED:
+            raise DataError(f"cannot scale {name!r}; scales apply to {', '.join(SCALED)}")
+        factor = value if not isinstance(value, str) else parse_scale(value, n)
+        factors[name] = np.broadcast_to(np.asarray(factor, np.float64), (n,)).tolist()
+        if signals[name] is not None:
+            signals[name] = signals[name] * np.asarray(factors[name])
+    return signals, factors
+
+
+def _piece(log, signals, local_t, rows, grid, need, cutoff, rate, prep):
+    """(t, q, qd, qdd, tau) of one stretch between gaps on its grid: resampled,
+    filtered, differentiated; None if the torque topic covers too little of it."""
+    values = {name: _resample(local_t, signals[name][rows], grid)
+              for name in ("q", "qd") if signals[name] is not None}
+    if log.tau_t is None:
+        values["tau"] = _resample(local_t, signals["tau"][rows], grid)
+    else:  # the torque topic's stamps: only the part of the grid they cover
+        inside = (grid >= log.tau_t[0]) & (grid <= log.tau_t[-1])
+        if inside.sum() < need:
+            return None
+        grid = grid[inside]
+        values = {k: v[inside] for k, v in values.items()}
+        values["tau"] = _resample(log.tau_t, signals["tau"], grid)
+    for name, hz in cutoff.items():
+        if hz is not None and name in values:
+            values[name] = _lowpass(values[name], hz, rate)
+    qd, qdd = _derivatives(values["q"], rate, prep)
+    if "qd" in values and prep.derive == "auto":
+        qd = values["qd"]
+    return grid, values["q"], qd, qdd, values["tau"]
+
+
+def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts) -> dict:
+    """What ``metadata["import"]`` says about how the data set was made."""
     derived = ["qdd"] + (["qd"] if log.qd is None or prep.derive == "always" else [])
     gaps = steps[cuts].tolist()
     inner = steps[steps <= max_gap]
-    record = {
-        **{k: v for k, v in log.source.items()},
+    return {
+        **dict(log.source),
         "joints": list(log.joints),
-        "counts": {**log.counts, "gaps": len(gaps), "trajectories": len(out["t"]),
-                   "dropped_short_stretches": dropped},
-        "raw": {"samples": int(t.size), "median_step_s": median,
+        "counts": {**log.counts, "gaps": len(gaps), **counts},
+        "raw": {"samples": int(steps.size + 1), "median_step_s": float(np.median(steps)),
                 "step_jitter_s": float(np.std(inner)) if inner.size else 0.0,
                 "longest_gap_s": max(gaps) if gaps else None},
         "rate_hz": rate, "max_gap_s": max_gap, "interpolation": "cubic spline",
@@ -190,11 +210,6 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
         "preprocessing": {k: (dict(v) if isinstance(v, Mapping) else v)
                           for k, v in asdict(prep).items()},
     }
-    meta = {**(metadata or {}), "rate_hz": rate, "joints": list(log.joints), "import": record}
-    return Dataset(t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
-                   qd=np.concatenate(out["qd"]), qdd=np.concatenate(out["qdd"]),
-                   tau_m=np.concatenate(out["tau"]), trajectory=np.concatenate(out["id"]),
-                   metadata=meta)
 
 
 def _cutoffs(spec, rate: float) -> dict[str, float | None]:
