@@ -477,6 +477,47 @@ def test_arduino_and_platformio_libraries_compile(toolchain, fmt, tmp_path):
         assert "ms per torque" in (out / "README.md").read_text()
 
 
+ARDUINO_STUB = """// The few names of the Arduino core the sketch uses, declared (not the core
+// itself): enough for avr-g++ to check the sketch's C++ and its calls into the C library.
+#pragma once
+struct SerialStub {
+  void begin(unsigned long);
+  int available();
+  float parseFloat();
+  void print(const char *);
+  void print(char);
+  void print(float, int);
+  void println(const char *);
+  void println(unsigned long);
+};
+extern SerialStub Serial;
+unsigned long micros();
+"""
+
+
+def test_arduino_sketch_compiles_against_the_core_api(toolchain, tmp_path):
+    """The example sketch, as C++ with avr-g++ for the Mega, against a declaration-only
+    stub of the Arduino API it calls (Serial, micros); linked with the library's C but not
+    with a core, so this checks the sketch's code and the extern "C" calls, not the core."""
+    from penndyn.embedded._host import run_tool
+
+    model, _ = random_model(SMALL, seed=3)
+    out = tmp_path / "lib"
+    export(model, "arduino-mega", out, fmt="arduino")
+    (tmp_path / "Arduino.h").write_text(ARDUINO_STUB)
+    sketch = out / "examples" / "penndyn_model_serial" / "penndyn_model_serial.ino"
+    cpp = tmp_path / "sketch.cpp"
+    cpp.write_text('#include <Arduino.h>\n' + sketch.read_text())
+    flags = ["-mmcu=atmega2560", "-O2", "-Wall", "-Werror", "-Wno-unused-function"]
+    run_tool(["avr-g++", *flags, "-I", str(tmp_path), "-I", str(out / "src"), "-c", "-o",
+              str(tmp_path / "sketch.o"), str(cpp)], "avr-g++ build of the sketch")
+    run_tool(["avr-gcc", *flags, "-std=gnu99", "-c", "-o", str(tmp_path / "lib.o"),
+              str(out / "src" / "penndyn_model.c")], "avr-gcc build of the library")
+    nm = run_tool(["avr-nm", str(tmp_path / "sketch.o")], "avr-nm").stdout
+    assert " U penndyn_torque" in nm  # C linkage: the unmangled name the library defines
+    assert " T penndyn_torque" in run_tool(["avr-nm", str(tmp_path / "lib.o")], "avr-nm").stdout
+
+
 def test_export_refuses_a_format_for_the_wrong_target(tmp_path, capsys):
     model, _ = random_model(SMALL, seed=3)
     folder = save_model(model, tmp_path / "m")

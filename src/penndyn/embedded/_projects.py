@@ -145,8 +145,8 @@ the serial monitor at 115200 baud and send {3 * dof} numbers (q, qd, qdd).
 ## Latency and memory
 {_measured(info)}
 
-Tested by penndyn: the library's C compiles with avr-gcc and arm-none-eabi-gcc; the
-sketch needs the Arduino core, which penndyn's tests do not have.
+Tested by penndyn: the library's C compiles with avr-gcc and arm-none-eabi-gcc, and the
+sketch with avr-g++ against a declaration-only stub of the Arduino API (not the core).
 """.encode()
     files[f"extras/{LIBRARY}.zip"] = _zip({f"{LIBRARY}/{k}": v for k, v in files.items()})
     return files
