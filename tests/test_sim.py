@@ -113,3 +113,22 @@ def test_bad_settings(robot_a):
         sim.simulate(robot_a, [], 1.0)
     with pytest.raises(SimulationError, match="kind"):
         sim.random_trajectories(robot_a, 1, 1.0, kind="zigzag")
+
+
+def test_sampled_loop_with_the_true_model_tracks_and_its_hold_error_shrinks_with_rate():
+    """simulate_sampled: computed torque with the exact inverse dynamics (friction
+    included), held over each period; the tracking error is the zero-order hold's, so
+    it shrinks as the rate grows (about 1/rate), and a NaN torque is one clear error."""
+    from penndyn.control import true_dynamics
+    from penndyn.sim import random_trajectories, simulate_sampled
+
+    robot = robots.load("robot-friction")
+    ref = random_trajectories(robot, 1, 2.0, "sinusoid", seed=4)[0]
+    rms = [simulate_sampled(robot, ref, 2.0, rate, true_dynamics(robot)).tracking_rms_rad
+           for rate in (100.0, 400.0)]
+    assert rms[1] < rms[0] / 2.5 and rms[1] < 1e-4
+    run = simulate_sampled(robot, ref, 0.5, 100.0, true_dynamics(robot))
+    assert run.q.shape == (50, robot.dof) and run.tau.shape == (50, robot.dof)
+    np.testing.assert_allclose(run.q[0], ref.evaluate(np.zeros(1))[0][0])
+    with pytest.raises(SimulationError, match="NaN or inf"):
+        simulate_sampled(robot, ref, 0.5, 100.0, lambda q, qd, a: np.full_like(q, np.nan))
