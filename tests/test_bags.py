@@ -329,3 +329,25 @@ def test_noise_study_quick(tmp_path, capsys):
     assert (out / "noise.jsonl").read_text().count("\n") == lines
     assert main(["reproduce", "noise", "--quick", "--report-only", "--out", str(out)]) == 0
     assert capsys.readouterr().out == first
+
+
+def test_a_jittered_csv_is_resampled_like_a_bag(arm, log_data, tmp_path, capsys):
+    """A CSV log with jittered time stamps and no qd/qdd: refused as before without
+    --resample; with it, on the 100 Hz grid, filtered, and close to the simulation."""
+    rng = np.random.default_rng(5)
+    t = log_data.t + rng.uniform(-0.002, 0.002, len(log_data))
+    rows = ["t,q1,q2,q3,tau1,tau2,tau3"] + [
+        ",".join(repr(float(v)) for v in (t[i], *log_data.q[i], *log_data.tau_m[i]))
+        for i in range(len(log_data))]
+    path = tmp_path / "log.csv"
+    path.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "d.npz"
+    args = ["data", "import", str(path), "--robot-dof", "3", "--out", str(out)]
+    assert main(args) == 2 and "uniform sampling" in capsys.readouterr().err
+    assert main([*args, "--resample", "--rate", "100"]) == 0
+    data = Dataset.load(out)
+    assert data.metadata["import"]["storage"] == "csv"
+    assert data.metadata["import"]["filter"]["cutoff_hz"]["q"] == 10.0
+    truth = np.stack([np.interp(data.t, log_data.t, log_data.q[:, j]) for j in range(3)], 1)
+    inner = slice(20, -20)
+    assert np.max(np.abs(data.q[inner] - truth[inner])) < 0.02

@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     csv_args.add_argument("--index-base", type=count(0), default=1,
                           help="number of the first joint")
+    csv_args.add_argument("--resample", action="store_true",
+                          help="put the log on a uniform grid as a bag is (--rate, --max-gap, "
+                          "--cutoff, --scale, --derive apply): for jittered time stamps")
     p.add_argument("--rate", type=positive(1e6),
                    help="bags: the grid's rate in Hz (default the log's); CSV: the rate when "
                    "there is no time column")
@@ -321,9 +324,12 @@ def _import_csv(args: argparse.Namespace) -> Dataset:
                 f"with {robot.dof} joints"
             )
         meta["robot"] = robot.name
+    prep = (_preprocessing(args, args.robot_dof, _pairs(args.scale, "--scale"))
+            if args.resample else None)
     return read_csv(
-        args.file, args.robot_dof, columns, args.index_base, args.rate, args.savgol_window,
-        args.savgol_order, metadata=meta,
+        args.file, args.robot_dof, columns, args.index_base,
+        None if args.resample else args.rate, args.savgol_window, args.savgol_order,
+        metadata=meta, preprocessing=prep,
     )
 
 
@@ -360,7 +366,12 @@ def _import_bag(args: argparse.Namespace) -> Dataset:
             raise DataError("--torque-scale applies to --torque-topic; use --scale tau=... "
                             "for the messages' effort")
         scale["tau"] = args.torque_scale
-    scale = {k: parse_scale(v, len(joints)) if k in ("q", "qd", "tau") else v
+    return preprocess(log, _preprocessing(args, len(joints), scale), metadata=meta)
+
+
+def _preprocessing(args: argparse.Namespace, dof: int, scale: dict[str, Any]) -> Preprocessing:
+    """The grid, filter, derivatives and units the import flags ask for."""
+    scale = {k: parse_scale(v, dof) if k in ("q", "qd", "tau") else v
              for k, v in scale.items()}
     cutoff: dict[str, float | None] | str = "auto"
     if args.no_filter:
@@ -369,11 +380,10 @@ def _import_bag(args: argparse.Namespace) -> Dataset:
         cutoff = {"q": "auto", "qd": "auto", "tau": "auto"}
         for name, value in _pairs(args.cutoff, "--cutoff").items():
             cutoff[name] = None if value == "none" else _hz(value, name)
-    prep = Preprocessing(rate=args.rate, max_gap=args.max_gap, cutoff=cutoff,
+    return Preprocessing(rate=args.rate, max_gap=args.max_gap, cutoff=cutoff,
                          derive=args.derive, derivative=args.derivative,
                          savgol_window=args.savgol_window, savgol_order=args.savgol_order,
                          scale=scale)
-    return preprocess(log, prep, metadata=meta)
 
 
 def _hz(text: str, name: str) -> float:

@@ -13,7 +13,7 @@ from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
 from penndyn.data._diagnose import diagnose, plot_diagnosis, qdd_noise
 from penndyn.data._plot import plot_dataset
-from penndyn.data._prep import Preprocessing, parse_scale, preprocess
+from penndyn.data._prep import Preprocessing, join, parse_scale, preprocess
 
 __all__ = [
     "DEFAULT_COLUMNS",
@@ -26,6 +26,7 @@ __all__ = [
     "Preprocessing",
     "bag_storage",
     "diagnose",
+    "join",
     "plot_diagnosis",
     "qdd_noise",
     "parse_scale",

@@ -12,7 +12,9 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from penndyn._io import atomic_write_text
+from penndyn.data._bag import JointLog
 from penndyn.data._dataset import LATENTS, SIGNALS, Dataset
+from penndyn.data._prep import Preprocessing, join, preprocess
 from penndyn.errors import DataError
 
 #: Default column names; ``{i}`` is the joint number (1-based by default).
@@ -40,6 +42,7 @@ def read_csv(
     savgol_order: int = 3,
     uniform_tolerance: float = 0.05,
     metadata: Mapping | None = None,
+    preprocessing: Preprocessing | None = None,
 ) -> Dataset:
     """Import a CSV log with a header row into a ``Dataset``.
 
@@ -57,6 +60,9 @@ def read_csv(
             step accepted when deriving qd and qdd.
 
     q and tau_m are required; qd and qdd are derived from q when absent.
+    preprocessing: each trajectory of the log goes through ``preprocess`` (a uniform grid
+    at its rate, gaps split, filtering, qd and qdd from q) as a bag does; then jittered
+    time stamps are fine, and logged qdd and the latents are not used.
     """
     source = Path(path)
     if not source.is_file():
@@ -108,6 +114,17 @@ def read_csv(
         traj = raw.astype(np.int64)
     ids = np.zeros(t.size, np.int64) if traj is None else traj
     qd, qdd = take("qd", False), take("qdd", False)
+    if preprocessing is not None:
+        joints = tuple(patterns["q"].format(i=j + index_base) for j in range(dof))
+        parts = []
+        for tid in np.unique(ids):
+            rows = ids == tid
+            log = JointLog(joints, t[rows], q[rows], None if qd is None else qd[rows],
+                           tau_m[rows], source={"path": str(source), "storage": "csv",
+                                                "trajectory": int(tid)})
+            parts.append(preprocess(log, preprocessing))
+        first = parts[0].metadata
+        return join(parts, {**first, "source": str(source), "dof": dof, **(metadata or {})})
     derived = []
     if qd is None or qdd is None:
         d1, d2 = _derivatives(

@@ -267,3 +267,22 @@ def _derivatives(q: np.ndarray, rate: float, prep: Preprocessing):
     qd = np.gradient(q, step, axis=0)
     return qd, np.gradient(qd, step, axis=0)
 
+
+
+def join(parts: list[Dataset], metadata: Mapping[str, Any] | None = None) -> Dataset:
+    """One data set of several (logs imported one by one), trajectories renumbered in
+    order; the metadata is ``metadata`` or the first part's."""
+    if not parts:
+        raise DataError("nothing to join")
+    ids, offset = [], 0
+    for part in parts:
+        local = np.unique(part.trajectory, return_inverse=True)[1]
+        ids.append(local + offset)
+        offset += int(local.max()) + 1
+    return Dataset(t=np.concatenate([p.t for p in parts]),
+                   q=np.concatenate([p.q for p in parts]),
+                   qd=np.concatenate([p.qd for p in parts]),
+                   qdd=np.concatenate([p.qdd for p in parts]),
+                   tau_m=np.concatenate([p.tau_m for p in parts]),
+                   trajectory=np.concatenate(ids),
+                   metadata=dict(parts[0].metadata if metadata is None else metadata))

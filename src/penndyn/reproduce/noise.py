@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from penndyn._io import append_json_line, read_json_lines
 from penndyn._plotting import pyplot, save_png
-from penndyn.data import Dataset, JointLog, Preprocessing, diagnose, preprocess
+from penndyn.data import Dataset, JointLog, Preprocessing, diagnose, join, preprocess
 from penndyn.errors import PenndynError
 from penndyn.eval import evaluate
 from penndyn.reproduce._common import Budget, training_data, write_outputs
@@ -68,16 +68,6 @@ def noisy_log(clean: Dataset, q_std: float, tau_std: float, seed: int) -> list[J
     return logs
 
 
-def _joined(parts: list[Dataset]) -> Dataset:
-    return Dataset(t=np.concatenate([p.t for p in parts]),
-                   q=np.concatenate([p.q for p in parts]),
-                   qd=np.concatenate([p.qd for p in parts]),
-                   qdd=np.concatenate([p.qdd for p in parts]),
-                   tau_m=np.concatenate([p.tau_m for p in parts]),
-                   trajectory=np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)]),
-                   metadata={"import": parts[0].metadata["import"]})
-
-
 def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
                     threads: int = 2, report_only: bool = False) -> dict[str, Any]:
     """Run the study; writes noise.{md,csv,json} and noise.png to ``out``. Each fit is
@@ -109,7 +99,7 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: boo
         row = done.get((q_std, prep_name))
         if row is None:
             logs = noisy_log(clean, q_std, tau_std, seed + 17)
-            data = _joined([preprocess(log, PREPROCESSING[prep_name]) for log in logs])
+            data = join([preprocess(log, PREPROCESSING[prep_name]) for log in logs])
             report = diagnose(data, min_static=base.min_static)
             config, loosened = base, None
             if report["static"]["samples"] < report["static"]["needed"]:
