@@ -124,8 +124,6 @@ def read_bag(
     except AnyReaderError as exc:
         raise DataError(f"{source}: cannot read the bag ({exc})") from None
     except (OSError, ValueError, KeyError, IndexError, EOFError) as exc:
-        if isinstance(exc, DataError):
-            raise
         raise DataError(f"{source}: the bag is damaged or truncated ({type(exc).__name__}: "
                         f"{exc})") from None
     if tau is None:

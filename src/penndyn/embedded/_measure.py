@@ -24,6 +24,8 @@ CROSS_FLAGS = ("-O2", "-ffp-contract=off", "-fno-strict-aliasing",
                "-fno-tree-loop-distribute-patterns", "-std=gnu99",
                "-fstack-usage")
 AVR_FLASH_WINDOW = 60 * 1024  # __flash reaches the first 64 KB; beyond, __memx
+#: Headers the firmware sources include (start-up, the STM32F4's USART1).
+START_HEADERS = ("cortexm_start.h", "stm32f4_usart1.h")
 
 
 def cache_dir() -> Path:
@@ -163,7 +165,7 @@ def _model_memory(target: Target, obj: Path, su: Path) -> tuple[int, int]:
 def build_firmware(sources: Sources, target: Target, reps: int, folder: Path) -> Path:
     """Compile and link the harness with the generated torque; returns the ELF."""
     write_sources(sources, folder)
-    for name in ("bench_main.c", f"start_{_start_name(target)}.c"):
+    for name in ("bench_main.c", f"start_{_start_name(target)}.c", *START_HEADERS):
         (folder / name).write_text(_support(name))
     cc = _compiler(target)
     flags = [*CROSS_FLAGS, *target.cflags]

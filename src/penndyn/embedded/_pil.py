@@ -27,6 +27,7 @@ from penndyn.embedded._api import check_fits, generate
 from penndyn.embedded._host import ToolchainError, run_tool, write_sources
 from penndyn.embedded._measure import (
     CROSS_FLAGS,
+    START_HEADERS,
     _linker_script,
     _support,
     measure,
@@ -126,12 +127,13 @@ class FirmwareTorque:
 
 def _build(sources, target, folder: Path) -> Path:
     write_sources(sources, folder)
-    (folder / "pil.c").write_text(_support("pil_cortexm.c"))
+    for name in ("pil_cortexm.c", *START_HEADERS):
+        (folder / name).write_text(_support(name))
     (folder / "image.ld").write_text(_linker_script(target))
     elf = folder / "pil.elf"
     flags = [*CROSS_FLAGS, *target.cflags]
     run_tool(["arm-none-eabi-gcc", *flags, "-nostdlib", "-nostartfiles", "-T",
-              str(folder / "image.ld"), "-o", str(elf), str(folder / "pil.c"),
+              str(folder / "image.ld"), "-o", str(elf), str(folder / "pil_cortexm.c"),
               str(folder / "penndyn_model.c"), "-lgcc"], "link of the PIL firmware",
              cwd=folder)
     return elf

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from penndyn.embedded._codegen import Sources
+from penndyn.embedded._measure import START_HEADERS, _support
 from penndyn.errors import PenndynError
 
 FORMATS = ("files", "arduino", "platformio", "cmake")
@@ -246,59 +247,34 @@ SECTIONS {
 }
 """
 
-STARTUP = """/* STM32F4 start-up: vector table, .data/.bss, FPU on, then main(). */
-#include <stdint.h>
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
+STARTUP = """/* STM32F4 start-up (cortexm_start.h: .data/.bss, FPU, vectors), then main(). */
+#include "cortexm_start.h"
 int main(void);
 
 void pd_reset(void) {
-    uint32_t *src = &_sidata, *dst = &_sdata;
-    while (dst < &_edata) *dst++ = *src++;
-    for (dst = &_sbss; dst < &_ebss;) *dst++ = 0;
-    *(volatile uint32_t *)0xE000ED88u |= 0xFu << 20; /* CPACR: CP10, CP11 full access */
-    __asm__ volatile("dsb\\n\\tisb");
+    pd_start_memory();
     main();
     for (;;) {}
 }
-
-static void pd_fault(void) { for (;;) {} }
-
-__attribute__((section(".vectors"), used))
-const void *pd_vectors[16] = {
-    &_estack, (void *)pd_reset, (void *)pd_fault, (void *)pd_fault, (void *)pd_fault,
-    (void *)pd_fault, (void *)pd_fault, 0, 0, 0, 0, (void *)pd_fault, (void *)pd_fault, 0,
-    (void *)pd_fault, (void *)pd_fault,
-};
 """
 
-MAIN = """/* The torque of one test state, printed over USART1 (PA9, 115200 baud at the reset
-   clock, HSI 16 MHz) and timed with the DWT cycle counter. QEMU models no DWT: there
-   the count reads 0. */
+MAIN = """/* The torque of one test state, printed over USART1 (stm32f4_usart1.h: PA9,
+   115200 baud at the reset clock, HSI 16 MHz) and timed with the DWT cycle counter.
+   QEMU models no DWT: there the count reads 0. */
 #include <stdint.h>
 #include "penndyn_model.h"
 
-#define REG(a) (*(volatile uint32_t *)(a))
-#define RCC_AHB1ENR REG(0x40023830u)
-#define RCC_APB2ENR REG(0x40023844u)
-#define GPIOA_MODER REG(0x40020000u)
-#define GPIOA_AFRH REG(0x40020024u)
-#define USART1_SR REG(0x40011000u)
-#define USART1_DR REG(0x40011004u)
-#define USART1_BRR REG(0x40011008u)
-#define USART1_CR1 REG(0x4001100Cu)
-#define DEMCR REG(0xE000EDFCu)
-#define DWT_CTRL REG(0xE0001000u)
-#define DWT_CYCCNT REG(0xE0001004u)
+#include "stm32f4_usart1.h"
+#define DEMCR PD_REG(0xE000EDFCu)
+#define DWT_CTRL PD_REG(0xE0001000u)
+#define DWT_CYCCNT PD_REG(0xE0001004u)
 
 static const float q[PENNDYN_DOF] = {@Q@};
 static const float qd[PENNDYN_DOF] = {@QD@};
 static const float qdd[PENNDYN_DOF] = {@QDD@};
 static float tau[PENNDYN_DOF];
 
-static void put(char c) {
-    while (!(USART1_SR & (1u << 7))) {} /* TXE */
-    USART1_DR = (uint32_t)(unsigned char)c;
-}
+static void put(char c) { pd_usart1_put((uint8_t)c); }
 
 static void puts_(const char *s) { while (*s) put(*s++); }
 
@@ -323,15 +299,6 @@ static void put_float(float x) { /* sign, 6 decimals: enough to read; the hex is
     for (uint32_t d = 100000u; d; d /= 10u) put((char)('0' + frac / d % 10u));
 }
 
-static void uart_init(void) {
-    RCC_AHB1ENR |= 1u << 0;                      /* GPIOA */
-    RCC_APB2ENR |= 1u << 4;                      /* USART1 */
-    GPIOA_MODER = (GPIOA_MODER & ~(3u << 18)) | (2u << 18);  /* PA9 alternate function */
-    GPIOA_AFRH = (GPIOA_AFRH & ~(0xFu << 4)) | (7u << 4);    /* AF7: USART1_TX */
-    USART1_BRR = 0x8Bu;                          /* 16 MHz / 115200 */
-    USART1_CR1 = (1u << 13) | (1u << 3);         /* UE, TE */
-}
-
 #ifdef PD_QEMU
 static void pd_exit(void) { /* semihosting SYS_EXIT, ADP_Stopped_ApplicationExit */
     __asm__ volatile("movs r0, #0x18\\n\\tldr r1, =0x20026\\n\\tbkpt 0xab" ::: "r0", "r1");
@@ -339,7 +306,7 @@ static void pd_exit(void) { /* semihosting SYS_EXIT, ADP_Stopped_ApplicationExit
 #endif
 
 int main(void) {
-    uart_init();
+    pd_usart1_init();
     DEMCR |= 1u << 24;   /* TRCENA */
     DWT_CYCCNT = 0;
     DWT_CTRL |= 1u;      /* CYCCNTENA */
@@ -384,7 +351,8 @@ def _cmake(c_files: dict[str, bytes], info: dict[str, Any]) -> dict[str, bytes]:
     files = {f"src/{name}": data for name, data in c_files.items()}
     files.update({"CMakeLists.txt": CMAKE_LISTS.encode(), "arm-none-eabi.cmake":
                   TOOLCHAIN.encode(), "stm32f4.ld": LINKER.encode(),
-                  "startup.c": STARTUP.encode(), "main.c": main.encode()})
+                  "startup.c": STARTUP.encode(), "main.c": main.encode(),
+                  **{name: _support(name).encode() for name in START_HEADERS}})
     files["README.md"] = f"""# penndyn_demo: the model on an STM32F4 (CMake, arm-none-eabi)
 
 {_summary(info)}

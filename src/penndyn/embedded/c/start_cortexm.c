@@ -1,6 +1,5 @@
 /* Cortex-M start-up for QEMU: vector table, .data/.bss set-up, FPU on, semihosting exit. */
-#include <stdint.h>
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
+#include "cortexm_start.h"
 int pd_bench(void);
 extern char pd_hex[];
 
@@ -17,23 +16,8 @@ static void pd_exit(void) {
 }
 
 void pd_reset(void) {
-    uint32_t *src = &_sidata, *dst = &_sdata;
-    while (dst < &_edata) *dst++ = *src++;
-    for (dst = &_sbss; dst < &_ebss;) *dst++ = 0;
-#if defined(__ARM_FP)
-    *(volatile uint32_t *)0xE000ED88u |= 0xFu << 20; /* CPACR: CP10, CP11 full access */
-    __asm__ volatile("dsb\n\tisb");
-#endif
+    pd_start_memory();
     pd_bench();
     pd_print(pd_hex);
     pd_exit();
 }
-
-static void pd_fault(void) { for (;;) {} }
-
-__attribute__((section(".vectors"), used))
-const void *pd_vectors[16] = {
-    &_estack, (void *)pd_reset, (void *)pd_fault, (void *)pd_fault, (void *)pd_fault,
-    (void *)pd_fault, (void *)pd_fault, 0, 0, 0, 0, (void *)pd_fault, (void *)pd_fault, 0,
-    (void *)pd_fault, (void *)pd_fault,
-};
