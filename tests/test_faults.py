@@ -156,3 +156,149 @@ def test_states_are_checked_at_every_entry_point():
             call(q=ok, qd=np.full((2, 3), np.nan), qdd=ok)
         with pytest.raises(DataError, match="qdd has 1 rows"):
             call(q=ok, qd=ok, qdd=np.zeros((1, 3)))
+
+
+def _failing_fsync(monkeypatch, fail_at: int | None):
+    """Patch os.fsync: count calls on files; the ``fail_at``-th raises ENOSPC, as a full
+    disk does when the data cannot be written out."""
+    import errno
+    import stat
+
+    real = os.fsync
+    calls = {"n": 0}
+
+    def fsync(fd):
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            calls["n"] += 1
+            if calls["n"] == fail_at:
+                raise OSError(errno.ENOSPC, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return calls, real
+
+
+def _files(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_full_disk_at_every_write_then_resume_gives_the_same_weights(data, whole, tmp_path,
+                                                                        monkeypatch):
+    """ENOSPC at each fsync of a run (checkpoints, weights, metrics, manifest, log lines):
+    the error reaches the caller, no temporary file or lock is left, an old model that
+    --force was replacing is unchanged, and once space is back, resume (or training
+    again) ends in the weights of an uninterrupted run."""
+    calls, real = _failing_fsync(monkeypatch, None)
+    train.train(data, CONFIG, FAST, out=tmp_path / "count")
+    writes = calls["n"]
+    assert writes >= 10
+    expected = _state(whole.model)
+    old = tmp_path / "old"
+    shutil.copytree(whole.folder, old)
+    before = _files(old)
+    for k in range(1, writes + 1):
+        out = tmp_path / f"k{k}"
+        _failing_fsync(monkeypatch, k)
+        with pytest.raises(OSError, match="No space left"):
+            train.train(data, CONFIG, FAST, out=out)
+        if k % 4 == 1:  # a replacement cut by a full disk leaves the old model as it was
+            with pytest.raises(OSError, match="No space left"):
+                _failing_fsync(monkeypatch, k)
+                train.train(data, CONFIG, FAST, out=old, force=True)
+            assert _files(old) == before, k
+            # beside it only locks and the resumable staging folder, no half-swapped copy
+            hidden = {p.name for p in tmp_path.iterdir() if p.name.startswith(".")
+                      and not p.name.endswith(".lock")}
+            assert hidden <= {".old.partial"}, (k, hidden)
+        monkeypatch.setattr(os, "fsync", real)
+        leftovers = [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+        assert not leftovers, (k, leftovers)
+        if (out / _folder.CHECKPOINT).exists():
+            model = train.train(data, CONFIG, FAST, out=out, resume=True).model
+        else:
+            model = train.train(data, CONFIG, FAST, out=out, force=True).model
+        got = _state(model)
+        assert all(torch.equal(expected[n], got[n]) for n in expected), k
+    retried = train.train(data, CONFIG, FAST, out=old, force=True).model  # space is back
+    assert all(torch.equal(expected[n], v) for n, v in _state(retried).items())
+    assert not (tmp_path / ".old.partial").exists()
+
+
+def test_a_full_disk_is_one_line_exit_1_from_the_cli(data, tmp_path, monkeypatch, capsys):
+    from penndyn.cli import main
+
+    data.save(tmp_path / "d.npz")
+    _failing_fsync(monkeypatch, 3)
+    code = main(["train", str(tmp_path / "d.npz"), "--model", "tspenn", "--hidden", "8,8",
+                 "--epochs", "2", "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert err.startswith("penndyn: cannot ") and err.count("\n") == 1
+    assert "No space left on device" in err
+
+
+def _cli(argv, capsys):
+    from penndyn.cli import main
+
+    code = main(argv)
+    err = capsys.readouterr().err
+    return code, err
+
+
+@pytest.mark.parametrize("content, message", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "holds a JSON list"),
+    ('{"rows": 3}', "no 'space'"),
+    ('{"space": {"widths": [8]}, "entries": [{"x": 1}], "deadline_ms": 5, "target": "t"}',
+     "a field is missing or mistyped"),
+    ('{"space": {}, "entries": [], "deadline_ms": "5", "target": "t"}', "'deadline_ms' is '5'"),
+])
+def test_a_bad_table_or_search_settings_file_is_one_line(content, message, tmp_path,
+                                                         monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "table.json").write_text(content)
+    code, err = _cli(["nas-bench", "compare", "--table", "table.json"], capsys)
+    assert code == 2 and err.startswith("penndyn: error: ") and err.count("\n") == 1, err
+    assert message in err
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "search.json").write_text(content)
+    code, err = _cli(["search", "--resume", "s"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "search's settings" in err, err
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["search.json"]
+
+
+def test_files_given_on_the_command_line_are_checked_before_the_work(tmp_path, monkeypatch,
+                                                                    capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "folder").mkdir()
+    code, err = _cli(["simulate", "--seconds", "1", "--trajectories", "1", "--out", "d.npz",
+                      "--json", "folder"], capsys)
+    assert code == 2 and "--json: folder is a folder" in err and err.count("\n") == 1
+    assert not (tmp_path / "d.npz").exists()  # refused before the simulation ran
+    (tmp_path / "log.csv").write_text("t,q_1,tau_1\n0,0,0\n0.01,0,0\n")
+    for pattern, message in (("q=pos_{j}", "only {i}"), ("q=pos", "must contain {i}")):
+        code, err = _cli(["data", "import", "log.csv", "--robot-dof", "1", "--map", pattern,
+                          "--out", "x.npz"], capsys)
+        assert code == 2 and message in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "log.csv"]
+
+
+def test_the_lock_of_out_dot_lies_beside_the_folder(data, tmp_path, monkeypatch):
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    train.train(data, CONFIG, FAST, out=".")
+    assert not [p.name for p in here.iterdir() if p.name.endswith(".lock")]
+    assert (tmp_path / ".here.lock").exists()
+    assert _folder.load_model(here) is not None  # its manifest lists every file in it
+
+
+def test_an_export_whose_constants_float32_cannot_hold_is_refused(tmp_path):
+    from penndyn.embedded import ConstantRangeError, generate_float
+    from penndyn.models import PENN
+
+    for alpha in (1e300, 1e-300):
+        with pytest.raises(ConstantRangeError, match="float32 cannot hold"):
+            generate_float(PENN(2, hidden=(4,), alpha=alpha))
+    generate_float(PENN(2, hidden=(4,), alpha=1e3))  # in range: fine

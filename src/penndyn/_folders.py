@@ -137,9 +137,15 @@ def ownership(folder: Path, kind: str) -> str:
     return "ours"
 
 
+def _absolute(folder: Path) -> Path:
+    """``folder`` absolute and normalized (``.``, ``..`` and ``a/..`` removed): its name
+    and parent are those of the folder itself."""
+    return Path(os.path.abspath(folder))
+
+
 def staging_path(folder: Path) -> Path:
     """Where the replacement of ``folder`` is built: a hidden sibling."""
-    folder = Path(folder)
+    folder = _absolute(folder)
     return folder.parent / f".{folder.name}.partial"
 
 
@@ -147,7 +153,7 @@ def swap_in(staging: Path, folder: Path) -> None:
     """Replace ``folder`` (the caller checked that it is penndyn's) by ``staging`` with
     renames; the old folder is removed last. It is first renamed onto a fresh, empty
     folder of a name no one else holds, so nothing but it is ever removed."""
-    staging, folder = Path(staging), Path(folder)
+    staging, folder = Path(staging), _absolute(folder)
     if not folder.exists():
         os.replace(staging, folder)
         return
@@ -160,8 +166,9 @@ def swap_in(staging: Path, folder: Path) -> None:
 @contextlib.contextmanager
 def lock(folder: Path) -> Iterator[None]:
     """Hold the lock of ``folder`` (a file beside it) for the block; a second writer gets
-    a ``FolderError`` naming the holder."""
-    folder = Path(folder)
+    a ``FolderError`` naming the holder. ``.`` and ``..`` are resolved first, so the lock
+    of ``--out .`` lies beside the current folder, never in it."""
+    folder = _absolute(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     path = folder.parent / f".{folder.name}.lock"
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)

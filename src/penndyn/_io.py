@@ -108,3 +108,30 @@ def read_json_lines(path: str | os.PathLike[str]) -> tuple[list[dict], list[int]
         else:
             bad.append(number)
     return records, bad
+
+
+def read_json(path: str | os.PathLike[str], what: str,
+              required: dict[str, type | tuple[type, ...]] | None = None) -> dict:
+    """A JSON object from ``path``, checked: UTF-8, valid JSON, an object, and each key of
+    ``required`` present with a value of its type. Anything else is one ``DataError``
+    naming the file (``what`` says what it should be, e.g. "a search's settings")."""
+    from penndyn.errors import DataError  # noqa: PLC0415 (errors imports nothing of ours)
+
+    target = Path(path)
+    try:
+        value = json.loads(target.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{target}: not UTF-8 text (byte {exc.start}); it is not {what}"
+                        ) from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{target}: not valid JSON ({exc.msg}, line {exc.lineno}); it is "
+                        f"not {what}") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{target}: holds a JSON {type(value).__name__}, not {what}")
+    for key, kind in (required or {}).items():
+        if key not in value:
+            raise DataError(f"{target}: no {key!r}; it is not {what}")
+        if not isinstance(value[key], kind) or isinstance(value[key], bool) and kind in (
+                int, float, (int, float)):
+            raise DataError(f"{target}: {key!r} is {value[key]!r}; it is not {what}")
+    return value

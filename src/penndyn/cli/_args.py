@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from pathlib import Path
 
 from penndyn._checks import number
 from penndyn.errors import PenndynError
@@ -52,3 +53,17 @@ def positive(high: float | None = None) -> Callable[[str], float]:
 def count(low: int = 1, high: int | None = None) -> Callable[[str], int]:
     """An integer in [low, high]."""
     return _parser(int, True, low=low, high=high)
+
+
+def output_file(text: str) -> Path:
+    """A file to write (``--json FILE``), checked before any work: not a folder, and in
+    a folder (not under a file)."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; give a file name")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: {parent} is not a folder")
+    return path

@@ -11,7 +11,7 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
-from penndyn.cli._args import Parser, count, positive, real
+from penndyn.cli._args import Parser, count, output_file, positive, real
 from penndyn.data import (
     Dataset,
     Preprocessing,
@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an earlier run in --out "
                    "(after the new one is done; a folder penndyn did not write is never "
                    "changed)")
-    p.add_argument("--json", type=Path, metavar="FILE", help="also write the figures here")
+    p.add_argument("--json", type=output_file, metavar="FILE", help="also write the figures here")
     p.set_defaults(handler=_learn.cmd_run)
 
     p = sub.add_parser("robots", help="list the robots with the magnitudes of H and g")
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="simulate a robot under computed-torque control")
     _simulation_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
-    p.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    p.add_argument("--json", type=output_file, metavar="FILE", help="also write the summary here")
     p.set_defaults(handler=cmd_simulate)
 
     data = sub.add_parser("data", help="inspect and import data sets")

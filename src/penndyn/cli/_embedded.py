@@ -8,7 +8,7 @@ from pathlib import Path
 
 from penndyn import train
 from penndyn._io import atomic_write_text
-from penndyn.cli._args import count
+from penndyn.cli._args import count, output_file
 from penndyn.cli._learn import write_json
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
@@ -31,7 +31,7 @@ def add_parsers(sub) -> None:
                    "set")
     p.add_argument("--out", type=Path, required=True, help="output folder (onnx: file)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_export)
 
     p = sub.add_parser("latency", help="measure a model's torque on simulated boards, or fit "
@@ -45,7 +45,7 @@ def add_parsers(sub) -> None:
                    "latency models (writes --fit-out)")
     p.add_argument("--fit-out", type=Path,
                    default=Path("src/penndyn/embedded/latency_models.json"))
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_latency)
 
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from penndyn import robots, train
 from penndyn._io import atomic_write_text
-from penndyn.cli._args import count, positive, real
+from penndyn.cli._args import count, output_file, positive, real
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.models import FRICTION_HEADS
@@ -59,7 +59,7 @@ def add_parsers(sub) -> None:
                    "(after the new one is trained; a folder penndyn did not write is never "
                    "changed)")
     p.add_argument("--out", type=Path, required=True, help="model folder")
-    p.add_argument("--json", type=Path, metavar="FILE", help="also write the metrics here")
+    p.add_argument("--json", type=output_file, metavar="FILE", help="also write the metrics here")
     p.set_defaults(handler=cmd_train)
 
     p = sub.add_parser("baseline", help="what a user would pick instead, on the same data and "
@@ -76,13 +76,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--threads", type=count(1, 1024), default=2)
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_baseline)
 
     p = sub.add_parser("evaluate", help="torque error and latent errors of a model on data")
     p.add_argument("model", type=Path, help="model folder")
     p.add_argument("data", type=Path, help="data set (.npz)")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_evaluate)
 
     p = sub.add_parser("control", help="closed-loop tracking with learned models")
@@ -99,7 +99,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--backend", choices=("numpy", "c"), default="numpy",
                    help="the models' torque in the loop: a float64 numpy snapshot, or the "
                    "generated C built for this machine (needs gcc)")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
@@ -119,7 +119,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--threads", type=count(1, 1024), default=2, help="torch threads for training")
     p.add_argument("--workers", type=count(1, 1024), default=2, help="fig8/fig9: parallel children")
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)
 
 

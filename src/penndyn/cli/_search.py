@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from penndyn.cli._args import count, positive, real
+from penndyn._io import read_json
+from penndyn.cli._args import count, output_file, positive, real
 from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
+
+#: What --resume reads from search.json, and a nas-bench table must hold.
+SEARCH_SETTINGS = {"space": dict, "budget": dict, "reward": dict, "data": str, "target": str,
+                   "deadline_s": (int, float), "int8": bool, "method": str, "seed": int}
+TABLE_KEYS = {"space": dict, "entries": list, "deadline_ms": (int, float), "target": str}
 
 
 def add_parsers(sub) -> None:
@@ -35,7 +40,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", type=Path)
     p.add_argument("--force", action="store_true", help="replace an earlier search in --out "
                    "(after the new one ended; a folder penndyn did not write is never changed)")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_search)
 
     bench = sub.add_parser("nas-bench", help="the tabular search benchmark")
@@ -65,7 +70,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--methods", default="rl,random,tpe")
     p.add_argument("--max-trials", type=count(1), help="a run not at the goal after this many "
                    "trials counts as unsolved (default: 3 x the table's architectures)")
-    p.add_argument("--json", type=Path, metavar="FILE")
+    p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_bench_compare)
 
 
@@ -82,15 +87,19 @@ def _resume_settings(args: argparse.Namespace) -> None:
     path = folder / "search.json"
     if not path.is_file():
         raise PenndynError(f"--resume {folder}: no search there (missing search.json)")
-    saved = json.loads(path.read_text())
-    space, budget = saved["space"], saved["budget"]
-    args.out, args.data = folder, Path(saved["data"])
-    args.target, args.deadline_ms = saved["target"], 1e3 * saved["deadline_s"]
-    args.int8, args.method, args.seed = saved["int8"], saved["method"], saved["seed"]
-    args.widths = ",".join(str(w) for w in space["widths"])
-    args.max_layers = space["max_layers"]
-    args.alphas = ",".join(repr(a) for a in space["alphas"])
-    args.epochs, args.lam = budget["epochs"], saved["reward"]["lam"]
+    saved = read_json(path, "a search's settings", SEARCH_SETTINGS)
+    try:
+        space, budget = saved["space"], saved["budget"]
+        args.out, args.data = folder, Path(saved["data"])
+        args.target, args.deadline_ms = saved["target"], 1e3 * saved["deadline_s"]
+        args.int8, args.method, args.seed = saved["int8"], saved["method"], saved["seed"]
+        args.widths = ",".join(str(w) for w in space["widths"])
+        args.max_layers = space["max_layers"]
+        args.alphas = ",".join(repr(a) for a in space["alphas"])
+        args.epochs, args.lam = budget["epochs"], saved["reward"]["lam"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PenndynError(f"{path}: a setting is missing or mistyped ({exc!r}); it is not "
+                           "a search's settings") from None
     args.trials = args.trials or saved.get("trials")
     args.resume = True
 
@@ -157,8 +166,8 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
     reuse = None
     if args.reuse is not None:
         try:
-            reuse = json.loads(Path(args.reuse).read_text())
-        except (OSError, ValueError) as err:
+            reuse = read_json(args.reuse, "a nas-bench table", TABLE_KEYS)
+        except OSError as err:
             raise PenndynError(f"--reuse {args.reuse}: not a readable table ({err})") from None
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
                         repeats=args.repeats, space=space, reuse=reuse,
@@ -181,7 +190,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     path = args.table or DEFAULT_TABLE
     if not Path(path).is_file():
         raise PenndynError(f"no benchmark table at {path}; run penndyn nas-bench build")
-    table = json.loads(Path(path).read_text())
+    table = read_json(path, "a nas-bench table", TABLE_KEYS)
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine

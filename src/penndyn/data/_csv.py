@@ -32,6 +32,19 @@ DEFAULT_COLUMNS: dict[str, str] = {
 }
 
 
+def _check_pattern(field: str, pattern: str) -> None:
+    """A column pattern formats with ``{i}`` (the joint number) and nothing else; a
+    per-joint field's pattern names ``{i}``."""
+    try:
+        pattern.format(i=1)
+    except (KeyError, IndexError, ValueError, AttributeError) as exc:
+        raise DataError(f"column pattern {field}={pattern!r}: only {{i}} (the joint number) "
+                        f"may stand in braces ({type(exc).__name__}: {exc})") from None
+    if field not in ("t", "trajectory") and pattern.format(i=1) == pattern.format(i=2):
+        raise DataError(f"column pattern {field}={pattern!r} must contain {{i}}, the joint "
+                        "number, e.g. 'pos_{i}'")
+
+
 def read_csv(
     path: str | os.PathLike[str],
     dof: int,
@@ -73,6 +86,8 @@ def read_csv(
     unknown = set(patterns) - set(DEFAULT_COLUMNS)
     if unknown:
         raise DataError(f"unknown column mapping fields {sorted(unknown)}")
+    for field, pattern in patterns.items():
+        _check_pattern(field, pattern)
     header, table = _read_table(source)
     col = {name: k for k, name in enumerate(header)}
 

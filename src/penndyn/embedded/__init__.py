@@ -17,7 +17,12 @@ from penndyn.embedded._api import (
     measure_targets,
     random_model,
 )
-from penndyn.embedded._codegen import Sources, generate_float, generate_int8
+from penndyn.embedded._codegen import (
+    ConstantRangeError,
+    Sources,
+    generate_float,
+    generate_int8,
+)
 from penndyn.embedded._host import HostDynamics, HostTorque, ToolchainError
 from penndyn.embedded._latency import (
     LatencyModel,
@@ -33,6 +38,7 @@ from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
 
 __all__ = [
     "FIT_WIDTHS",
+    "ConstantRangeError",
     "FirmwareTorque",
     "HOST",
     "HostDynamics",

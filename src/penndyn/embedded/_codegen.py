@@ -12,7 +12,16 @@ from importlib import resources
 
 import numpy as np
 
+from penndyn.errors import PenndynError
 from penndyn.quant import QuantizedModel, QuantNet
+
+#: The smallest normal float32: a constant below it (other than 0) loses its precision
+#: or flushes to zero on a board.
+_FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+
+
+class ConstantRangeError(PenndynError):
+    """A constant of the model that float32 cannot hold (overflow, or underflow to 0)."""
 
 ENTRY = "penndyn_torque"
 GRAVITY_ENTRY = "penndyn_gravity"
@@ -60,9 +69,16 @@ def _pad4(k: int) -> int:
 
 
 def _fmt_float(v: float) -> str:
-    f = float(np.float32(v))
-    if not np.isfinite(f):
-        raise ValueError("non-finite constant")
+    with np.errstate(over="ignore"):
+        f = float(np.float32(v))
+    # a float64 constant (a scale) below float32's normal range is lost on a board; a
+    # float32 weight is emitted as it is
+    lost = not isinstance(v, np.float32) and v != 0 and abs(v) < _FLOAT32_TINY
+    if not np.isfinite(f) or lost:
+        raise ConstantRangeError(
+            f"the model has a constant {float(v):.3g} that float32 cannot hold (its range is "
+            f"{_FLOAT32_TINY:.2g} to {float(np.finfo(np.float32).max):.2g}); its scaling "
+            "(alpha, joint_scale) is out of range: retrain with --alpha auto")
     text = f"{f:.9g}"
     if not any(ch in text for ch in ".en"):
         text += ".0"
@@ -264,8 +280,8 @@ def _joint_scaling(e: _Emitter, body: list[str], n: int, input_scale, output_sca
     inputs as they are and the scalar 1 / alpha."""
     if input_scale is None:
         return "q", "qd", "qdd", _fmt_float(inv_alpha), []
-    js = e.array("float", "PD_JSCALE", np.asarray(input_scale, np.float32))
-    e.array("float", "PD_TSCALE", np.asarray(output_scale, np.float32))
+    js = e.array("float", "PD_JSCALE", np.asarray(input_scale, np.float64))
+    e.array("float", "PD_TSCALE", np.asarray(output_scale, np.float64))
     body.append(f"    for (int i = 0; i < {n}; ++i) {{ pd_vq[i] = q[i] * {js}[i]; "
                 f"pd_vqd[i] = qd[i] * {js}[i]; pd_vqdd[i] = qdd[i] * {js}[i]; }}")
     return "pd_vq", "pd_vqd", "pd_vqdd", "PD_TSCALE[i]", [

@@ -185,11 +185,19 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
                           f"{tolerance}")
     if max_trials is not None and max_trials < 1:
         raise SearchError(f"max_trials must be >= 1, got {max_trials}")
-    space = SearchSpace(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in table["space"].items()})
-    lookup = _lookup(table)
-    deadline = table["deadline_ms"]
-    feasible = [e for e in table["entries"] if e["latency_ms"] <= deadline]
+    try:  # a table from a file: every field it needs, or one line saying which is off
+        space = SearchSpace(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in table["space"].items()})
+        lookup = _lookup(table)
+        deadline = float(table["deadline_ms"])
+        feasible = [e for e in table["entries"] if float(e["latency_ms"]) <= deadline]
+        errors = [float(e["error_percent"]) for e in table["entries"]]
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise SearchError(f"not a nas-bench table: a field is missing or mistyped ({exc!r})"
+                          ) from None
+    if not feasible or not all(math.isfinite(v) for v in errors):
+        raise SearchError("the table has no architecture within its deadline, or an error "
+                          "that is not a finite number")
     best = min(e["error_percent"] for e in feasible)
     goal = best * (1 + tolerance)
     n_goal = sum(e["error_percent"] <= goal for e in feasible)
