@@ -302,3 +302,34 @@ def test_an_export_whose_constants_float32_cannot_hold_is_refused(tmp_path):
         with pytest.raises(ConstantRangeError, match="float32 cannot hold"):
             generate_float(PENN(2, hidden=(4,), alpha=alpha))
     generate_float(PENN(2, hidden=(4,), alpha=1e3))  # in range: fine
+
+
+def test_a_simulation_that_cannot_end_stops_with_one_line(robot_a):
+    """Gains or friction that make the closed loop too stiff used to step for ever."""
+    from penndyn.errors import SimulationError
+
+    refs = sim.random_trajectories(robot_a, 1, 1.0, "mixed", seed=0)
+    with pytest.raises(SimulationError, match="integration stopped"):
+        sim.simulate(robot_a, refs, 1.0, rate=50.0, gains=sim.Gains(kp=1e8, kd=1e5))
+    stiff = robot_a.with_friction(1e9)
+    with pytest.raises(SimulationError, match="integration stopped"):
+        sim.simulate(stiff, refs, 1.0, rate=50.0)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--kp", "1e308", "--out", "d.npz"], "--kp: must be <= 1e+08"),
+    (["simulate", "--rtol", "2", "--out", "d.npz"], "--rtol: must be <= 0.1"),
+    (["simulate", "--via-step", "1e308", "--kind", "via", "--seconds", "1", "--trajectories",
+      "1", "--out", "d.npz"], None),  # a step beyond the range reaches any pose: fine
+    (["reproduce", "table1", "--methods", "abc"], "--methods applies to reproduce arms"),
+    (["nas-bench", "build", "--out", "mine.txt"], "penndyn replaces only a table it wrote"),
+])
+def test_odd_values_found_by_the_flag_fuzz(argv, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.txt").write_text("the user's notes\n")
+    code, err = _cli(argv, capsys)
+    if message is None:
+        assert code == 0, err
+    else:
+        assert code == 2 and message in err and err.count("\n") == 1, err
+    assert (tmp_path / "mine.txt").read_text() == "the user's notes\n"

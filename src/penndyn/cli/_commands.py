@@ -150,10 +150,10 @@ def _simulation_arguments(p: argparse.ArgumentParser) -> None:
         "--noise", default="", metavar="KEY=STD,...",
         help="Gaussian measurement noise, e.g. q=1e-4,qd=1e-3,qdd=0.05,tau_m=0.01 (SI units)",
     )
-    p.add_argument("--kp", type=real(0), default=sim.Gains.kp, help="PD gain kp (1/s^2)")
-    p.add_argument("--kd", type=real(0), default=sim.Gains.kd, help="PD gain kd (1/s)")
-    p.add_argument("--rtol", type=positive(), default=1e-3, help="RK45 relative tolerance")
-    p.add_argument("--atol", type=positive(), default=1e-6, help="RK45 absolute tolerance")
+    p.add_argument("--kp", type=real(0, 1e8), default=sim.Gains.kp, help="PD gain kp (1/s^2)")
+    p.add_argument("--kd", type=real(0, 1e5), default=sim.Gains.kd, help="PD gain kd (1/s)")
+    p.add_argument("--rtol", type=positive(0.1), default=1e-3, help="RK45 relative tolerance")
+    p.add_argument("--atol", type=positive(1.0), default=1e-6, help="RK45 absolute tolerance")
     p.add_argument("--seed", type=count(0), default=0)
 
 

@@ -324,6 +324,12 @@ def _print_tracking(result: dict[str, Any]) -> None:
         print(f"  {name:<28} {row['tracking_rms_rad']:>16.4g} {row['step_us']:>10.1f}")
 
 
+#: The options of ``reproduce`` that only some of its figures take.
+REPRODUCE_OPTIONS = {"--robots": ("table1", "arms"), "--methods": ("arms",),
+                     "--splits": ("arms",), "--friction-head": ("arms",),
+                     "--report-only": ("arms", "noise")}
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from penndyn.reproduce import (  # noqa: PLC0415
         reproduce_arms,
@@ -335,6 +341,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         reproduce_table1,
     )
 
+    for flag, whats in REPRODUCE_OPTIONS.items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value not in (None, False) and args.what not in whats:
+            raise PenndynError(f"{flag} applies to reproduce {' and '.join(whats)}, not "
+                               f"{args.what}")
     stem = "fig8" if args.what == "fig9" else args.what  # figs. 8 and 9 share their runs
     out = args.out or Path("reproductions") / (stem + ("-quick" if args.quick else ""))
     if args.what == "table1":

@@ -11,10 +11,9 @@ from penndyn.cli._args import count, output_file, positive, real
 from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
 
-#: What --resume reads from search.json, and a nas-bench table must hold.
+#: What --resume reads from search.json.
 SEARCH_SETTINGS = {"space": dict, "budget": dict, "reward": dict, "data": str, "target": str,
                    "deadline_s": (int, float), "int8": bool, "method": str, "seed": int}
-TABLE_KEYS = {"space": dict, "entries": list, "deadline_ms": (int, float), "target": str}
 
 
 def add_parsers(sub) -> None:
@@ -159,7 +158,7 @@ def cmd_search(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_build(args: argparse.Namespace) -> int:
-    from penndyn.nas import DEFAULT_TABLE, SearchSpace, build_table  # noqa: PLC0415
+    from penndyn.nas import DEFAULT_TABLE, TABLE_KEYS, SearchSpace, build_table  # noqa: PLC0415
 
     out = args.out or DEFAULT_TABLE
     space = SearchSpace(_numbers(args.widths, int, "widths"), args.max_layers)
@@ -185,7 +184,7 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_compare(args: argparse.Namespace) -> int:
-    from penndyn.nas import DEFAULT_TABLE, compare_methods  # noqa: PLC0415
+    from penndyn.nas import DEFAULT_TABLE, TABLE_KEYS, compare_methods  # noqa: PLC0415
 
     path = args.table or DEFAULT_TABLE
     if not Path(path).is_file():

@@ -11,7 +11,13 @@ Counting rule: every proposal is a trial; proposals over the deadline are known 
 latency model before training, get reward -penalty and are not trained.
 """
 
-from penndyn.nas._bench import BENCH_SPACE, DEFAULT_TABLE, build_table, compare_methods
+from penndyn.nas._bench import (
+    BENCH_SPACE,
+    DEFAULT_TABLE,
+    TABLE_KEYS,
+    build_table,
+    compare_methods,
+)
 from penndyn.nas._ray import check_reachable
 from penndyn.nas._run import ChildBudget, SearchResult, read_journal, search, train_child
 from penndyn.nas._searchers import (
@@ -28,7 +34,7 @@ from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, Se
 __all__ = [
     "BENCH_SPACE", "DEFAULT_TABLE", "METHODS", "Architecture", "ChildBudget", "Constraint",
     "RLController", "RandomSearch", "Reward", "SearchError", "SearchResult", "SearchSpace",
-    "Searcher", "StatefulSearcher",
+    "Searcher", "StatefulSearcher", "TABLE_KEYS",
     "TPESearch", "build_table", "check_reachable", "compare_methods", "make_searcher",
     "read_journal", "search",
     "train_child",

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from penndyn import _folders, robots, sim
-from penndyn._io import atomic_write_text
+from penndyn._io import atomic_write_text, read_json
 from penndyn.data import Dataset
+from penndyn.errors import PenndynError
 from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journal_file, train_child
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
@@ -40,6 +41,28 @@ BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
 BENCH_REPEATS = 1
 BENCH_ROBOT = "robot-f"
 DEFAULT_TABLE = Path(__file__).with_name("bench_robot-f-paper4.json")
+
+
+#: What a nas-bench table holds at its top level, with the types (see ``read_json``).
+TABLE_KEYS = {"space": dict, "entries": list, "deadline_ms": (int, float), "target": str}
+
+
+def _check_table_file(out: Path) -> None:
+    """Before a build: ``out`` is new or a nas-bench table (which the build replaces);
+    a folder, or a file penndyn did not write, is refused unchanged."""
+    if out.is_dir():
+        raise SearchError(f"{out} is a folder; give the table's file name")
+    if out.exists():
+        try:
+            read_json(out, "a nas-bench table", TABLE_KEYS)
+        except PenndynError as exc:
+            raise SearchError(f"{exc}; penndyn replaces only a table it wrote: choose "
+                              "another --out") from None
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise SearchError(f"{out}: {parent} is not a folder")
 
 
 def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f4",
@@ -60,6 +83,7 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
     """
     if repeats < 1 or workers < 1:
         raise SearchError("repeats and workers must be >= 1")
+    _check_table_file(Path(out))
     r = robots.load(robot)
     work = Path(out).parent / f".{Path(out).name}.work"
     _folders.ownership(work, "table-build")  # an unfinished build of penndyn's, or new

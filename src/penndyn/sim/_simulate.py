@@ -219,6 +219,17 @@ def simulate(
     return Dataset(**data, metadata=meta)
 
 
+#: Right-hand-side evaluations allowed per simulated second (and at least MIN_...): the
+#: default runs need 100 to 600; a closed loop made stiff by huge gains or friction would
+#: step for ever.
+EVALUATIONS_PER_SECOND = 20_000
+MIN_EVALUATIONS = 100_000
+
+
+class _Stiff(Exception):
+    """Raised inside the right-hand side to stop an integration that cannot end."""
+
+
 def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, stats):
     """Integrate a group of trajectories as one ODE; returns states at the sample times."""
     k, n = len(group), robot.dof
@@ -229,8 +240,13 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
     qd_ref = np.empty((k, n))
     qdd_ref = np.empty((k, n))
     shown = [0.0]
+    budget = max(MIN_EVALUATIONS, EVALUATIONS_PER_SECOND * float(t_samples[-1]))
+    calls = [0]
 
     def rhs(t: float, x: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] > budget or not np.all(np.isfinite(x)) or np.max(np.abs(x)) > 1e6:
+            raise _Stiff(t)
         state = x.reshape(k, 2, n)
         q, qd = state[:, 0], state[:, 1]
         tt = np.array([t])
@@ -246,10 +262,17 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
         out[:, 1] = qdd
         return out.reshape(-1)
 
-    sol = solve_ivp(
-        rhs, (0.0, float(t_samples[-1])), x0, method=method, t_eval=t_samples,
-        rtol=rtol, atol=atol,
-    )
+    try:
+        sol = solve_ivp(
+            rhs, (0.0, float(t_samples[-1])), x0, method=method, t_eval=t_samples,
+            rtol=rtol, atol=atol,
+        )
+    except _Stiff as stop:
+        raise SimulationError(
+            f"the integration stopped at t = {stop.args[0]:.3g} s: it diverged (a state beyond "
+            f"1e6 rad or rad/s) or needed more than {budget:.0f} steps, {EVALUATIONS_PER_SECOND}"
+            " per simulated second (typical runs need 100 to 600): the gains kp, kd or the "
+            "friction are too large, or rtol/atol too tight") from None
     if sol.status != 0 or not np.all(np.isfinite(sol.y)):
         raise SimulationError(f"integration failed: {sol.message}")
     bar.update(max(0.0, round((t_samples[-1] - shown[0]) * k, 3)))

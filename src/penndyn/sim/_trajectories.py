@@ -125,8 +125,10 @@ class ViaPointTrajectory:
         if step is None:
             poses = rng.uniform(low, high, (count, robot.dof))
         else:
-            if step <= 0:
-                raise SimulationError(f"step must be > 0 rad, got {step}")
+            if not (np.isfinite(step) and step > 0):
+                raise SimulationError(f"step must be finite and > 0 rad, got {step}")
+            # a step beyond the widest range reaches every pose already
+            step = min(float(step), float(np.max(high - low)))
             poses = np.empty((count, robot.dof))
             poses[0] = rng.uniform(low, high)
             for k in range(1, count):
