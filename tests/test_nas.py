@@ -626,3 +626,45 @@ def test_force_replaces_penndyns_search_only_and_only_after_it_ended(search_data
         search(search_data, out, seed=3, force=True, **kw)
     assert (out / "notes.txt").read_text() == "mine"
     assert json.loads((out / "search.json").read_text())["seed"] == 2
+
+
+def test_a_full_disk_at_every_write_of_a_search_then_resume(search_data, tmp_path,
+                                                            monkeypatch):
+    """ENOSPC at each fsync of the search's own process (journal lines, manifests,
+    settings, the best/ copy, the controller state): the error reaches the caller, and
+    once space is back --resume ends with the journal and best/ of an uninterrupted run."""
+    import errno
+    import stat
+
+    c = Constraint("stm32f4", 3, 1e9)
+    kw = dict(constraint=c, space=SMALL_SPACE, method="rl", trials=3, seed=3,
+              child_fn=writing_child)
+    real, calls = os.fsync, {"n": 0, "fail": None}
+
+    def fsync(fd):
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            calls["n"] += 1
+            if calls["n"] == calls["fail"]:
+                raise OSError(errno.ENOSPC, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    reference = search(search_data, tmp_path / "ref", **kw)
+    writes = calls["n"]
+    print("fsyncs of a 3-trial search:", writes)
+    assert writes >= 10
+    strip = [{k: v for k, v in t.items() if k != "seconds"}
+             for t in read_journal(tmp_path / "ref")]
+    for k in range(1, writes + 1):
+        out = tmp_path / f"k{k}"
+        calls["n"], calls["fail"] = 0, k
+        with pytest.raises(OSError, match="No space left"):
+            search(search_data, out, **kw)
+        calls["fail"] = None
+        resumed = search(search_data, out, resume=(out / "search.json").exists(), **kw)
+        assert [{k_: v for k_, v in t.items() if k_ != "seconds"}
+                for t in read_journal(out)] == strip, k
+        assert resumed.best["trial"] == reference.best["trial"], k
+        child = json.loads((out / "best" / "child.json").read_text())
+        assert child["seed"] == 3 + reference.best["trial"], k
+        assert not [p.name for p in out.rglob("*") if p.name.endswith(".tmp")], k

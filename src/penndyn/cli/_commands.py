@@ -13,6 +13,10 @@ from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
 from penndyn.cli._args import Parser, count, output_file, positive, real
 from penndyn.data import (
+    DEFAULT_CUTOFF_FRACTION,
+    DEFAULT_GAP_STEPS,
+    DERIVATIVES,
+    STAMPS,
     Dataset,
     Preprocessing,
     diagnose,
@@ -22,8 +26,6 @@ from penndyn.data import (
     read_bag,
     read_csv,
 )
-from penndyn.data._bag import STAMPS
-from penndyn.data._prep import DEFAULT_CUTOFF_FRACTION, DEFAULT_GAP_STEPS, DERIVATIVES
 from penndyn.errors import DataError, PenndynError
 
 

@@ -21,7 +21,7 @@ def add_parsers(sub) -> None:
     p.add_argument("data", type=Path, nargs="?", help="data set (.npz) the children train on "
                    "(not needed with --resume DIR)")
     p.add_argument("--target", default="stm32f4")
-    p.add_argument("--deadline-ms", type=positive(), default=5.0)
+    p.add_argument("--deadline-ms", type=positive(1e6), default=5.0)
     p.add_argument("--int8", action="store_true", help="latency of the int8 build")
     p.add_argument("--trials", type=count(1), help="trials in all (default 50; on --resume, the "
                    "saved number)")

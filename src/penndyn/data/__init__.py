@@ -8,14 +8,26 @@
 >>> data = preprocess(log, Preprocessing(rate=100.0))              # doctest: +SKIP
 """
 
-from penndyn.data._bag import JointLog, bag_storage, read_bag
+from penndyn.data._bag import STAMPS, JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
 from penndyn.data._diagnose import diagnose, plot_diagnosis, qdd_noise
 from penndyn.data._plot import plot_dataset
-from penndyn.data._prep import Preprocessing, join, parse_scale, preprocess
+from penndyn.data._prep import (
+    DEFAULT_CUTOFF_FRACTION,
+    DEFAULT_GAP_STEPS,
+    DERIVATIVES,
+    Preprocessing,
+    join,
+    parse_scale,
+    preprocess,
+)
 
 __all__ = [
+    "DEFAULT_CUTOFF_FRACTION",
+    "DEFAULT_GAP_STEPS",
+    "DERIVATIVES",
+    "STAMPS",
     "DEFAULT_COLUMNS",
     "FORMAT",
     "LATENTS",
