@@ -311,7 +311,7 @@ def test_a_simulation_that_cannot_end_stops_with_one_line(robot_a):
     refs = sim.random_trajectories(robot_a, 1, 1.0, "mixed", seed=0)
     with pytest.raises(SimulationError, match="integration stopped"):
         sim.simulate(robot_a, refs, 1.0, rate=50.0, gains=sim.Gains(kp=1e8, kd=1e5))
-    stiff = robot_a.with_friction(1e9)
+    stiff = robot_a.with_friction(1e6)  # the largest a friction law takes
     with pytest.raises(SimulationError, match="integration stopped"):
         sim.simulate(stiff, refs, 1.0, rate=50.0)
 

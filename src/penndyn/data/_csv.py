@@ -6,6 +6,7 @@ import csv
 import io
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,62 @@ DEFAULT_COLUMNS: dict[str, str] = {
     "g": "g{i}",
     "tau_f": "tau_f{i}",
 }
+
+
+@dataclass(frozen=True)
+class _Table:
+    """A CSV's values (rows x columns) by column name, read through ``read_csv``'s
+    field patterns."""
+
+    name: str
+    values: np.ndarray
+    col: dict[str, int]
+    patterns: dict[str, str]
+    dof: int
+    index_base: int
+
+    def joint_columns(self, field: str) -> list[str]:
+        return [self.patterns[field].format(i=j + self.index_base) for j in range(self.dof)]
+
+    def take(self, field: str, required: bool) -> np.ndarray | None:
+        """The (rows, dof) block of a per-joint field; None when the log has none of its
+        columns (an error if ``required``), an error when it has only some."""
+        names = self.joint_columns(field)
+        have = [n in self.col for n in names]
+        if not any(have):
+            if required:
+                raise DataError(f"{self.name}: missing columns for {field}: {', '.join(names)}")
+            return None
+        if not all(have):
+            lacking = [n for n, h in zip(names, have, strict=True) if not h]
+            raise DataError(f"{self.name}: missing columns {', '.join(lacking)} for {field}")
+        return self.values[:, [self.col[n] for n in names]]
+
+    def column(self, field: str) -> np.ndarray | None:
+        """A field of one column (t, trajectory); None when the log lacks it."""
+        name = self.patterns[field]
+        return self.values[:, self.col[name]] if name in self.col else None
+
+
+def _time(tbl: _Table, rate: float | None) -> np.ndarray:
+    """Time stamps (s): the time column, or made from ``rate`` (Hz) when there is none."""
+    t = tbl.column("t")
+    if t is not None:
+        return t
+    if rate is not None and rate > 0:
+        return np.arange(tbl.values.shape[0]) / rate
+    raise DataError(
+        f"{tbl.name}: no time column {tbl.patterns['t']!r}; map it or give the rate in Hz")
+
+
+def _trajectory(tbl: _Table) -> np.ndarray | None:
+    """Integer trajectory ids of the rows, or None when the log has no such column."""
+    raw = tbl.column("trajectory")
+    if raw is None:
+        return None
+    if np.any(raw != np.round(raw)):
+        raise DataError(f"{tbl.name}: trajectory ids must be integers")
+    return raw.astype(np.int64)
 
 
 def _check_pattern(field: str, pattern: str) -> None:
@@ -89,48 +146,21 @@ def read_csv(
     for field, pattern in patterns.items():
         _check_pattern(field, pattern)
     header, table = _read_table(source)
-    col = {name: k for k, name in enumerate(header)}
-
-    def joint_columns(field: str) -> list[str]:
-        return [patterns[field].format(i=j + index_base) for j in range(dof)]
-
-    def take(field: str, required: bool) -> np.ndarray | None:
-        names = joint_columns(field)
-        have = [n in col for n in names]
-        if not any(have):
-            if required:
-                raise DataError(f"{source.name}: missing columns for {field}: {', '.join(names)}")
-            return None
-        if not all(have):
-            lacking = [n for n, h in zip(names, have, strict=True) if not h]
-            raise DataError(f"{source.name}: missing columns {', '.join(lacking)} for {field}")
-        return table[:, [col[n] for n in names]]
-
+    tbl = _Table(source.name, table, {name: k for k, name in enumerate(header)}, patterns,
+                 dof, index_base)
     extra = patterns["q"].format(i=dof + index_base)
-    if extra in col:
+    if extra in tbl.col:
         raise DataError(
             f"{source.name} has a column {extra!r}: the log has more joints than dof={dof}"
         )
-    q = take("q", True)
-    tau_m = take("tau_m", True)
-    if patterns["t"] in col:
-        t = table[:, col[patterns["t"]]]
-    elif rate is not None and rate > 0:
-        t = np.arange(table.shape[0]) / rate
-    else:
-        raise DataError(
-            f"{source.name}: no time column {patterns['t']!r}; map it or give the rate in Hz"
-        )
-    traj = None
-    if patterns["trajectory"] in col:
-        raw = table[:, col[patterns["trajectory"]]]
-        if np.any(raw != np.round(raw)):
-            raise DataError(f"{source.name}: trajectory ids must be integers")
-        traj = raw.astype(np.int64)
+    q = tbl.take("q", True)
+    tau_m = tbl.take("tau_m", True)
+    t = _time(tbl, rate)
+    traj = _trajectory(tbl)
     ids = np.zeros(t.size, np.int64) if traj is None else traj
-    qd, qdd = take("qd", False), take("qdd", False)
+    qd, qdd = tbl.take("qd", False), tbl.take("qdd", False)
     if preprocessing is not None:
-        joints = tuple(patterns["q"].format(i=j + index_base) for j in range(dof))
+        joints = tuple(tbl.joint_columns("q"))
         parts = []
         for tid in np.unique(ids):
             rows = ids == tid
@@ -149,7 +179,7 @@ def read_csv(
             qd, derived = d1, [*derived, "qd"]
         if qdd is None:
             qdd, derived = d2, [*derived, "qdd"]
-    latents = {name: take(name, False) for name in LATENTS}
+    latents = {name: tbl.take(name, False) for name in LATENTS}
     if any(v is None for v in latents.values()):
         latents = {}
     meta = {

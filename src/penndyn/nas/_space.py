@@ -14,6 +14,10 @@ class SearchError(PenndynError):
     """A search space, constraint or run that cannot work."""
 
 
+#: The largest torque scale a search tries: alpha * tau must stay far inside float32.
+MAX_ALPHA = 1e8
+
+
 @dataclass(frozen=True)
 class SearchSpace:
     """Up to ``max_layers`` hidden layers with widths from ``widths`` (0 ends the network;
@@ -32,9 +36,10 @@ class SearchSpace:
             raise SearchError("the search space has no layer width > 0")
         if any(w < 0 for w in self.widths) or len(set(self.widths)) != len(self.widths):
             raise SearchError(f"widths must be distinct and >= 0, got {self.widths}")
-        if not self.alphas or any(not (math.isfinite(a) and a > 0) for a in self.alphas):
-            raise SearchError(f"alphas must be a non-empty set of numbers > 0, got "
-                              f"{self.alphas}")
+        if not self.alphas or any(not (math.isfinite(a) and 0 < a <= MAX_ALPHA)
+                                  for a in self.alphas):
+            raise SearchError(f"alphas must be a non-empty set of numbers in (0, {MAX_ALPHA:g}]"
+                              f" (float32 must hold alpha times the torque), got {self.alphas}")
 
     def slots(self) -> list[tuple[str, tuple]]:
         """(name, choices) of each decision, in the controller's order."""

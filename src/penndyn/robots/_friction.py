@@ -21,6 +21,10 @@ ALIASES = {"Fv": "viscous", "Fc": "coulomb", "Fc-": "coulomb_negative", "Fs": "s
            "stribeck-velocity": "stribeck_velocity"}
 
 
+#: Bound on every friction coefficient and speed (SI units): beyond it a typo.
+MAX_COEFFICIENT = 1e6
+
+
 @dataclass(frozen=True)
 class JointFriction:
     """A smooth per-joint friction law (the torque the joints' friction exerts, N m):
@@ -78,6 +82,9 @@ class JointFriction:
                     raise RobotError(f"friction {key} must be > 0 rad/s, got {arr.tolist()}")
             elif np.any(arr < 0):
                 raise RobotError(f"friction {key} must be >= 0, got {arr.tolist()}")
+            if np.any(arr > MAX_COEFFICIENT):
+                raise RobotError(f"friction {key} must be <= {MAX_COEFFICIENT:g} (SI units), "
+                                 f"got {arr.tolist()}")
             out[key] = tuple(float(v) for v in arr)
         return cls(**out)
 
