@@ -215,13 +215,13 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
         lookup = _lookup(table)
         deadline = float(table["deadline_ms"])
         feasible = [e for e in table["entries"] if float(e["latency_ms"]) <= deadline]
-        errors = [float(e["error_percent"]) for e in table["entries"]]
+        errors = [float(e["error_percent"]) for e in feasible]  # None over the deadline
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise SearchError(f"not a nas-bench table: a field is missing or mistyped ({exc!r})"
                           ) from None
     if not feasible or not all(math.isfinite(v) for v in errors):
-        raise SearchError("the table has no architecture within its deadline, or an error "
-                          "that is not a finite number")
+        raise SearchError("the table has no architecture within its deadline, or one within "
+                          "it whose error is not a finite number")
     best = min(e["error_percent"] for e in feasible)
     goal = best * (1 + tolerance)
     n_goal = sum(e["error_percent"] <= goal for e in feasible)
