@@ -351,3 +351,17 @@ def test_a_jittered_csv_is_resampled_like_a_bag(arm, log_data, tmp_path, capsys)
     truth = np.stack([np.interp(data.t, log_data.t, log_data.q[:, j]) for j in range(3)], 1)
     inner = slice(20, -20)
     assert np.max(np.abs(data.q[inner] - truth[inner])) < 0.02
+
+
+def test_info_counts_the_poses_the_static_samples_are_at():
+    """Three holds of 50 samples each, at three poses (one of them visited twice): the
+    static samples are 200, their distinct poses 3."""
+    from penndyn.data import Dataset, diagnose
+
+    poses = np.array([[0.1, -0.2], [0.5, 0.3], [-0.4, 0.8], [0.1, -0.2]])
+    q = np.repeat(poses, 50, axis=0)
+    zeros = np.zeros_like(q)
+    data = Dataset(t=np.arange(len(q)) / 100.0, q=q, qd=zeros, qdd=zeros,
+                   tau_m=np.ones_like(q))
+    report = diagnose(data, np.full(2, -3.0), np.full(2, 3.0))
+    assert report["static"]["samples"] == 200 and report["static"]["poses"] == 3

@@ -287,7 +287,8 @@ def _print_diagnosis(report: dict[str, Any]) -> None:
     print("  qdd noise (estimated std / RMS): "
           + "  ".join(f"{100 * v:.2g} %" for v in report["qdd_noise_relative"]))
     static = report["static"]
-    print(f"  static samples {static['samples']}, TS-PENN needs about {static['needed']}")
+    print(f"  static samples {static['samples']} at {static['poses']} distinct poses (to 0.01 "
+          f"rad; g is learnt from the poses), TS-PENN needs about {static['needed']} samples")
     for warning in report["warnings"]:
         print(f"  warning: {warning}")
     if not report["warnings"]:

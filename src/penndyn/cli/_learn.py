@@ -348,6 +348,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                f"{args.what}")
     stem = "fig8" if args.what == "fig9" else args.what  # figs. 8 and 9 share their runs
     out = args.out or Path("reproductions") / (stem + ("-quick" if args.quick else ""))
+    if out.exists() and not out.is_dir():
+        raise PenndynError(f"--out {out} exists and is not a folder")
     if args.what == "table1":
         names = args.robots.split(",") if args.robots else None
         for name in names or []:

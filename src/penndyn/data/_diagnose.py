@@ -25,6 +25,14 @@ SATURATION_SHARE = 0.005
 NOISY_QDD = 0.2
 
 
+def static_poses(data, mask, resolution: float = 0.01) -> int:
+    """How many distinct poses (q to ``resolution`` rad) the static samples are at: g is
+    learnt from these poses, and a hold gives many samples of one pose."""
+    if not mask.any():
+        return 0
+    return int(len(np.unique(np.round(data.q[mask] / resolution), axis=0)))
+
+
 def diagnose(data: Dataset, lower: np.ndarray | None = None, upper: np.ndarray | None = None,
              speed_tol: float = 1e-3, accel_tol: float = 1e-2,
              min_static: int = 100) -> dict[str, Any]:
@@ -82,7 +90,9 @@ def diagnose(data: Dataset, lower: np.ndarray | None = None, upper: np.ndarray |
               for f in STATIC_FACTORS}
     need = math.ceil(min_static / TRAIN_SHARE)
     enough = next((f for f in STATIC_FACTORS if counts[f] >= need), None)
+    mask = data.static_mask(speed_tol, accel_tol)
     out["static"] = {"speed_tol": speed_tol, "accel_tol": accel_tol, "samples": counts[1],
+                     "poses": static_poses(data, mask),
                      "needed": need, "by_factor": {str(f): c for f, c in counts.items()},
                      "enough_at": None if enough is None else
                      {"speed_tol": speed_tol * enough, "accel_tol": accel_tol * enough}}
