@@ -159,3 +159,19 @@ def test_real_robots(name, dof):
     total += robot.coriolis(q, qd) + robot.gravity(q)
     assert rel(total, ref) < 1e-10
     assert np.all(np.linalg.eigvalsh(robot.mass_matrix(q))[:, 0] > 0)
+
+
+def test_a_broken_urdf_is_one_line_with_the_parsers_words(tmp_path, capfd):
+    """urdfdom prints its parse error on file descriptor 2 itself; it goes into the one
+    line of the error instead."""
+    from penndyn import robots
+    from penndyn.errors import RobotError
+
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot")
+    with pytest.raises(RobotError) as info:
+        robots.from_urdf(bad)
+    message = str(info.value)
+    assert "could not read URDF" in message and "\n" not in message
+    assert "XML_ERROR" in message  # the parser's own words, kept
+    assert capfd.readouterr().err == ""

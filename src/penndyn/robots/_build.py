@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import math
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -134,12 +136,39 @@ def from_urdf(
     file = Path(path)
     if not file.is_file():
         raise RobotError(f"URDF file not found: {file}")
-    try:
-        model = pin.buildModelFromUrdf(str(file))
-    except (RuntimeError, ValueError, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RobotError(f"could not read URDF {file}: {first}") from None
+    with _stderr_captured() as said:
+        try:
+            model = pin.buildModelFromUrdf(str(file))
+        except (RuntimeError, ValueError, OSError) as exc:
+            error = exc
+        else:
+            error = None
+    if error is not None:
+        first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        parser = " ".join(said().split())
+        raise RobotError(f"could not read URDF {file}: {first}"
+                         + (f" (the parser: {parser[:200]})" if parser else "")) from None
     return _finish(model, friction, locked_joints, name or model.name or file.stem, str(file))
+
+
+@contextlib.contextmanager
+def _stderr_captured():
+    """Capture what C++ code writes to file descriptor 2 (urdfdom prints its parse errors
+    there) so that the error stays one line; yields a function returning the text."""
+    import tempfile  # noqa: PLC0415
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        text = {"value": ""}
+        try:
+            yield lambda: text["value"]
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        sink.seek(0)
+        text["value"] = sink.read().decode(errors="replace")
 
 
 def _finish(
