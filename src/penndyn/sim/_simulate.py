@@ -245,7 +245,8 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
 
     def rhs(t: float, x: np.ndarray) -> np.ndarray:
         calls[0] += 1
-        if calls[0] > budget or not np.all(np.isfinite(x)) or np.max(np.abs(x)) > 1e6:
+        # every 32nd call: cheap beside the dynamics; NaN fails the comparison too
+        if calls[0] % 32 == 0 and (calls[0] > budget or not np.abs(x).max() <= 1e6):
             raise _Stiff(t)
         state = x.reshape(k, 2, n)
         q, qd = state[:, 0], state[:, 1]
