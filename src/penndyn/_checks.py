@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,6 +36,20 @@ def number(name: str, value: Any, *, low: float | None = None, high: float | Non
     if high is not None and x > high:
         raise PenndynError(f"{name} must be <= {high:g}, got {x:g}")
     return x
+
+
+def output_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a file penndyn may write: not a folder, and under a folder (not under
+    a file), checked before any work; a PenndynError saying which otherwise."""
+    target = Path(path)
+    if target.is_dir():
+        raise PenndynError(f"{target} is a folder; give a file name")
+    parent = target.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise PenndynError(f"{target}: {parent} is not a folder")
+    return target
 
 
 def states(dof: int | None, what: str = "the model", **arrays: Any) -> tuple[np.ndarray, ...]:

@@ -131,7 +131,7 @@ def read_json(path: str | os.PathLike[str], what: str,
     for key, kind in (required or {}).items():
         if key not in value:
             raise DataError(f"{target}: no {key!r}; it is not {what}")
-        if not isinstance(value[key], kind) or isinstance(value[key], bool) and kind in (
-                int, float, (int, float)):
+        if not isinstance(value[key], kind) or (
+                isinstance(value[key], bool) and kind in (int, float, (int, float))):
             raise DataError(f"{target}: {key!r} is {value[key]!r}; it is not {what}")
     return value

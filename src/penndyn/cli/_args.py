@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from penndyn._checks import number
+from penndyn._checks import output_file as checked_output_file
 from penndyn.errors import PenndynError
 
 
@@ -56,14 +57,8 @@ def count(low: int = 1, high: int | None = None) -> Callable[[str], int]:
 
 
 def output_file(text: str) -> Path:
-    """A file to write (``--json FILE``), checked before any work: not a folder, and in
-    a folder (not under a file)."""
-    path = Path(text)
-    if path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a folder; give a file name")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: {parent} is not a folder")
-    return path
+    """A file to write (``--json FILE``), checked before any work (``_checks.output_file``)."""
+    try:
+        return checked_output_file(text)
+    except PenndynError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from penndyn import _folders, robots, sim
+from penndyn._checks import output_file
 from penndyn._io import atomic_write_text, read_json
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
@@ -50,19 +51,13 @@ TABLE_KEYS = {"space": dict, "entries": list, "deadline_ms": (int, float), "targ
 def _check_table_file(out: Path) -> None:
     """Before a build: ``out`` is new or a nas-bench table (which the build replaces);
     a folder, or a file penndyn did not write, is refused unchanged."""
-    if out.is_dir():
-        raise SearchError(f"{out} is a folder; give the table's file name")
-    if out.exists():
-        try:
+    try:
+        output_file(out)
+        if out.exists():
             read_json(out, "a nas-bench table", TABLE_KEYS)
-        except PenndynError as exc:
-            raise SearchError(f"{exc}; penndyn replaces only a table it wrote: choose "
-                              "another --out") from None
-    parent = out.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise SearchError(f"{out}: {parent} is not a folder")
+    except PenndynError as exc:
+        raise SearchError(f"{exc}; penndyn replaces only a table it wrote: choose "
+                          "another --out") from None
 
 
 def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f4",

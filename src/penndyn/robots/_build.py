@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -136,39 +136,35 @@ def from_urdf(
     file = Path(path)
     if not file.is_file():
         raise RobotError(f"URDF file not found: {file}")
-    with _stderr_captured() as said:
-        try:
-            model = pin.buildModelFromUrdf(str(file))
-        except (RuntimeError, ValueError, OSError) as exc:
-            error = exc
-        else:
-            error = None
+    model, error, said = _capturing_fd2(lambda: pin.buildModelFromUrdf(str(file)))
     if error is not None:
         first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-        parser = " ".join(said().split())
+        parser = " ".join(said.split())
         raise RobotError(f"could not read URDF {file}: {first}"
                          + (f" (the parser: {parser[:200]})" if parser else "")) from None
+    if said.strip():  # the parser's warnings on a URDF it read: shown as before
+        sys.stderr.write(said)
     return _finish(model, friction, locked_joints, name or model.name or file.stem, str(file))
 
 
-@contextlib.contextmanager
-def _stderr_captured():
-    """Capture what C++ code writes to file descriptor 2 (urdfdom prints its parse errors
-    there) so that the error stays one line; yields a function returning the text."""
-    import tempfile  # noqa: PLC0415
-
+def _capturing_fd2(call):
+    """``call()`` with file descriptor 2 sent to a temporary file (urdfdom prints its
+    parse errors there itself): (result, the RuntimeError, ValueError or OSError it
+    raised, what was written there)."""
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile() as sink:
         os.dup2(sink.fileno(), 2)
-        text = {"value": ""}
+        result, error = None, None
         try:
-            yield lambda: text["value"]
+            result = call()
+        except (RuntimeError, ValueError, OSError) as exc:
+            error = exc
         finally:
             os.dup2(saved, 2)
             os.close(saved)
         sink.seek(0)
-        text["value"] = sink.read().decode(errors="replace")
+        return result, error, sink.read().decode(errors="replace")
 
 
 def _finish(

@@ -271,9 +271,9 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
     except _Stiff as stop:
         raise SimulationError(
             f"the integration stopped at t = {stop.args[0]:.3g} s: it diverged (a state beyond "
-            f"1e6 rad or rad/s) or needed more than {budget:.0f} steps, {EVALUATIONS_PER_SECOND}"
-            " per simulated second (typical runs need 100 to 600): the gains kp, kd or the "
-            "friction are too large, or rtol/atol too tight") from None
+            f"1e6 rad or rad/s) or needed more than {budget:.0f} evaluations of the dynamics, "
+            f"{EVALUATIONS_PER_SECOND} per simulated second (typical runs need 100 to 600): "
+            "the gains kp, kd or the friction are too large, or rtol/atol too tight") from None
     if sol.status != 0 or not np.all(np.isfinite(sol.y)):
         raise SimulationError(f"integration failed: {sol.message}")
     bar.update(max(0.0, round((t_samples[-1] - shown[0]) * k, 3)))
