@@ -356,9 +356,9 @@ def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
     done = len(runs.read_text().splitlines())
     assert 0 < done < 24 and not out.exists()
     seen = []
-    table = build_table(out, child_fn=fake_child, progress=lambda i, n, e: seen.append(i),
-                        **kw)
-    assert seen == list(range(done + 1, 25))  # only the runs not journaled
+    table = build_table(out, child_fn=fake_child, progress=seen.append, **kw)
+    assert [e.done for e in seen[:-1]] == list(range(done + 1, 25))  # only those not journaled
+    assert {e.total for e in seen} == {24} and seen[-1].state == "done"
     assert len(table["entries"]) == 12 and not runs.parent.exists()
     for e in table["entries"]:
         assert len(e["error_runs"]) == 2 and e["error_percent"] == np.mean(e["error_runs"])
@@ -377,7 +377,8 @@ def test_a_table_build_skips_the_deadline_and_reuses_a_smaller_table(tmp_path):
         e["error_runs"] = [42.0]  # so that a retrained run would show
     seen = []
     big = build_table(tmp_path / "big.json", space=SMALL_SPACE, reuse=first,
-                      progress=lambda i, n, e: seen.append(tuple(e["hidden"])), **kw)
+                      progress=lambda e: e.state == "running" and seen.append(
+                          tuple(e.info["record"]["hidden"])), **kw)
     assert seen == [(16,), (16,)]  # only the new architectures within the deadline
     assert big["reused_runs"] == 4
     by_arch = {tuple(e["hidden"]): e for e in big["entries"] if e["alpha"] == 1.0}

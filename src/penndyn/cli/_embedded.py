@@ -106,15 +106,20 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _show_fit(event) -> None:
+    r = event.info.get("row")
+    if r is not None:
+        print(f"  {r['target']:<13} {'int8' if r['int8'] else 'float32':<8} {r['dof']}-DoF "
+              f"{'x'.join(map(str, r['hidden'])):<12} {r['latency_ms']:10.3f} ms", flush=True)
+
+
 def cmd_latency(args: argparse.Namespace) -> int:
     from penndyn.embedded import fit_latency_models, measure_targets  # noqa: PLC0415
 
     targets = _targets(args.target)
     if args.fit:
         models, rows = fit_latency_models(
-            targets, progress=lambda r: print(
-                f"  {r['target']:<13} {'int8' if r['int8'] else 'float32':<8} {r['dof']}-DoF "
-                f"{'x'.join(map(str, r['hidden'])):<12} {r['latency_ms']:10.3f} ms", flush=True))
+            targets, progress=_show_fit)
         payload = {"models": [m.to_dict() for m in models], "measurements": rows}
         atomic_write_text(args.fit_out, json.dumps(payload, indent=1) + "\n")
         for m in models:
@@ -133,7 +138,10 @@ def cmd_latency(args: argparse.Namespace) -> int:
     print(f"  {'target':<13} {'cycles':>12} {'kind':<6} {'ms':>9} {'eq.16 ms':>9} "
           f"{'flash B':>8} {'SRAM B':>7} fits  <=5ms")
 
-    def show(r: dict) -> None:
+    def show(event) -> None:
+        if event.state != "running":
+            return
+        r = event.info["row"]
         eq16 = r["eq16_ms"]
         print(f"  {r['target']:<13} {r['cycles']:>12.0f} "
               f"{'exact' if r['cycles_exact'] else 'est.':<6} {r['latency_ms']:>9.3f} "

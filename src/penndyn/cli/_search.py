@@ -127,7 +127,10 @@ def cmd_search(args: argparse.Namespace) -> int:
     reward = Reward(lam=args.lam, use_latency=args.method != "rl-no-latency")
     tty = sys.stderr.isatty()
 
-    def show(rec, result):
+    def show(event) -> None:
+        if event.state != "running":
+            return
+        rec, result = event.info["record"], event.info["result"]
         best = result.best
         text = (f"trial {len(result.trials)}/{args.trials}: {rec['status']:<13} "
                 f"{'x'.join(map(str, rec['hidden'])):<16} alpha {rec['alpha']:<7g} "
@@ -171,9 +174,7 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
                         repeats=args.repeats, space=space, reuse=reuse,
                         train_over_deadline=args.train_over_deadline,
-                        progress=lambda i, n, e: print(
-                            f"\r{i}/{n} {'x'.join(map(str, e['hidden']))} alpha {e['alpha']:g}:"
-                            f" {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True))
+                        progress=_show_build)
     entries = table["entries"]
     trained = sum(e["trained"] for e in entries)
     print(f"\n{len(entries)} architectures, {trained} trained {args.repeats} times "
@@ -181,6 +182,20 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
           f"{table['reused_runs']} runs reused) in {table['seconds']:.0f} s; "
           f"written to {out}")
     return 0
+
+
+def _show_build(event) -> None:
+    if event.state == "running":
+        e = event.info["record"]
+        print(f"\r{event.done:.0f}/{event.total:.0f} {'x'.join(map(str, e['hidden']))} alpha "
+              f"{e['alpha']:g}: {e['error_percent']:.3f} %", end="", file=sys.stderr, flush=True)
+
+
+def _show_compare(event) -> None:
+    if event.state == "running":
+        method = event.task.removeprefix("compare ")
+        print(f"\r{method}: {event.done:.0f}/{event.total:.0f} runs (last: "
+              f"{event.info['trials']} trials)  ", end="", file=sys.stderr, flush=True)
 
 
 def cmd_bench_compare(args: argparse.Namespace) -> int:
@@ -195,9 +210,7 @@ def cmd_bench_compare(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # tiny tensors; more threads oversubscribe a busy machine
     result = compare_methods(table, tuple(args.methods.split(",")), seeds=args.seeds,
                              tolerance=args.tolerance, max_trials=args.max_trials,
-                             progress=lambda m, i, n, t: print(
-                                 f"\r{m}: {i}/{n} runs (last: {t} trials)  ", end="",
-                                 file=sys.stderr, flush=True))
+                             progress=_show_compare)
     print(file=sys.stderr)
     print(f"table: {result['architectures']} architectures, {result['feasible']} within "
           f"{table['deadline_ms']:g} ms on {table['target']}; best error "

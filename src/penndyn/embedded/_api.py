@@ -25,6 +25,7 @@ from penndyn.embedded._projects import check_format, project_files
 from penndyn.embedded._targets import TARGETS, TargetError, get_target
 from penndyn.errors import PenndynError
 from penndyn.models import ModelConfig, build
+from penndyn.progress import Progress, Task
 from penndyn.quant import QuantizationError, quantize
 
 HOST = "host"
@@ -141,27 +142,46 @@ def measure_latency(model, target: str, int8: bool = True, calibration=None,
 
 
 def measure_targets(model, targets, int8: bool = True, calibration=None, reps: int = 3,
-                    progress=None) -> list[dict]:
+                    progress: bool | Progress = False) -> list[dict]:
     """One torque of ``model`` measured on each of ``targets`` (the C generated once): per
     target the ``Measurement``'s figures and ``eq16_ms``, the fitted latency model's
-    estimate (None without one). ``progress(row)`` is called as each target is done."""
+    estimate (None without one). ``progress`` (see ``penndyn.progress``): task
+    ``latency``, in targets; ``info`` has the target's ``row``."""
     fitted = load_latency_models()
     sources = generate(model, int8, calibration)
     rows = []
-    for name in targets:
-        check_fits(sources, name)
-        m = measure(sources, get_target(name), reps=reps)
-        lm = fitted.get((name, int8))
-        row = {**m.to_dict(), "eq16_ms": None if lm is None else 1e3 * lm.eq16(model.config)}
-        rows.append(row)
-        if progress:
-            progress(row)
+    with Task(progress, "latency", len(targets), "target") as task:
+        for name in targets:
+            check_fits(sources, name)
+            m = measure(sources, get_target(name), reps=reps)
+            lm = fitted.get((name, int8))
+            rows.append({**m.to_dict(),
+                         "eq16_ms": None if lm is None else 1e3 * lm.eq16(model.config)})
+            task.step(len(rows), row=rows[-1])
     return rows
 
 
 #: Architectures measured to fit the latency models (mass-network widths of a PENN).
 FIT_WIDTHS = ((16,), (32, 32), (64,), (64, 64), (32, 32, 32, 32), (64, 64, 64, 64),
               (128, 128), (128, 64, 32))
+
+
+def _fit_point(target: str, int8: bool, dof: int, hidden, friction_hidden) -> dict | None:
+    """A random PENN of these widths measured on ``target``: its row (with its
+    ``config``), or None when it does not fit the target's memory."""
+    config = ModelConfig("penn", dof, hidden, friction_hidden=friction_hidden, alpha=400.0)
+    model, calib = random_model(config)
+    sources = generate(model, int8, calib)
+    try:
+        check_fits(sources, target)
+    except TargetError:
+        return None
+    m = measure(sources, get_target(target), reps=2 if target == "arduino-mega" and not int8
+                else 3)
+    macs, neurons = architecture_cost(config)
+    return {"target": target, "int8": int8, "dof": dof, "hidden": list(hidden),
+            "macs": macs, "neurons": neurons, "cycles": m.cycles, "latency_ms": m.latency_ms,
+            "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes, "config": config}
 
 
 def random_model(config: ModelConfig, seed: int = 0):
@@ -175,34 +195,27 @@ def random_model(config: ModelConfig, seed: int = 0):
 
 
 def fit_latency_models(targets=tuple(TARGETS), modes=(True, False), dofs=(3, 5, 7),
-                       widths=FIT_WIDTHS, friction_hidden=(16, 16), progress=None
+                       widths=FIT_WIDTHS, friction_hidden=(16, 16),
+                       progress: bool | Progress = False
                        ) -> tuple[list[LatencyModel], list[dict]]:
-    """Measure PENNs over ``widths`` x ``dofs`` on each target and mode; fit the models."""
+    """Measure PENNs over ``widths`` x ``dofs`` on each target and mode; fit the models.
+    ``progress`` (see ``penndyn.progress``): task ``latency fit``, in architectures
+    tried; ``info`` has the measured ``row`` (None where it does not fit the target)."""
     models, rows = [], []
-    for target in targets:
-        for int8 in modes:
-            configs, cycles = [], []
-            for dof in dofs:
-                for hidden in widths:
-                    config = ModelConfig("penn", dof, hidden, friction_hidden=friction_hidden,
-                                         alpha=400.0)
-                    model, calib = random_model(config)
-                    sources = generate(model, int8, calib)
-                    try:
-                        check_fits(sources, target)
-                    except TargetError:
-                        continue
-                    m = measure(sources, get_target(target), reps=2 if target ==
-                                "arduino-mega" and not int8 else 3)
-                    configs.append(config)
-                    cycles.append(m.cycles)
-                    macs, neurons = architecture_cost(config)
-                    rows.append({"target": target, "int8": int8, "dof": dof,
-                                 "hidden": list(hidden), "macs": macs, "neurons": neurons,
-                                 "cycles": m.cycles, "latency_ms": m.latency_ms,
-                                 "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes})
-                    if progress:
-                        progress(rows[-1])
-            if len(configs) >= 3:
-                models.append(fit_latency(target, int8, configs, cycles))
+    grid = [(t, int8, dof, hidden) for t in targets for int8 in modes for dof in dofs
+            for hidden in widths]
+    with Task(progress, "latency fit", len(grid), "architecture") as task:
+        for target in targets:
+            for int8 in modes:
+                configs, cycles = [], []
+                for dof in dofs:
+                    for hidden in widths:
+                        row = _fit_point(target, int8, dof, hidden, friction_hidden)
+                        if row is not None:
+                            configs.append(row.pop("config"))
+                            cycles.append(row["cycles"])
+                            rows.append(row)
+                        task.step(task.done + 1, row=row)
+                if len(configs) >= 3:
+                    models.append(fit_latency(target, int8, configs, cycles))
     return models, rows

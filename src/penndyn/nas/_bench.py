@@ -36,6 +36,7 @@ from penndyn.errors import PenndynError
 from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journal_file, train_child
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
+from penndyn.progress import Progress, Task
 
 BENCH_SPACE = SearchSpace()  # the search space: the paper's widths, depths and alphas
 BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
@@ -63,8 +64,9 @@ def _check_table_file(out: Path) -> None:
 def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f4",
                 deadline_ms: float = 5.0, workers: int = 2, seed: int = 0,
                 budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
-                progress=None, space: SearchSpace = BENCH_SPACE, child_fn=train_child,
-                reuse: dict | None = None, train_over_deadline: bool = False) -> dict:
+                progress: bool | Progress = False, space: SearchSpace = BENCH_SPACE,
+                child_fn=train_child, reuse: dict | None = None,
+                train_over_deadline: bool = False) -> dict:
     """Train every architecture of ``space`` within the deadline ``repeats`` times (child
     seeds ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
 
@@ -75,30 +77,19 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
     stopped. ``reuse``: a table built with the same robot, target, deadline, seed, child
     budget, alphas and repeats (any widths and depth); its runs of architectures in
     ``space`` are taken, not trained again (the runs are deterministic).
+    ``progress`` (see ``penndyn.progress``): task ``nas-bench build``, in trainings;
+    ``info`` has the run's ``record`` (architecture, repeat, error_percent).
     """
     if repeats < 1 or workers < 1:
         raise SearchError("repeats and workers must be >= 1")
     _check_table_file(Path(out))
     r = robots.load(robot)
-    work = Path(out).parent / f".{Path(out).name}.work"
-    _folders.ownership(work, "table-build")  # an unfinished build of penndyn's, or new
-    work.mkdir(parents=True, exist_ok=True)
-    if _folders.read_manifest(work) is None:
-        _folders.write_manifest(work, "table-build", status="running")
-    data_path = work / "data.npz"
     settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
                 "budget": asdict(budget), "space": asdict(space),
                 "train_over_deadline": train_over_deadline}
     settings = json.loads(json.dumps(settings))  # as it reads back
-    settings_path = work / "settings.json"
-    if settings_path.exists() and json.loads(settings_path.read_text()) != settings:
-        raise SearchError(f"{work} holds an unfinished build with other settings; remove it "
-                          "or build to another file")
-    atomic_write_text(settings_path, json.dumps(settings) + "\n")
-    if not data_path.exists():
-        refs = sim.random_trajectories(r, 8, 10.0, "mixed", seed,
-                                       **sim.MANY_STATIC_POSES)
-        sim.simulate(r, refs, 10.0, 50.0, seed=seed).save(data_path)
+    work = _open_build(Path(out), settings, r, seed)
+    data_path = work / "data.npz"
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
     archs = space.architectures()
@@ -116,13 +107,78 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
                 done[key] = record
     todo = [(a, k) for k in range(repeats) for a in archs
             if a in trained and (a, k) not in done]
-    total = len(trained) * repeats
     # wall time of a resumed build: the journaled runs' training time over the workers
     start = time.time() - sum(rec["train_seconds"] for rec in done.values()) / workers
+    with Task(progress, "nas-bench build", len(trained) * repeats, "training") as task:
+        _train_runs(todo, done, journal, work, data_path, r.dof, constraint, budget, seed,
+                    workers, child_fn, task)
+    entries = _entries(archs, trained, done, repeats, latency)
+    reused = sum(bool(run.get("reused")) for run in done.values())
+    table = {**settings, "int8": False, "repeats": repeats, "reused_runs": reused,
+             "samples": samples, "seconds": time.time() - start, "entries": entries}
+    atomic_write_text(out, json.dumps(table, indent=1) + "\n")
+    shutil.rmtree(work, ignore_errors=True)
+    return table
+
+
+def _entries(archs, trained, done, repeats: int, latency) -> list[dict]:
+    """One table entry per architecture: the mean error of its runs (None when it was
+    not trained), the runs' errors, latency (ms) and training time (s)."""
+    entries = []
+    for a in archs:
+        runs = [done[(a, k)] for k in range(repeats)] if a in trained else []
+        errors = [run["error_percent"] for run in runs]
+        entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)) if runs else None,
+                        "error_runs": errors, "latency_ms": 1e3 * latency[a],
+                        "train_seconds": float(sum(run["train_seconds"] for run in runs)),
+                        "trained": bool(runs)})
+    entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
+    return entries
+
+
+def _trials_to_goal(searcher, lookup, deadline: float, goal: float, reward: Reward,
+                    max_trials: int) -> int:
+    """The trials ``searcher`` takes to propose an architecture within ``deadline`` (ms)
+    whose table error is at most ``goal`` (%); ``max_trials + 1`` if it never does."""
+    for trial in range(1, max_trials + 1):
+        arch = searcher.propose()
+        e = lookup[arch]
+        over = e["latency_ms"] > deadline
+        searcher.observe(arch, reward(e["error_percent"], over))
+        if not over and e["error_percent"] <= goal:
+            return trial
+    return max_trials + 1
+
+
+def _open_build(out: Path, settings: dict, robot, seed: int) -> Path:
+    """The build's work folder beside ``out`` (penndyn's unfinished build with the same
+    settings, or new), holding the settings and the data set the children train on."""
+    work = out.parent / f".{out.name}.work"
+    _folders.ownership(work, "table-build")  # an unfinished build of penndyn's, or new
+    work.mkdir(parents=True, exist_ok=True)
+    if _folders.read_manifest(work) is None:
+        _folders.write_manifest(work, "table-build", status="running")
+    settings_path = work / "settings.json"
+    if settings_path.exists() and json.loads(settings_path.read_text()) != settings:
+        raise SearchError(f"{work} holds an unfinished build with other settings; remove it "
+                          "or build to another file")
+    atomic_write_text(settings_path, json.dumps(settings) + "\n")
+    data_path = work / "data.npz"
+    if not data_path.exists():
+        refs = sim.random_trajectories(robot, 8, 10.0, "mixed", seed,
+                                       **sim.MANY_STATIC_POSES)
+        sim.simulate(robot, refs, 10.0, 50.0, seed=seed).save(data_path)
+    return work
+
+
+def _train_runs(todo, done, journal, work, data_path, dof, constraint, budget, seed,
+                workers, child_fn, task: Task) -> None:
+    """Train the (architecture, repeat) pairs of ``todo`` on ``workers`` processes; each
+    finished run goes to the journal and ``done`` as it comes."""
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                              initializer=_worker_init,
                              initargs=(os.getpid(),)) as pool:
-        futures = {pool.submit(child_fn, str(data_path), a.to_dict(), r.dof,
+        futures = {pool.submit(child_fn, str(data_path), a.to_dict(), dof,
                                list(constraint.friction_hidden), asdict(budget), seed + k,
                                str(work / f"child{i}")): (a, k)
                    for i, (a, k) in enumerate(todo)}
@@ -133,23 +189,7 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
                       "train_seconds": value["seconds"]}
             append_line(journal, record)
             done[(a, k)] = record
-            if progress:
-                progress(len(done), total, record)
-    entries = []
-    for a in archs:
-        runs = [done[(a, k)] for k in range(repeats)] if a in trained else []
-        errors = [run["error_percent"] for run in runs]
-        entries.append({**a.to_dict(), "error_percent": float(np.mean(errors)) if runs else None,
-                        "error_runs": errors, "latency_ms": 1e3 * latency[a],
-                        "train_seconds": float(sum(run["train_seconds"] for run in runs)),
-                        "trained": bool(runs)})
-    entries.sort(key=lambda e: (len(e["hidden"]), e["hidden"], e["alpha"]))
-    reused = sum(bool(run.get("reused")) for run in done.values())
-    table = {**settings, "int8": False, "repeats": repeats, "reused_runs": reused,
-             "samples": samples, "seconds": time.time() - start, "entries": entries}
-    atomic_write_text(out, json.dumps(table, indent=1) + "\n")
-    shutil.rmtree(work, ignore_errors=True)
-    return table
+            task.step(len(done), record=record)
 
 
 def _reusable_runs(table: dict, settings: dict, repeats: int,
@@ -191,12 +231,14 @@ def random_search_median(architectures: int, at_goal: int) -> int:
 
 def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 30,
                     tolerance: float = 0.05, max_trials: int | None = None,
-                    lam: float = 10.0, seed_offset: int = 0, progress=None) -> dict:
+                    lam: float = 10.0, seed_offset: int = 0,
+                    progress: bool | Progress = False) -> dict:
     """Trials each method needs to reach the table's best feasible error (within
     ``tolerance``, relative) over ``seeds`` runs (seeds ``seed_offset`` onwards): median
     and interquartile range. ``random_exact_median`` is random search's median without
-    sampling noise (:func:`random_search_median`). ``progress(method, done, seeds,
-    trials)`` is called after each run."""
+    sampling noise (:func:`random_search_median`). ``progress`` (see
+    ``penndyn.progress``): one task per method, ``compare METHOD``, in runs (seeds);
+    ``info`` has the run's ``trials``."""
     if seeds < 1:
         raise SearchError(f"seeds must be >= 1, got {seeds}")
     if not tolerance >= 0:
@@ -225,20 +267,12 @@ def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 3
     results = {}
     for method in methods:
         counts = []
-        for seed in range(seed_offset, seed_offset + seeds):
-            searcher = make_searcher(method, space, seed)
-            needed = max_trials + 1
-            for trial in range(1, max_trials + 1):
-                arch = searcher.propose()
-                e = lookup[arch]
-                over = e["latency_ms"] > deadline
-                searcher.observe(arch, reward(e["error_percent"], over))
-                if not over and e["error_percent"] <= goal:
-                    needed = trial
-                    break
-            counts.append(needed)
-            if progress:
-                progress(method, len(counts), seeds, needed)
+        with Task(progress, f"compare {method}", seeds, "run") as task:
+            for seed in range(seed_offset, seed_offset + seeds):
+                searcher = make_searcher(method, space, seed)
+                counts.append(_trials_to_goal(searcher, lookup, deadline, goal, reward,
+                                              max_trials))
+                task.step(len(counts), trials=counts[-1])
         c = np.array(counts, float)
         results[method] = {"median": float(np.median(c)), "q25": float(np.percentile(c, 25)),
                            "q75": float(np.percentile(c, 75)),

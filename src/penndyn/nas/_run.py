@@ -22,6 +22,7 @@ from penndyn import _folders
 from penndyn._io import append_json_line, atomic_write_text, read_json_lines
 from penndyn.nas._searchers import Searcher, StatefulSearcher, make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
+from penndyn.progress import Progress, Task
 
 SUMMARY = "summary.json"
 JOURNAL = "journal.jsonl"
@@ -266,7 +267,7 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
            constraint: Constraint, space: SearchSpace | None = None, method: str = "rl",
            trials: int = 50, workers: int = 1, seed: int = 0,
            budget: ChildBudget | None = None, reward: Reward | None = None,
-           resume: bool = False, progress=None, child_fn=train_child,
+           resume: bool = False, progress: bool | Progress = False, child_fn=train_child,
            ray_address: str | None = None, force: bool = False) -> SearchResult:
     """Search ``space`` for the most accurate child meeting ``constraint``.
 
@@ -276,7 +277,9 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     proposal already trained is answered from the journal (status cached).
     ``ray_address``: run the children on that Ray cluster (the searcher stays here).
     One search per folder at a time (a lock beside it). ``force`` replaces an earlier
-    search in ``out`` (only penndyn's, and only by a rename after the new one ended)."""
+    search in ``out`` (only penndyn's, and only by a rename after the new one ended).
+    ``progress`` (see ``penndyn.progress``): task ``search``, in trials; ``info`` has the
+    trial's journal ``record``, the ``result`` so far and ``best_error_percent``."""
     out = Path(out)
     with _folders.lock(out):
         work = out
@@ -314,19 +317,20 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
                 "child_split_seed": seed}
     _open_folder(out, settings, resume)
     searcher, records, restored = _restored_searcher(out, method, space, seed)
-    run = _SearchRun(out, constraint, reward, method, trials, progress, searcher, records,
-                     replay=not restored)
     # every child of a search is validated on the same split (the search's seed); its
     # initial weights come from seed + trial: a split per trial would reward the luck of
     # the split (docs/nas.md)
     child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
                   {**asdict(budget), "split_seed": seed}, seed)
-    if ray_address is not None:
-        from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
+    with Task(progress, "search", trials, "trial") as task:
+        run = _SearchRun(out, constraint, reward, method, trials, task, searcher, records,
+                         replay=not restored)
+        if ray_address is not None:
+            from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
 
-        run_on_ray(ray_address, run, child_fn, child_args, str(run.children.resolve()))
-    else:
-        _run_local(workers, run, child_fn, child_args, run.children)
+            run_on_ray(ray_address, run, child_fn, child_args, str(run.children.resolve()))
+        else:
+            _run_local(workers, run, child_fn, child_args, run.children)
     shutil.rmtree(run.children, ignore_errors=True)
     summary = run.result.summary()
     atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2) + "\n")
@@ -375,12 +379,12 @@ class _SearchRun:
     """
 
     def __init__(self, out: Path, constraint: Constraint, reward: Reward, method: str,
-                 trials: int, progress, searcher: Searcher, records: list[dict],
+                 trials: int, task: Task, searcher: Searcher, records: list[dict],
                  replay: bool):
         """``records``: the journal so far; ``replay``: feed them to ``searcher`` (whose
         saved state could not be restored)."""
         self.out, self.constraint, self.reward, self.method = out, constraint, reward, method
-        self.trials, self.progress, self.searcher = trials, progress, searcher
+        self.trials, self.task, self.searcher = trials, task, searcher
         self.result = SearchResult(folder=out)
         self.journal = out / JOURNAL
         self.children = out / "children"
@@ -422,8 +426,9 @@ class _SearchRun:
             _install_best(self.out, self.children, trial_id)
         if status == "ok":
             shutil.rmtree(self.children / f"{trial_id:05d}", ignore_errors=True)
-        if self.progress:
-            self.progress(rec, self.result)
+        leader = self.result.best
+        self.task.step(len(self.result.trials), record=rec, result=self.result,
+                       best_error_percent=None if leader is None else leader["error_percent"])
 
     def next_trial(self):
         """The next proposal that needs training, recording over-deadline and repeated

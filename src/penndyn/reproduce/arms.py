@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from tqdm.auto import tqdm
 
 from penndyn import robots, sim, train
 from penndyn._io import append_json_line, read_json_lines
@@ -40,6 +39,7 @@ from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.metrics import torque_error_percent
 from penndyn.models import ModelConfig, build
+from penndyn.progress import Task
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import JointFriction, Robot
 
@@ -236,8 +236,7 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
         arms = tuple(dict.fromkeys(r["arm"] for r in rows))
         methods = tuple(dict.fromkeys(r["method"] for r in rows))
         jobs = []
-    bar = tqdm(total=len(jobs), desc="arms", disable=not progress)
-    with bar:
+    with Task(progress, "arms", len(jobs), "fit") as task:
         for name in arms:
             robot = arm(name, budget, seed)
             if report_only:
@@ -261,7 +260,6 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                 for method in methods:
                     if method == "tspenn" and split != "held-out":
                         continue  # extrapolation compares the physics with the black box
-                    bar.set_postfix_str(f"{name} {method} {split}")
                     row = done.get((name, method, split))
                     if row is None:
                         model, wall = _fit(method, robot, train_data, config, friction_head)
@@ -272,7 +270,7 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                             row["meets"] = _verdict(row, coulomb)
                         append_json_line(journal, {"settings": settings, "row": row})
                     rows.append(row)
-                    bar.update()
+                    task.step(task.done + 1, fit=f"{name} {method} {split}")
     payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,
                "friction_head": friction_head, "arms": laws, "rows": rows,
                "wall_seconds": time.perf_counter() - started}

@@ -14,13 +14,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
 from penndyn import robots, sim
 from penndyn._plotting import pyplot, save_png
 from penndyn.control import compare_tracking
 from penndyn.eval import evaluate, predictions
 from penndyn.models import ModelConfig
+from penndyn.progress import track
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, train
 
@@ -64,7 +63,7 @@ def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool
     config = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
                          min_static=10 if quick else 100, threads=threads)
     models, results = {}, {}
-    for name, (config_name, refine) in tqdm(ENTRIES.items(), desc="fig5", disable=not progress):
+    for name, (config_name, refine) in track(ENTRIES.items(), progress, "fig5", "model"):
         refine = min(refine, budget.epochs)
         slug = name.lower().replace(" ", "-").replace("(", "").replace(")", "")
         result = train(data, CONFIGS[config_name], replace(config, refine_epochs=refine),

@@ -50,6 +50,10 @@ def _budget(quick: bool) -> Budget:
 
 def reproduce_fig6(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
                    threads: int = 2, targets: tuple[str, ...] = tuple(TARGETS)) -> dict:
+    """Fig. 6 into ``out`` (fig6.{md,csv,json,png}, the models under ``models/``): part
+    (a) trains a PENN per DoF (a model an interrupted run trained is reused) and measures
+    its int8 degradation on unseen motion; part (b) measures the 3-DoF model on each of
+    ``targets`` in both modes. ``progress``: a line per step on stdout."""
     start = time.time()
     budget = _budget(quick)
     hidden = (16, 16) if quick else (64, 64, 64, 64)
@@ -58,71 +62,94 @@ def reproduce_fig6(out: Path, quick: bool = False, seed: int = 0, progress: bool
     for dof, name in ROBOTS.items():
         say(f"training a {dof}-DoF PENN {'x'.join(map(str, hidden))} (alpha {ALPHA}) on "
             f"{name}")
-        data = training_data(name, budget, seed)
-        config = ModelConfig("penn", dof, hidden, friction_hidden=(32, 32, 32))
-        folder = out / "models" / f"penn-{dof}dof"
-        if (folder / "metrics.json").exists():  # trained by an earlier, interrupted run
-            model = load_model(folder)
-        else:
-            model = train(data, config, TrainConfig(epochs=budget.epochs, seed=seed,
-                                                    threads=threads),
-                          out=folder, alpha=ALPHA).model
-        robot = load(name)
-        refs = sim.random_trajectories(robot, 2, budget.eval_seconds, "mixed", seed + 1000)
-        test = sim.simulate(robot, refs, budget.eval_seconds, budget.rate, seed=seed + 1000)
-        qm = quantize(model, data.q, data.qd)
-        tau_float = NumpyTorque(model)(test.q, test.qd, test.qdd)
-        tau_int8 = int8_torque(qm, test.q, test.qd, test.qdd)
-        host = HostTorque(generate(model, True, (data.q, data.qd)), dof)
-        tau_c = host(test.q[:500], test.qd[:500], test.qdd[:500])
-        e_float = torque_error_percent(tau_float, test.tau_m)
-        e_int8 = torque_error_percent(tau_int8, test.tau_m)
-        part_a.append({
-            "dof": dof, "robot": name, "samples": len(test.q), "alpha": model.config.alpha,
-            "float_error_percent": e_float, "int8_error_percent": e_int8,
-            "degradation_pp": e_int8 - e_float,
-            "int8_vs_float_percent": torque_error_percent(tau_int8, tau_float),
-            "c_bit_exact": bool(np.array_equal(tau_c, tau_int8[:500])),
-        })
-        models[dof] = (model, data)
-        say(f"{dof}-DoF: float {e_float:.3f} %, int8 {e_int8:.3f} % "
-            f"({e_int8 - e_float:+.3f} pp)")
+        row, models[dof] = _int8_degradation(out, dof, name, hidden, budget, seed, threads)
+        part_a.append(row)
+        say(f"{dof}-DoF: float {row['float_error_percent']:.3f} %, int8 "
+            f"{row['int8_error_percent']:.3f} % ({row['degradation_pp']:+.3f} pp)")
     model3, data3 = models[3]
     fitted = load_latency_models()
     part_b = []
     for name in targets:
-        target = get_target(name)
         for int8 in (True, False):
-            sources = generate(model3, int8, (data3.q, data3.qd))
-            row: dict[str, Any] = {"target": name, "board": target.board,
-                                   "clock_mhz": target.clock_hz / 1e6,
-                                   "mode": "int8" if int8 else "float32"}
-            try:
-                check_fits(sources, name)
-                m = measure(sources, target, reps=2 if (not int8 and name == "arduino-mega")
-                            else 3)
-            except Exception as exc:  # noqa: BLE001 - a board that cannot hold it is a row
-                row.update({"error": str(exc), "fits": False})
-                part_b.append(row)
-                say(f"{name} {row['mode']}: {exc}")
-                continue
-            lm = fitted.get((name, int8))
-            row.update({
-                "cycles": m.cycles, "cycles_exact": m.cycles_exact,
-                "instructions": m.instructions, "latency_ms": m.latency_ms,
-                "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes, "fits": m.fits,
-                "meets_deadline": m.latency_ms <= DEADLINE_MS,
-                "eq16_ms": None if lm is None else 1e3 * lm.eq16(model3.config),
-                "gamma": None if lm is None else lm.gamma,
-                "latency_model_ms": None if lm is None else 1e3 * lm.estimate(model3.config),
-                "assumptions": m.assumptions,
-            })
-            part_b.append(row)
-            say(f"{name} {row['mode']}: {m.latency_ms:.3f} ms")
+            part_b.append(_board_row(model3, (data3.q, data3.qd), name, int8, fitted))
+            row = part_b[-1]
+            say(f"{name} {row['mode']}: " + (f"{row['latency_ms']:.3f} ms" if "latency_ms" in row
+                                             else row["error"]))
+    payload = {"fig6a": part_a, "fig6b": part_b,
+               "summary": {**_summary(part_a, part_b, model3), "quick": quick,
+                           "seconds": time.time() - start}}
+    _plot(part_a, part_b, out / "fig6.png")
+    rows = [{"part": "a", **r} for r in part_a] + [{"part": "b", **r} for r in part_b]
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    rows = [{k: r.get(k, "") for k in keys} for r in rows]
+    write_outputs(out, "fig6", payload, rows, _markdown(payload, hidden))
+    return payload
+
+
+def _int8_degradation(out: Path, dof: int, name: str, hidden, budget: Budget, seed: int,
+                      threads: int):
+    """Part (a) for one robot: (its row, (the float model, its training data))."""
+    data = training_data(name, budget, seed)
+    config = ModelConfig("penn", dof, hidden, friction_hidden=(32, 32, 32))
+    folder = out / "models" / f"penn-{dof}dof"
+    if (folder / "metrics.json").exists():  # trained by an earlier, interrupted run
+        model = load_model(folder)
+    else:
+        model = train(data, config, TrainConfig(epochs=budget.epochs, seed=seed,
+                                                threads=threads),
+                      out=folder, alpha=ALPHA).model
+    robot = load(name)
+    refs = sim.random_trajectories(robot, 2, budget.eval_seconds, "mixed", seed + 1000)
+    test = sim.simulate(robot, refs, budget.eval_seconds, budget.rate, seed=seed + 1000)
+    qm = quantize(model, data.q, data.qd)
+    tau_float = NumpyTorque(model)(test.q, test.qd, test.qdd)
+    tau_int8 = int8_torque(qm, test.q, test.qd, test.qdd)
+    host = HostTorque(generate(model, True, (data.q, data.qd)), dof)
+    tau_c = host(test.q[:500], test.qd[:500], test.qdd[:500])
+    e_float = torque_error_percent(tau_float, test.tau_m)
+    e_int8 = torque_error_percent(tau_int8, test.tau_m)
+    row = {"dof": dof, "robot": name, "samples": len(test.q), "alpha": model.config.alpha,
+           "float_error_percent": e_float, "int8_error_percent": e_int8,
+           "degradation_pp": e_int8 - e_float,
+           "int8_vs_float_percent": torque_error_percent(tau_int8, tau_float),
+           "c_bit_exact": bool(np.array_equal(tau_c, tau_int8[:500]))}
+    return row, (model, data)
+
+
+def _board_row(model, calibration, name: str, int8: bool, fitted) -> dict[str, Any]:
+    """Part (b) for one board and mode: the measured latency and memory beside eq. 16 and
+    the fitted latency model; a board that cannot hold the model is a row with its error."""
+    target = get_target(name)
+    sources = generate(model, int8, calibration)
+    row: dict[str, Any] = {"target": name, "board": target.board,
+                           "clock_mhz": target.clock_hz / 1e6,
+                           "mode": "int8" if int8 else "float32"}
+    try:
+        check_fits(sources, name)
+        m = measure(sources, target, reps=2 if (not int8 and name == "arduino-mega") else 3)
+    except Exception as exc:  # noqa: BLE001 - a board that cannot hold it is a row
+        row.update({"error": str(exc), "fits": False})
+        return row
+    lm = fitted.get((name, int8))
+    row.update({
+        "cycles": m.cycles, "cycles_exact": m.cycles_exact,
+        "instructions": m.instructions, "latency_ms": m.latency_ms,
+        "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes, "fits": m.fits,
+        "meets_deadline": m.latency_ms <= DEADLINE_MS,
+        "eq16_ms": None if lm is None else 1e3 * lm.eq16(model.config),
+        "gamma": None if lm is None else lm.gamma,
+        "latency_model_ms": None if lm is None else 1e3 * lm.estimate(model.config),
+        "assumptions": m.assumptions,
+    })
+    return row
+
+
+def _summary(part_a, part_b, model3) -> dict[str, Any]:
+    """The figures against the paper's and penndyn's bars."""
     stm = next((r for r in part_b if r["target"] == "stm32f4" and r["mode"] == "int8"
                 and "latency_ms" in r), None)
     losses = [r["degradation_pp"] for r in part_a]
-    summary = {
+    return {
         "max_degradation_pp": max(losses),
         "degradation_target_pp": TARGET_LOSS,
         "degradation_met": max(losses) <= TARGET_LOSS,
@@ -132,15 +159,7 @@ def reproduce_fig6(out: Path, quick: bool = False, seed: int = 0, progress: bool
         "stm32f4_met": None if stm is None else stm["latency_ms"] <= STM32_TARGET_MS,
         "paper_stm32f4_ms": {"after search": 4.98, "before search": 8.58},
         "macs": architecture_cost(model3.config)[0],
-        "quick": quick, "seconds": time.time() - start,
     }
-    payload = {"fig6a": part_a, "fig6b": part_b, "summary": summary}
-    _plot(part_a, part_b, out / "fig6.png")
-    rows = [{"part": "a", **r} for r in part_a] + [{"part": "b", **r} for r in part_b]
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    rows = [{k: r.get(k, "") for k in keys} for r in rows]
-    write_outputs(out, "fig6", payload, rows, _markdown(payload, hidden))
-    return payload
 
 
 def _markdown(p: dict, hidden) -> str:

@@ -46,9 +46,7 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
     runs = {}
     for label, method in METHODS.items():
         folder = out / "searches" / method
-        say = (lambda r, res, label=label: print(
-            f"fig8: {label}: trial {len(res.trials)}/{trials} {r['status']}", flush=True)
-        ) if progress else None
+        say = _trial_printer(label, trials) if progress else False
         search(data_path, folder, constraint=constraint, space=space, method=method,
                trials=trials, workers=workers, seed=seed, budget=budget,
                resume=folder.exists(), progress=say)
@@ -174,3 +172,12 @@ def _plot_fig9(journal: list[dict], path: Path) -> None:
     axes[0].set_title("NAS with the 5 ms constraint")
     fig.tight_layout()
     save_png(fig, path)
+
+
+def _trial_printer(label: str, trials: int):
+    """A ``Progress`` that prints one line per trial of the search ``label``."""
+    def show(event) -> None:
+        if event.state == "running":
+            print(f"fig8: {label}: trial {event.done:.0f}/{trials} "
+                  f"{event.info['record']['status']}", flush=True)
+    return show

@@ -20,13 +20,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from penndyn._io import append_json_line, read_json_lines
 from penndyn._plotting import pyplot, save_png
 from penndyn.data import Dataset, JointLog, Preprocessing, diagnose, join, preprocess
 from penndyn.errors import PenndynError
 from penndyn.eval import evaluate
+from penndyn.progress import track
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.reproduce.fig5 import (
     CONFIGS,
@@ -95,7 +95,7 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: boo
     else:
         clean = training_data(ROBOT, budget, seed)
         test = evaluation_data(budget.eval_seconds)
-    for (q_std, tau_std), prep_name in tqdm(jobs, desc="noise", disable=not progress):
+    for (q_std, tau_std), prep_name in track(jobs, progress, "noise", "fit"):
         row = done.get((q_std, prep_name))
         if row is None:
             logs = noisy_log(clean, q_std, tau_std, seed + 17)

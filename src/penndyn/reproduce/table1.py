@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from penndyn import robots
 from penndyn._plotting import pyplot, save_png
 from penndyn.eval import predictions
 from penndyn.models import ModelConfig
+from penndyn.progress import Task
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, split_for_training, train
 
@@ -45,42 +45,41 @@ def reproduce_table1(
     config = TrainConfig(epochs=budget.epochs, seed=seed, threads=threads)
     rows, fig3_models, started = [], {}, time.perf_counter()
     jobs = len(names) * (2 + len(alphas))
-    bar = tqdm(total=jobs, desc="table1", unit="model", disable=not progress)
-    for name in names:
-        data = training_data(name, budget, seed)
-        magnitude = robots.magnitudes(robots.load(name)).mass_matrix
-        lnn = train(data, ModelConfig("lnn", 3), config, alpha=1.0)
-        bar.update()
-        auto = train(data, PENN_CONFIG, config, alpha="scalar")
-        bar.update()
-        sweep = {}
-        for alpha in alphas:
-            result = train(data, PENN_CONFIG, config, alpha=alpha)
-            sweep[alpha] = result.metrics["test_error_percent"]
-            if name == "robot-a" and alpha in FIG3_ALPHAS:  # Fig. 3 uses these
-                fig3_models[alpha] = result.model
-            bar.update()
-        best_alpha = min(sweep, key=sweep.get)
-        rows.append({
-            "robot": name,
-            "magnitude": magnitude,
-            "table1_magnitude": robots.TABLE1_MAGNITUDES.get(name),
-            "error_percent": lnn.metrics["test_error_percent"],
-            "alpha_auto": auto.metrics["alpha"],
-            "error_alpha_auto_percent": auto.metrics["test_error_percent"],
-            "alpha_best": best_alpha,
-            "error_alpha_best_percent": sweep[best_alpha],
-            "sweep": {str(a): e for a, e in sweep.items()},
-        })
-        if fig3_models and name == "robot-a":
-            _fig3(out / "fig3.png", fig3_models, split_for_training(data, config)[2])
-        payload = _payload(rows, budget, seed, quick, alphas, started, len(names))
-        # Written after every robot, so that a long run shows its progress and a kill
-        # loses at most the robot in hand.
-        flat = [{k: v for k, v in r.items() if k != "sweep"} for r in rows]
-        write_outputs(out, "table1", payload, flat,
-                      _markdown(rows, payload["verdict"], quick, alphas))
-    bar.close()
+    with Task(progress, "table1", jobs, "model") as task:
+        for name in names:
+            data = training_data(name, budget, seed)
+            magnitude = robots.magnitudes(robots.load(name)).mass_matrix
+            lnn = train(data, ModelConfig("lnn", 3), config, alpha=1.0)
+            task.step(task.done + 1)
+            auto = train(data, PENN_CONFIG, config, alpha="scalar")
+            task.step(task.done + 1)
+            sweep = {}
+            for alpha in alphas:
+                result = train(data, PENN_CONFIG, config, alpha=alpha)
+                sweep[alpha] = result.metrics["test_error_percent"]
+                if name == "robot-a" and alpha in FIG3_ALPHAS:  # Fig. 3 uses these
+                    fig3_models[alpha] = result.model
+                task.step(task.done + 1)
+            best_alpha = min(sweep, key=sweep.get)
+            rows.append({
+                "robot": name,
+                "magnitude": magnitude,
+                "table1_magnitude": robots.TABLE1_MAGNITUDES.get(name),
+                "error_percent": lnn.metrics["test_error_percent"],
+                "alpha_auto": auto.metrics["alpha"],
+                "error_alpha_auto_percent": auto.metrics["test_error_percent"],
+                "alpha_best": best_alpha,
+                "error_alpha_best_percent": sweep[best_alpha],
+                "sweep": {str(a): e for a, e in sweep.items()},
+            })
+            if fig3_models and name == "robot-a":
+                _fig3(out / "fig3.png", fig3_models, split_for_training(data, config)[2])
+            payload = _payload(rows, budget, seed, quick, alphas, started, len(names))
+            # Written after every robot, so that a long run shows its progress and a kill
+            # loses at most the robot in hand.
+            flat = [{k: v for k, v in r.items() if k != "sweep"} for r in rows]
+            write_outputs(out, "table1", payload, flat,
+                          _markdown(rows, payload["verdict"], quick, alphas))
     return payload
 
 

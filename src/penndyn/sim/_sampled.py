@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 from scipy.integrate import solve_ivp
-from tqdm.auto import tqdm
 
 from penndyn._checks import number
 from penndyn.errors import SimulationError
+from penndyn.progress import Progress, Task
 from penndyn.robots import Robot, aba
 from penndyn.sim._simulate import Gains
 from penndyn.sim._trajectories import Trajectory
@@ -47,13 +47,14 @@ class SampledRun:
 
 def simulate_sampled(robot: Robot, reference: Trajectory, seconds: float, rate: float,
                      torque: PeriodTorque, gains: Gains | None = None, rtol: float = 1e-6,
-                     atol: float = 1e-8, progress: bool = False) -> SampledRun:
+                     atol: float = 1e-8, progress: bool | Progress = False) -> SampledRun:
     """Computed torque sampled at ``rate`` Hz with a zero-order hold, for ``seconds``.
 
     At t_k = k / rate: e = q_ref - q, command = qdd_ref + kp e + kd (qd_ref - qd),
     tau_k = torque(q, qd, command); then the plant qdd = ABA(q, qd, tau_k + tau_f(qd))
     is integrated to t_{k+1} by RK45 (tolerances tighter than ode45's: the hold, not the
     integrator, should be what a run measures). The robot starts on the reference.
+    ``progress`` (see ``penndyn.progress``): task ``closed loop``, in control periods.
     """
     number("seconds", seconds, low=0, low_open=True)
     number("rate", rate, low=0, low_open=True)
@@ -68,31 +69,42 @@ def simulate_sampled(robot: Robot, reference: Trajectory, seconds: float, rate: 
     q_ref, qd_ref, qdd_ref = reference.evaluate(t)
     q, qd = q_ref[0].copy(), qd_ref[0].copy()
     out_q, out_tau = np.empty((steps, n)), np.empty((steps, n))
-    friction = robot.friction_law.torque
     started = time.perf_counter()
-    for k in tqdm(range(steps), desc="closed loop", unit="period", disable=not progress,
-                  leave=False):
-        command = qdd_ref[k] + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
-        tau = np.asarray(torque(q[None], qd[None], command[None]), dtype=float).reshape(n)
-        if not np.all(np.isfinite(tau)):
-            raise SimulationError(f"the controller's torque is NaN or inf at t = {t[k]:.4g} s")
-        out_q[k], out_tau[k] = q, tau
-
-        def rhs(_t, x, tau=tau):
-            qq, vv = x[:n][None], x[n:][None]
-            return np.concatenate([x[n:], aba(robot, qq, vv, tau[None] + friction(vv))[0]])
-
-        sol = solve_ivp(rhs, (t[k], t[k] + period), np.concatenate([q, qd]), rtol=rtol,
-                        atol=atol)
-        if not sol.success:
-            raise SimulationError(f"the plant's integration failed at t = {t[k]:.4g} s: "
-                                  f"{sol.message}")
-        q, qd = sol.y[:n, -1], sol.y[n:, -1]
-        if not np.all(np.abs(qd) < MAX_SPEED):
-            raise SimulationError(f"the loop went unstable at t = {t[k] + period:.4g} s "
-                                  f"(|qd| > {MAX_SPEED:g} rad/s): the controller's torque does "
-                                  "not fit this robot")
+    every = max(1, steps // 100)  # about 100 events a run
+    with Task(progress, "closed loop", steps, "period") as task:
+        for k in range(steps):
+            if k % every == 0:
+                task.step(k)
+            command = qdd_ref[k] + kp * (q_ref[k] - q) + kd * (qd_ref[k] - qd)
+            tau = np.asarray(torque(q[None], qd[None], command[None]), dtype=float).reshape(n)
+            if not np.all(np.isfinite(tau)):
+                raise SimulationError(
+                    f"the controller's torque is NaN or inf at t = {t[k]:.4g} s")
+            out_q[k], out_tau[k] = q, tau
+            q, qd = _hold(robot, q, qd, tau, t[k], period, rtol, atol)
+        task.step(steps)
     error = q_ref - out_q
     return SampledRun(t, out_q, q_ref, out_tau, float(np.sqrt(np.mean(error**2))),
                       np.sqrt(np.mean(error**2, axis=0)).tolist(),
                       time.perf_counter() - started)
+
+
+def _hold(robot: Robot, q, qd, tau, t0: float, period: float, rtol: float, atol: float):
+    """The plant's state one period after t0 (s) under the held torque ``tau`` (N m)."""
+    n = robot.dof
+    friction = robot.friction_law.torque
+
+    def rhs(_t, x):
+        qq, vv = x[:n][None], x[n:][None]
+        return np.concatenate([x[n:], aba(robot, qq, vv, tau[None] + friction(vv))[0]])
+
+    sol = solve_ivp(rhs, (t0, t0 + period), np.concatenate([q, qd]), rtol=rtol, atol=atol)
+    if not sol.success:
+        raise SimulationError(f"the plant's integration failed at t = {t0:.4g} s: "
+                              f"{sol.message}")
+    q, qd = sol.y[:n, -1], sol.y[n:, -1]
+    if not np.all(np.abs(qd) < MAX_SPEED):
+        raise SimulationError(f"the loop went unstable at t = {t0 + period:.4g} s "
+                              f"(|qd| > {MAX_SPEED:g} rad/s): the controller's torque does "
+                              "not fit this robot")
+    return q, qd

@@ -8,11 +8,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.integrate import solve_ivp
-from tqdm.auto import tqdm
 
 from penndyn._checks import number
 from penndyn.data import Dataset
 from penndyn.errors import SimulationError
+from penndyn.progress import Progress, Task
 from penndyn.robots import Robot, aba, rnea
 from penndyn.sim._trajectories import SinusoidTrajectory, Trajectory, ViaPointTrajectory
 
@@ -128,7 +128,7 @@ def simulate(
     method: str = "RK45",
     seed: int = 0,
     batch: int = 8,
-    progress: bool = False,
+    progress: bool | Progress = False,
     controller_model: InverseDynamics | None = None,
     metadata: dict | None = None,
 ) -> Dataset:
@@ -142,9 +142,41 @@ def simulate(
     and ABA. Samples are taken at ``rate`` Hz from the solver's dense output; the labels
     (tau_m, qdd and the latent terms H qdd, c, g, tau_f) are computed exactly at the
     sample states, so ``tau_m + tau_f = H qdd + c + g`` holds on every sample.
+    ``progress`` (see ``penndyn.progress``): task ``simulate ROBOT``, in simulated
+    seconds over all trajectories, no ``info``.
 
     Returns a ``Dataset`` with one trajectory id per reference.
     """
+    _check_inputs(trajectories, seconds, rate, gains, rtol, atol, batch)
+    model = controller_model or rigid_body_model(robot)
+    rng = np.random.default_rng(seed)
+    t_samples = np.arange(int(round(seconds * rate))) / rate
+    parts = []
+    started = time.perf_counter()
+    stats = {"rhs_evaluations": 0}
+    with Task(progress, f"simulate {robot.name}", round(seconds * len(trajectories), 3),
+              "sim s") as task:
+        for first in range(0, len(trajectories), batch):
+            group = list(trajectories[first : first + batch])
+            q, qd, ref = _integrate(
+                robot, model, gains, group, t_samples, rtol, atol, method, task, stats
+            )
+            task.step(round(seconds * (first + len(group)), 3))
+            for j, (qj, qdj, refj) in enumerate(zip(q, qd, ref, strict=True)):
+                parts.append(_labels(robot, model, gains, t_samples, qj, qdj, refj, first + j))
+    wall = time.perf_counter() - started
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    tracking = data.pop("tracking_error")
+    if noise.any:
+        for key in ("q", "qd", "qdd", "tau_m"):
+            data[key] = data[key] + getattr(noise, key) * rng.standard_normal(data[key].shape)
+    meta = {**_metadata(robot, trajectories, seconds, rate, gains, noise, rtol, atol,
+                        method, seed, tracking, wall, stats), **(metadata or {})}
+    return Dataset(**data, metadata=meta)
+
+
+def _check_inputs(trajectories, seconds, rate, gains, rtol, atol, batch) -> None:
+    """A one-line SimulationError for anything ``simulate`` cannot run."""
     if not np.isfinite(seconds) or seconds <= 0 or not np.isfinite(rate) or rate <= 0:
         raise SimulationError(f"seconds and rate must be > 0, got {seconds} s at {rate} Hz")
     if seconds * rate * max(len(trajectories), 1) > MAX_SAMPLES:
@@ -164,34 +196,14 @@ def simulate(
             raise SimulationError(f"gain {name} must be finite and >= 0, got {gain}")
     if not (np.isfinite(rtol) and np.isfinite(atol) and rtol > 0 and atol > 0):
         raise SimulationError(f"rtol and atol must be finite and > 0, got {rtol}, {atol}")
-    model = controller_model or rigid_body_model(robot)
-    rng = np.random.default_rng(seed)
-    n = robot.dof
-    t_samples = np.arange(int(round(seconds * rate))) / rate
-    parts = []
-    started = time.perf_counter()
-    bar = tqdm(
-        total=round(seconds * len(trajectories), 3), unit="sim s", disable=not progress,
-        desc=f"simulate {robot.name}", leave=False,
-    )
-    stats = {"rhs_evaluations": 0}
-    with bar:
-        for first in range(0, len(trajectories), batch):
-            group = list(trajectories[first : first + batch])
-            q, qd, ref = _integrate(
-                robot, model, gains, group, t_samples, rtol, atol, method, bar, stats
-            )
-            for j, (qj, qdj, refj) in enumerate(zip(q, qd, ref, strict=True)):
-                parts.append(_labels(robot, model, gains, t_samples, qj, qdj, refj, first + j))
-    wall = time.perf_counter() - started
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    tracking = data.pop("tracking_error")
-    if noise.any:
-        for key in ("q", "qd", "qdd", "tau_m"):
-            data[key] = data[key] + getattr(noise, key) * rng.standard_normal(data[key].shape)
-    meta = {
+
+
+def _metadata(robot, trajectories, seconds, rate, gains, noise, rtol, atol, method, seed,
+              tracking, wall, stats) -> dict:
+    """What a simulated data set records about how it was made."""
+    return {
         "robot": robot.name,
-        "dof": n,
+        "dof": robot.dof,
         "rate_hz": rate,
         "seconds_per_trajectory": seconds,
         "trajectories": len(trajectories),
@@ -214,9 +226,7 @@ def simulate(
         "tracking_rms_per_joint_rad": np.sqrt(np.mean(tracking**2, axis=0)).tolist(),
         "wall_seconds": wall,
         "solver": stats,
-        **(metadata or {}),
     }
-    return Dataset(**data, metadata=meta)
 
 
 #: Right-hand-side evaluations allowed per simulated second (and at least MIN_...): the
@@ -230,7 +240,7 @@ class _Stiff(Exception):
     """Raised inside the right-hand side to stop an integration that cannot end."""
 
 
-def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, stats):
+def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, task, stats):
     """Integrate a group of trajectories as one ODE; returns states at the sample times."""
     k, n = len(group), robot.dof
     refs0 = [tr.evaluate(np.zeros(1)) for tr in group]
@@ -239,6 +249,7 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
     q_ref = np.empty((k, n))
     qd_ref = np.empty((k, n))
     qdd_ref = np.empty((k, n))
+    start = task.done  # simulated seconds of the groups before this one
     shown = [0.0]
     budget = max(MIN_EVALUATIONS, EVALUATIONS_PER_SECOND * float(t_samples[-1]))
     calls = [0]
@@ -256,8 +267,8 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
         tau = computed_torque(model, gains, q, qd, q_ref, qd_ref, qdd_ref)
         qdd = aba(robot, q, qd, tau + friction(qd))
         if t - shown[0] > 0.05:
-            bar.update(round((t - shown[0]) * k, 3))
             shown[0] = t
+            task.step(round(start + t * k, 3))
         out = np.empty_like(state)
         out[:, 0] = qd
         out[:, 1] = qdd
@@ -276,7 +287,6 @@ def _integrate(robot, model, gains, group, t_samples, rtol, atol, method, bar, s
             "the gains kp, kd or the friction are too large, or rtol/atol too tight") from None
     if sol.status != 0 or not np.all(np.isfinite(sol.y)):
         raise SimulationError(f"integration failed: {sol.message}")
-    bar.update(max(0.0, round((t_samples[-1] - shown[0]) * k, 3)))
     stats["rhs_evaluations"] += int(sol.nfev)
     y = sol.y.T.reshape(len(t_samples), k, 2, n)
     refs = [tr.evaluate(t_samples) for tr in group]

@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from penndyn import _folders
 from penndyn._io import append_json_line, read_json_lines
@@ -22,6 +21,7 @@ from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import torque_error_percent
 from penndyn.models import LagrangianModel, ModelConfig, ModelConfigError, build, predict
+from penndyn.progress import Progress, Task
 from penndyn.train import _folder as folder
 
 #: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
@@ -206,7 +206,7 @@ def train(
     out: str | os.PathLike[str] | None = None,
     alpha: float | str | None = "auto",
     resume: bool = False,
-    progress: bool = False,
+    progress: bool | Progress = False,
     force: bool = False,
 ) -> TrainResult:
     """Train a model on ``data`` and write the model folder to ``out`` (if given).
@@ -220,6 +220,8 @@ def train(
     the checkpoint in ``out``. ``out`` must be new, empty or a model folder penndyn
     wrote; a finished model there is replaced only with ``force``, by a rename after the
     new one is trained (``penndyn._folders``). One writer per folder at a time.
+    ``progress`` (see ``penndyn.progress``): one task per phase, ``train KIND (PHASE)``,
+    in epochs, with ``info`` ``train_loss`` and ``val_loss`` (virtual units).
     """
     if data.dof != model_config.dof:
         raise DataError(
@@ -451,99 +453,132 @@ def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
 
 def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
                progress, model_config) -> float:
-    dtype = next(model.parameters()).dtype
+    """Train ``phase`` from ``first_epoch`` (resuming ``state`` if given); the model ends
+    with the phase's best validation weights. Returns the compile time (s)."""
     if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
         for p in model.gravity_net.parameters():
             p.requires_grad_(not phase.frozen_gravity)
-    torque_scale = _virtual_torque_scale(model, dtype)
-    q, qd, qdd, tau = _tensors(phase.train, dtype)
-    tau = tau * torque_scale
-    val = None
-    if phase.val is not None:
-        vq, vqd, vqdd, vtau = _tensors(phase.val, dtype)
-        val = (vq, vqd, vqdd, vtau * torque_scale)
-    params = phase.params
+    batches = _PhaseTensors.of(model, phase)
     lr_start = phase.learning_rate or config.learning_rate
     lr_end = min(config.final_learning_rate, lr_start)
-    optimizer = torch.optim.Adam(params, lr=lr_start, weight_decay=config.weight_decay,
+    optimizer = torch.optim.Adam(phase.params, lr=lr_start, weight_decay=config.weight_decay,
                                  fused=True)
-    epochs = phase.epochs
-    best_loss, best_epoch, bad = math.inf, -1, 0
-    best_weights = None
+    best = _Best()
     if state is not None:
         _load_optimizer(optimizer, state)
-        best_loss, best_epoch, bad = state["best_loss"], state["best_epoch"], state["bad"]
-        best_weights = {k: v.clone() for k, v in state["tensors"]["best"].items()}
+        best = _Best(state["best_loss"], state["best_epoch"], state["bad"],
+                     {k: v.clone() for k, v in state["tensors"]["best"].items()})
     loss_fn = _loss_fn(model, phase.target, config.compile)
     compile_seconds = 0.0
     if config.compile and phase.target == "torque":
         t0 = time.perf_counter()
-        n_warm = min(config.batch_size, q.shape[0])
-        loss_fn(q[:n_warm], qd[:n_warm], qdd[:n_warm], tau[:n_warm]).backward()
+        q, qd, qdd, tau = (x[:config.batch_size] for x in batches.train)
+        loss_fn(q, qd, qdd, tau).backward()
         optimizer.zero_grad(set_to_none=True)
         compile_seconds = time.perf_counter() - t0
-    anchor_q = anchor_tau = None
-    if phase.anchor is not None:  # step 1's loss on the static samples stays on
-        anchor_q, _, _, anchor_tau = _tensors(phase.anchor, dtype)
-        anchor_tau = anchor_tau * torque_scale
-        gravity_loss = _loss_fn(model, "gravity", False)
-    n = q.shape[0]
-    bar = tqdm(range(first_epoch, epochs), desc=f"train {model_config.kind} ({phase.name})",
-               disable=not progress, leave=False, unit="epoch")
-    for epoch in bar:
-        lr = lr_end + 0.5 * (lr_start - lr_end) * (1 + math.cos(math.pi * epoch / epochs))
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
-        perm = torch.randperm(n, generator=gen)
-        sq, sqd, sqdd, stau = q[perm], qd[perm], qdd[perm], tau[perm]
-        total, count = 0.0, 0
-        model.train()
-        for i in range(0, n, config.batch_size):
-            sl = slice(i, i + config.batch_size)
-            optimizer.zero_grad(set_to_none=True)
-            loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
-            if anchor_q is not None:
-                pick = torch.randint(0, anchor_q.shape[0], (config.batch_size,), generator=gen)
-                loss = loss + gravity_loss(anchor_q[pick], None, None, anchor_tau[pick])
-            loss.backward()
-            optimizer.step()
-            size = min(config.batch_size, n - i)
-            total += float(loss.detach()) * size
-            count += size
-        train_loss = total / count
-        if val is not None:
-            with torch.no_grad():
-                val_loss = float(_loss_fn(model, phase.target, False)(*val))
-        else:
+    with Task(progress, f"train {model_config.kind} ({phase.name})", phase.epochs,
+              "epoch") as task:
+        for epoch in range(first_epoch, phase.epochs):
+            lr = lr_end + 0.5 * (lr_start - lr_end) * (
+                1 + math.cos(math.pi * epoch / phase.epochs))
+            train_loss = _epoch(model, optimizer, loss_fn, batches, config, p_index, epoch, lr)
             val_loss = train_loss
-        if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
-            _diverged(model, best_weights, best_epoch, epoch, phase, config, out_dir)
-        improved = val_loss < best_loss
-        if improved:
-            best_loss, best_epoch, bad = val_loss, epoch, 0
-            best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            bad += 1
-        record = {"phase": phase.name, "phase_index": p_index, "epoch": epoch,
-                  "train_loss": train_loss, "val_loss": val_loss, "lr": lr, "best": improved}
-        log.append(record)
-        if out_dir is not None:
-            _append_log(out_dir, record)
-        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}")
-        stop = bad >= config.patience
-        if out_dir is not None and ((epoch + 1) % config.checkpoint_every == 0):
-            _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config,
-                              p_index, epoch + 1, best_loss, best_epoch, bad)
-        if stop:
-            break
-    bar.close()
-    if best_weights is not None:
-        model.load_state_dict(best_weights)
+            if batches.val is not None:
+                with torch.no_grad():
+                    val_loss = float(_loss_fn(model, phase.target, False)(*batches.val))
+            if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+                _diverged(model, best.weights, best.epoch, epoch, phase, config, out_dir)
+            improved = best.offer(model, val_loss, epoch)
+            record = {"phase": phase.name, "phase_index": p_index, "epoch": epoch,
+                      "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
+                      "best": improved}
+            log.append(record)
+            if out_dir is not None:
+                _append_log(out_dir, record)
+            task.step(epoch + 1, train_loss=train_loss, val_loss=val_loss)
+            if out_dir is not None and ((epoch + 1) % config.checkpoint_every == 0):
+                _write_checkpoint(out_dir, model, optimizer, best.weights, model_config,
+                                  config, p_index, epoch + 1, best.loss, best.epoch, best.bad)
+            if best.bad >= config.patience:
+                break
+    if best.weights is not None:
+        model.load_state_dict(best.weights)
     if out_dir is not None:  # phase done: the next one starts from here
-        _write_checkpoint(out_dir, model, optimizer, best_weights, model_config, config,
+        _write_checkpoint(out_dir, model, optimizer, best.weights, model_config, config,
                           p_index + 1, 0, math.inf, -1, 0, fresh_optimizer=True)
     return compile_seconds
+
+
+@dataclass
+class _PhaseTensors:
+    """A phase's samples as tensors, torques in the virtual units the networks fit:
+    ``train`` and ``val`` (q, qd, qdd, tau'), ``anchor`` (q, g') of step 3."""
+
+    train: tuple[torch.Tensor, ...]
+    val: tuple[torch.Tensor, ...] | None
+    anchor: tuple[torch.Tensor, torch.Tensor] | None
+
+    @staticmethod
+    def of(model: LagrangianModel, phase: Phase) -> _PhaseTensors:
+        dtype = next(model.parameters()).dtype
+        scale = _virtual_torque_scale(model, dtype)
+
+        def scaled(data: Dataset) -> tuple[torch.Tensor, ...]:
+            q, qd, qdd, tau = _tensors(data, dtype)
+            return q, qd, qdd, tau * scale
+
+        anchor = None
+        if phase.anchor is not None:  # step 1's loss on the static samples stays on
+            q, _, _, tau = scaled(phase.anchor)
+            anchor = (q, tau)
+        return _PhaseTensors(scaled(phase.train),
+                             None if phase.val is None else scaled(phase.val), anchor)
+
+
+@dataclass
+class _Best:
+    """The best validation loss so far, its epoch and weights, and the epochs since."""
+
+    loss: float = math.inf
+    epoch: int = -1
+    bad: int = 0
+    weights: dict[str, torch.Tensor] | None = None
+
+    def offer(self, model: LagrangianModel, loss: float, epoch: int) -> bool:
+        """Keep the model's weights if ``loss`` is the best yet; whether it was."""
+        if loss < self.loss:
+            self.loss, self.epoch, self.bad = loss, epoch, 0
+            self.weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            return True
+        self.bad += 1
+        return False
+
+
+def _epoch(model, optimizer, loss_fn, batches: _PhaseTensors, config, p_index: int,
+           epoch: int, lr: float) -> float:
+    """One pass over the phase's training samples in a seeded random order at learning
+    rate ``lr``; the mean training loss."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
+    n = batches.train[0].shape[0]
+    perm = torch.randperm(n, generator=gen)
+    sq, sqd, sqdd, stau = (x[perm] for x in batches.train)
+    gravity_loss = _loss_fn(model, "gravity", False) if batches.anchor is not None else None
+    total = 0.0
+    model.train()
+    for i in range(0, n, config.batch_size):
+        sl = slice(i, i + config.batch_size)
+        optimizer.zero_grad(set_to_none=True)
+        loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
+        if batches.anchor is not None:
+            anchor_q, anchor_g = batches.anchor
+            pick = torch.randint(0, anchor_q.shape[0], (config.batch_size,), generator=gen)
+            loss = loss + gravity_loss(anchor_q[pick], None, None, anchor_g[pick])
+        loss.backward()
+        optimizer.step()
+        total += float(loss.detach()) * min(config.batch_size, n - i)
+    return total / n
 
 
 def _virtual_torque_scale(model: LagrangianModel, dtype) -> torch.Tensor | float:
