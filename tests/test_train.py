@@ -242,3 +242,31 @@ def test_auto_scales_per_joint_only_when_the_joints_torques_differ_100_fold(smal
     k = np.array(m["joint_scale"])  # exponent 1: alpha k_j RMS(tau_j) equal on every joint
     np.testing.assert_allclose(k * rms / np.mean(k * rms), 1.0, rtol=2e-3)
     assert m["alpha_source"].startswith("auto (joint torque spread")
+
+
+def test_auto_scales_tspenn_per_joint_from_a_10_fold_spread(small_data):
+    one = dataclasses.replace(FAST, epochs=1, static_epochs=1)
+    rms = np.sqrt(np.mean(small_data.tau_m ** 2, axis=0))
+    assert train.torque_spread(small_data.tau_m) < 30
+    tau = small_data.tau_m.copy()
+    tau[:, 2] *= rms.max() / 30 / rms[2]  # joint 2's RMS torque 30x below the largest
+    apart = dataclasses.replace(small_data, tau_m=tau)
+    part = train.split_for_training(apart, one)[0]
+    assert train.AUTO_SPREAD_TSPENN <= train.torque_spread(part.tau_m) < train.AUTO_SPREAD
+    ts = train.train(apart, ModelConfig("tspenn", 3, **SMALL), one).metrics
+    penn = train.train(apart, ModelConfig("penn", 3, **SMALL), one).metrics
+    assert ts["joint_scale"] is not None and "per joint" in ts["alpha_source"]
+    assert penn["joint_scale"] is None and "scalar" in penn["alpha_source"]
+    assert train.auto_spread("tspenn") == train.AUTO_SPREAD_TSPENN
+    assert train.auto_spread("penn") == train.auto_spread("lnn") == train.AUTO_SPREAD
+
+
+def test_the_arms_journal_refits_only_the_rows_a_changed_rule_touches():
+    from penndyn.reproduce.arms import _row_settings
+
+    old = {"seed": 0, "auto_scaling": {"spread": 100.0, "exponent": 1.0}}
+    new = {"seed": 0, "auto_scaling": {"spread": 100.0, "spread_tspenn": 10.0,
+                                       "exponent": 1.0}}
+    assert _row_settings(old, "penn") == _row_settings(new, "penn")
+    assert _row_settings(old, "tspenn") != _row_settings(new, "tspenn")
+    assert _row_settings({**new, "seed": 1}, "penn") != _row_settings(new, "penn")

@@ -26,9 +26,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", required=True, choices=["lnn", "penn", "tspenn"])
     p.add_argument("--alpha", default="auto",
                    help="torque scaling: auto (per joint when the joints' RMS torques differ "
-                   "100-fold or more, else scalar), scalar (the paper's one alpha, chosen from "
-                   "the data), per-joint (a scale per joint and input normalization, chosen "
-                   "from the data) or a number (that scalar alpha)")
+                   "100-fold or more, 10-fold for tspenn, else scalar), scalar (the paper's "
+                   "one alpha, chosen from the data), per-joint (a scale per joint and input "
+                   "normalization, chosen from the data) or a number (that scalar alpha)")
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
     p.add_argument("--gravity-hidden", help="tspenn: widths of the gravity network")
     p.add_argument("--friction-hidden", help="penn, tspenn: widths of the friction network")

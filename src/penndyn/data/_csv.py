@@ -139,12 +139,7 @@ def read_csv(
         raise DataError(f"CSV file not found: {source}")
     if dof < 1:
         raise DataError(f"dof must be >= 1, got {dof}")
-    patterns = {**DEFAULT_COLUMNS, **(columns or {})}
-    unknown = set(patterns) - set(DEFAULT_COLUMNS)
-    if unknown:
-        raise DataError(f"unknown column mapping fields {sorted(unknown)}")
-    for field, pattern in patterns.items():
-        _check_pattern(field, pattern)
+    patterns = _patterns(columns)
     header, table = _read_table(source)
     tbl = _Table(source.name, table, {name: k for k, name in enumerate(header)}, patterns,
                  dof, index_base)
@@ -160,14 +155,8 @@ def read_csv(
     ids = np.zeros(t.size, np.int64) if traj is None else traj
     qd, qdd = tbl.take("qd", False), tbl.take("qdd", False)
     if preprocessing is not None:
-        joints = tuple(tbl.joint_columns("q"))
-        parts = []
-        for tid in np.unique(ids):
-            rows = ids == tid
-            log = JointLog(joints, t[rows], q[rows], None if qd is None else qd[rows],
-                           tau_m[rows], source={"path": str(source), "storage": "csv",
-                                                "trajectory": int(tid)})
-            parts.append(preprocess(log, preprocessing))
+        parts = [preprocess(log, preprocessing)
+                 for log in _joint_logs(tbl, source, t, ids, q, qd, tau_m)]
         first = parts[0].metadata
         return join(parts, {**first, "source": str(source), "dof": dof, **(metadata or {})})
     derived = []
@@ -193,6 +182,29 @@ def read_csv(
     }
     return Dataset(t=t, q=q, qd=qd, qdd=qdd, tau_m=tau_m, trajectory=traj, **latents,
                    metadata=meta)
+
+
+def _patterns(columns: Mapping[str, str] | None) -> dict[str, str]:
+    """``DEFAULT_COLUMNS`` with the user's overrides, each checked."""
+    patterns = {**DEFAULT_COLUMNS, **(columns or {})}
+    unknown = set(patterns) - set(DEFAULT_COLUMNS)
+    if unknown:
+        raise DataError(f"unknown column mapping fields {sorted(unknown)}")
+    for field, pattern in patterns.items():
+        _check_pattern(field, pattern)
+    return patterns
+
+
+def _joint_logs(tbl, source: Path, t, ids, q, qd, tau_m) -> list[JointLog]:
+    """One ``JointLog`` per trajectory of the table, for ``preprocess`` as a bag's."""
+    joints = tuple(tbl.joint_columns("q"))
+    logs = []
+    for tid in np.unique(ids):
+        rows = ids == tid
+        logs.append(JointLog(joints, t[rows], q[rows], None if qd is None else qd[rows],
+                             tau_m[rows], source={"path": str(source), "storage": "csv",
+                                                  "trajectory": int(tid)}))
+    return logs
 
 
 def write_csv(data: Dataset, path: str | os.PathLike[str]) -> Path:

@@ -24,7 +24,7 @@ from penndyn.models._lagrangian import (
     LagrangianModel,
     build,
 )
-from penndyn.models._numpy import NumpyTorque
+from penndyn.models._numpy import NumpyTorque, activation_and_slope
 from penndyn.models._predict import predict
 
 __all__ = [
@@ -40,6 +40,7 @@ __all__ = [
     "ModelConfig",
     "ModelConfigError",
     "NumpyTorque",
+    "activation_and_slope",
     "build",
     "predict",
 ]

@@ -27,6 +27,15 @@ def _softplus(a: np.ndarray) -> np.ndarray:
     return np.logaddexp(0.0, a)
 
 
+def activation_and_slope(name: str, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The hidden layers' activation ``name`` (``ACTIVATIONS``) at ``a`` and its
+    derivative, in numpy (the torch twin is ``MLP._act``)."""
+    if name == "tanh":
+        z = np.tanh(a)
+        return z, 1.0 - z * z
+    return _softplus(a), 0.5 * (1.0 + np.tanh(0.5 * a))  # sigmoid, overflow-free
+
+
 def friction_head(c: dict[str, np.ndarray], qd: np.ndarray) -> np.ndarray:
     """The structured friction head on virtual speeds qd' with the constants of
     ``FrictionHead.virtual_constants``: -(fv qd' + (fc + fa s + fs e) s)."""
@@ -50,7 +59,7 @@ class NumpyTorque:
         self.out_scale = model.torque_output_scale().numpy()
         self.shift = float(c.diagonal_shift)
         self.epsilon = float(c.diagonal_epsilon)
-        self.tanh = c.activation == "tanh"
+        self.activation = c.activation
         self.mass = _layers(model.mass_net)
         self.gravity = None if model.gravity_net is None else _layers(model.gravity_net)
         self.friction = None if model.friction_net is None else _layers(model.friction_net)
@@ -63,10 +72,7 @@ class NumpyTorque:
         self._lower_flat = rows * n + cols
 
     def _act(self, a):
-        if self.tanh:
-            z = np.tanh(a)
-            return z, 1.0 - z * z
-        return _softplus(a), 0.5 * (1.0 + np.tanh(0.5 * a))  # sigmoid, overflow-free
+        return activation_and_slope(self.activation, a)
 
     def _mlp(self, layers, x):
         for wt, b in layers[:-1]:

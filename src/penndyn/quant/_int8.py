@@ -25,6 +25,7 @@ import numpy as np
 
 from penndyn._checks import states
 from penndyn.errors import PenndynError
+from penndyn.models import activation_and_slope
 from penndyn.quant import _f32math as fm
 
 F = np.float32
@@ -150,13 +151,6 @@ class QuantizedModel:
 
 
 # -- calibration ----------------------------------------------------------------------------
-def _act(name: str, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    if name == "tanh":
-        z = np.tanh(a)
-        return z, 1.0 - z * z
-    return np.logaddexp(0.0, a), 0.5 * (1.0 + np.tanh(0.5 * a))
-
-
 def _scale(values: np.ndarray, steps: float = 127.0) -> float:
     peak = float(np.max(np.abs(values))) if values.size else 0.0
     return max(peak, 1e-12) / steps
@@ -181,7 +175,7 @@ def _normalization(net) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 def _tables(activation: str, act_scale: float, out_scale: float) -> tuple[np.ndarray, ...]:
     x = act_scale * (np.arange(TABLE_SIZE) * 256.0 - 32768.0)
-    z, s = _act(activation, x)
+    z, s = activation_and_slope(activation, x)
     value = np.clip(np.round(z / out_scale * 256.0), -32767, 32767).astype(np.int16)
     slope = np.clip(np.round(s * 32767.0), 0, 32767).astype(np.int16)
     return value, slope
@@ -220,7 +214,7 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
             out = a
             dout = dh @ w.T if tangent else None
             break
-        z, s = _act(activation, a)
+        z, s = activation_and_slope(activation, a)
         pre.append(a)
         slopes.append(s)
         if tangent:

@@ -111,6 +111,15 @@ def arm(name: str, budget: ArmBudget, seed: int = 0) -> Robot:
     return robot.with_friction(law)
 
 
+def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
+    """The settings a fit of ``method`` depends on: TS-PENN's own scaling threshold only
+    for TS-PENN (a journal from before that threshold existed keeps its other rows)."""
+    auto = dict(settings.get("auto_scaling") or {})
+    if method != "tspenn":
+        auto.pop("spread_tspenn", None)
+    return {**settings, "auto_scaling": auto}
+
+
 def _speed(data: Dataset, scale: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean((data.qd / scale) ** 2, axis=1))
 
@@ -209,13 +218,16 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
                 "friction_head": friction_head, "threads": threads,
                 "auto_scaling": {"spread": train.AUTO_SPREAD,
+                                 "spread_tspenn": train.AUTO_SPREAD_TSPENN,
                                  "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "arms.jsonl"
     done: dict[tuple[str, str, str], dict[str, Any]] = {}
     for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
-        if record.get("settings") == settings and "row" in record:
-            row = record["row"]
+        row = record.get("row")
+        if isinstance(row, dict) and isinstance(record.get("settings"), dict) and \
+                _row_settings(record["settings"], row.get("method")) == \
+                _row_settings(settings, row.get("method")):
             done[(row["arm"], row["method"], row["split"])] = row
     config = train.TrainConfig(epochs=budget.epochs, static_epochs=budget.epochs,
                                refine_epochs=min(train.TrainConfig.refine_epochs, budget.epochs),

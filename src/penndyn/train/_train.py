@@ -29,11 +29,18 @@ ALPHA_TARGET_RMS = 10.0
 #: How far alpha="per-joint" evens out the joints' torque scales (see choose_joint_scaling;
 #: the measurements behind 0.5 are in docs/models.md).
 JOINT_SCALE_EXPONENT = 0.5
-#: alpha="auto" scales per joint (exponent AUTO_JOINT_SCALE_EXPONENT) when the joints' RMS
-#: torques differ by this factor or more, else it is the paper's scalar alpha ("scalar").
-#: Measured in docs/models.md: the arms benchmark's 3-DoF arms (spread 3.7 and 20) fit
-#: better with the scalar, its 6- and 7-DoF arms (205 to 973) with the per-joint scale.
+#: alpha="auto" scales LNN and PENN per joint (exponent AUTO_JOINT_SCALE_EXPONENT) when the
+#: joints' RMS torques differ by this factor or more, else it is the paper's scalar alpha
+#: ("scalar"). Measured in docs/models.md: PENN on the arms benchmark's 3-DoF arms (spread
+#: 3.7 and 20) fits better with the scalar, on its 6- and 7-DoF arms (205 to 973) with the
+#: per-joint scale.
 AUTO_SPREAD = 100.0
+#: TS-PENN's threshold: its step 1 fits g on static samples with one MSE over the joints,
+#: which under one scalar leaves the joints with small static torques (a yaw joint's g is
+#: near 0) the others' absolute error; measured in docs/models.md (robot-light, spread 20:
+#: 1.39 % with joint 1 at 8.1 % under the scalar, 0.73 % with every joint <= 1.7 % per
+#: joint; robot-coulomb, spread 3.7, keeps the scalar).
+AUTO_SPREAD_TSPENN = 10.0
 AUTO_JOINT_SCALE_EXPONENT = 1.0
 
 
@@ -114,6 +121,12 @@ def choose_alpha(tau_m: np.ndarray) -> float:
         raise DataError("tau_m is all zero: cannot choose alpha from the data")
     alpha = ALPHA_TARGET_RMS / rms
     return float(f"{alpha:.2g}")
+
+
+def auto_spread(kind: str) -> float:
+    """The joint torque spread from which ``alpha="auto"`` scales per joint:
+    ``AUTO_SPREAD_TSPENN`` for TS-PENN, ``AUTO_SPREAD`` for the others."""
+    return AUTO_SPREAD_TSPENN if kind == "tspenn" else AUTO_SPREAD
 
 
 def torque_spread(tau_m: np.ndarray) -> float:
@@ -215,7 +228,7 @@ def train(
     see ``choose_alpha``), ``"per-joint"`` (per-joint scaling and input normalization
     chosen from the training split, see ``choose_joint_scaling``), ``"auto"`` (per joint,
     exponent ``AUTO_JOINT_SCALE_EXPONENT``, when the joints' RMS torques differ by
-    ``AUTO_SPREAD`` or more, else scalar), a number (that scalar alpha), or ``None`` to
+    ``auto_spread(kind)`` or more, else scalar), a number (that scalar alpha), or ``None`` to
     keep ``model_config``'s scaling. ``resume`` continues from
     the checkpoint in ``out``. ``out`` must be new, empty or a model folder penndyn
     wrote; a finished model there is replaced only with ``force``, by a rename after the
@@ -236,7 +249,8 @@ def train(
         spread = torque_spread(train_set.tau_m)
         # a joint without torque has no scale of its own: the scalar alpha still trains it
         alpha, exponent = (("per-joint", AUTO_JOINT_SCALE_EXPONENT)
-                           if AUTO_SPREAD <= spread < math.inf else ("scalar", exponent))
+                           if auto_spread(model_config.kind) <= spread < math.inf
+                           else ("scalar", exponent))
     else:
         spread = None
     why = "" if spread is None else f"auto (joint torque spread {spread:.3g}): "
