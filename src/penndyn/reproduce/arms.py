@@ -39,7 +39,7 @@ from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.metrics import torque_error_percent
 from penndyn.models import ModelConfig, build
-from penndyn.progress import Task
+from penndyn.progress import Progress, Task
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import JointFriction, Robot
 
@@ -200,7 +200,7 @@ def _verdict(row: dict[str, Any], coulomb: bool) -> dict[str, bool]:
 def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                    splits=SPLITS, seed: int = 0, threads: int = 2,
                    friction_head: str | None = None,
-                   progress: bool = False, report_only: bool = False) -> dict[str, Any]:
+                   progress: bool | Progress = False, report_only: bool = False) -> dict[str, Any]:
     """Run the benchmark; writes arms.{md,csv,json} and arms.png to ``out``.
 
     ``report_only``: fit nothing; the report of every fit in ``out``'s journal with these

@@ -19,7 +19,7 @@ from penndyn._plotting import pyplot, save_png
 from penndyn.control import compare_tracking
 from penndyn.eval import evaluate, predictions
 from penndyn.models import ModelConfig
-from penndyn.progress import track
+from penndyn.progress import Progress, track
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, train
 
@@ -51,7 +51,7 @@ def evaluation_data(seconds: float, rate: float = 100.0, seed: int = 777):
     return sim.simulate(robot, ref, seconds, rate, seed=seed)
 
 
-def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
+def reproduce_fig5(out: Path, quick: bool = False, seed: int = 0, progress: bool | Progress = False,
                    threads: int = 2) -> dict[str, Any]:
     """Run the Fig. 5 reproduction; writes fig5.{md,csv,json} and fig5.png to ``out``."""
     # g is learnt from static samples alone, so it needs many distinct poses at rest:

@@ -26,7 +26,7 @@ from penndyn._plotting import pyplot, save_png
 from penndyn.data import Dataset, JointLog, Preprocessing, diagnose, join, preprocess
 from penndyn.errors import PenndynError
 from penndyn.eval import evaluate
-from penndyn.progress import track
+from penndyn.progress import Progress, track
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.reproduce.fig5 import (
     CONFIGS,
@@ -68,8 +68,9 @@ def noisy_log(clean: Dataset, q_std: float, tau_std: float, seed: int) -> list[J
     return logs
 
 
-def reproduce_noise(out: Path, quick: bool = False, seed: int = 0, progress: bool = False,
-                    threads: int = 2, report_only: bool = False) -> dict[str, Any]:
+def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
+                    progress: bool | Progress = False, threads: int = 2,
+                    report_only: bool = False) -> dict[str, Any]:
     """Run the study; writes noise.{md,csv,json} and noise.png to ``out``. Each fit is
     journaled (``noise.jsonl``): a killed run resumes with the fits it finished.
     ``report_only``: fit nothing, report the journaled fits (the levels not reached are

@@ -18,7 +18,7 @@ from penndyn import robots
 from penndyn._plotting import pyplot, save_png
 from penndyn.eval import predictions
 from penndyn.models import ModelConfig
-from penndyn.progress import Task
+from penndyn.progress import Progress, Task
 from penndyn.reproduce._common import Budget, training_data, write_outputs
 from penndyn.train import TrainConfig, split_for_training, train
 
@@ -36,7 +36,7 @@ PENN_CONFIG = ModelConfig("penn", 3, friction_hidden=(32, 32, 32))
 
 def reproduce_table1(
     out: Path, quick: bool = False, robot_names: list[str] | None = None,
-    alphas: tuple[float, ...] = ALPHA_CANDIDATES, seed: int = 0, progress: bool = False,
+    alphas: tuple[float, ...] = ALPHA_CANDIDATES, seed: int = 0, progress: bool | Progress = False,
     threads: int = 2,
 ) -> dict[str, Any]:
     """Run the Table I reproduction, write table1.{md,csv,json} and fig3.png to ``out``."""
