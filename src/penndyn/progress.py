@@ -10,10 +10,10 @@ documented (``simulate``, ``train``, ``search``, ``build_table``, ``compare_meth
 ``measure_targets``, ``fit_latency_models``).
 
     def show(event):
-        if event.task == "search" and event.state == "running":
-            print(event.done, event.info["record"]["error_percent"])
+        if event.state == "running":
+            print(f"{event.task}: {event.done:g}/{event.total:g} {event.unit}")
 
-    penndyn.nas.search(data, out, progress=show)
+    penndyn.train.train(data, config, progress=show)
 """
 
 from __future__ import annotations
