@@ -24,7 +24,6 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 from penndyn.errors import PenndynError
 
-STATES = ("running", "done", "stopped")
 T = TypeVar("T")
 
 
