@@ -530,25 +530,32 @@ def test_export_refuses_a_format_for_the_wrong_target(tmp_path, capsys):
 
 
 # -- processor in the loop ---------------------------------------------------------------------
-def test_firmware_in_the_loop_is_the_reference_and_counts_its_instructions(toolchain):
-    """FirmwareTorque: the int8 torque QEMU's STM32F4 sends back over the UART is
-    int8_torque bit for bit, and the SysTick-under-icount count of each call is the
-    instruction count measure() takes with its plugin (within 0.5 %)."""
+@pytest.mark.parametrize("target", ["arduino-mega", "mkr1000", "stm32f4", "rpi-zero"])
+def test_firmware_in_the_loop_is_the_reference_and_counts_its_cost(toolchain, target):
+    """FirmwareTorque on every board: the int8 torque the firmware sends back is
+    int8_torque bit for bit, and each call's count (exact cycles on the AVR, instructions on
+    the ARM boards) is measure()'s for the same state, within the call's few instructions."""
     from penndyn.embedded import FirmwareTorque
+    from penndyn.embedded._measure import bench_inputs
 
     model, calib = random_model(SMALL, seed=9)
     qm = quantize(model, *calib)
     sources = generate(model, True, calib)
-    counted = measure(sources, get_target("stm32f4"), reps=2).instructions
-    q, qd, qdd = states(3, count=6, seed=3)
-    with FirmwareTorque(sources) as firmware:
+    cost = measure(sources, get_target(target), reps=2)
+    q, qd, qdd = states(3, count=4, seed=3)
+    with FirmwareTorque(sources, target) as firmware:
         for i in range(len(q)):
             got = firmware(q[i], qd[i], qdd[i])
             want = int8_torque(qm, q[i:i + 1], qd[i:i + 1], qdd[i:i + 1])[0]
             np.testing.assert_array_equal(got.astype(np.float32), want)
-    assert len(firmware.instructions) == len(q)
-    # measure() counts bench_inputs' state; other states take a few other branches
-    assert all(abs(n - counted) <= 5e-3 * counted for n in firmware.instructions)
+        got = firmware(*bench_inputs(3))  # the state measure() times
+    np.testing.assert_array_equal(got.astype(np.float32), np.float32(cost.result))
+    counts = firmware.cycles if target == "arduino-mega" else firmware.instructions
+    assert len(counts) == len(q) + 1
+    assert abs(counts[-1] - (cost.cycles if target == "arduino-mega"
+                             else cost.instructions)) <= 10, (counts[-1], cost)
+    # other states take a few other branches
+    assert all(abs(n - counts[-1]) <= 2e-2 * counts[-1] for n in counts)
 
 
 def test_reproduce_fig1_pil_quick(toolchain, tmp_path, capsys):
@@ -569,9 +576,23 @@ def test_reproduce_fig1_pil_quick(toolchain, tmp_path, capsys):
 def test_control_on_a_board_refuses_what_it_cannot_do(tmp_path, capsys):
     model, _ = random_model(SMALL, seed=3)
     folder = save_model(model, tmp_path / "m")
-    for extra, message in ((["--on", "arduino-mega"], "runs on stm32f4 for now"),
+    for extra, message in ((["--on", "esp32"], "runs on arduino-mega, mkr1000, stm32f4, "
+                                               "rpi-zero, not 'esp32'"),
                            (["--on", "stm32f4", "--int8"], "--int8 needs --data"),
                            (["--int8"], "go with --on TARGET")):
         assert main(["control", str(folder), "--robot", "robot-friction", *extra]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
+
+
+def test_control_on_a_board_too_slow_for_the_rate_is_refused(toolchain, tmp_path, capsys):
+    """The float32 torque takes about 41 ms on the Arduino Mega: a 1 kHz loop is refused
+    before it runs, with the latency and the period, and no --json is written."""
+    model, _ = random_model(SMALL, seed=3)
+    folder = save_model(model, tmp_path / "m")
+    out = tmp_path / "pil.json"
+    assert main(["control", str(folder), "--robot", "robot-friction", "--on", "arduino-mega",
+                 "--rate", "1000", "--json", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "ms per torque" in err and "more than the 1 ms period at 1000 Hz" in err, err
+    assert err.count("\n") == 1 and not out.exists()

@@ -91,7 +91,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--seconds", type=positive(1e6), default=50.0)
     p.add_argument("--seed", type=count(0), default=12345, help="seed of the unseen reference")
     p.add_argument("--on", metavar="TARGET", help="processor in the loop: the torque "
-                   "computed by the firmware on this simulated board each period (stm32f4)")
+                   "computed by the firmware on this simulated board each period (arduino-mega, "
+                   "mkr1000, stm32f4, rpi-zero)")
     p.add_argument("--int8", action="store_true", help="--on: the int8 firmware (needs --data)")
     p.add_argument("--data", type=Path, help="--on --int8: calibration data set (.npz)")
     p.add_argument("--rate", type=positive(1e5), default=200.0,
@@ -277,8 +278,8 @@ def _control_in_the_loop(args: argparse.Namespace, robot) -> int:
     from penndyn.embedded import PIL_TARGETS, pil_control  # noqa: PLC0415
 
     if args.on not in PIL_TARGETS:
-        raise PenndynError(f"--on: processor-in-the-loop runs on {', '.join(PIL_TARGETS)} "
-                           f"for now, not {args.on!r}")
+        raise PenndynError(f"--on: processor-in-the-loop runs on {', '.join(PIL_TARGETS)}, "
+                           f"not {args.on!r}")
     if len(args.models) != 1:
         raise PenndynError("--on takes one model folder")
     model = train.load_model(args.models[0])
@@ -308,10 +309,13 @@ def print_pil(r: dict[str, Any]) -> None:
     for name, rms in r["tracking_rms_rad"].items():
         print(f"  tracking RMS, {name:<20} {rms:.4g} rad")
     print(f"  firmware / python float model: {r['tracking_ratio_firmware_over_python']:.2f}x")
-    ins, cyc = r["instructions"], r["cycles_estimated"]
-    print(f"  instructions per step: {ins['min']:.0f} .. {ins['max']:.0f} (counted in QEMU); "
-          f"cycles (estimated, {cyc['cycles_per_instruction']:.2f} per instruction) up to "
-          f"{cyc['max']:.0f}")
+    ins, cyc = r["instructions"], r["cycles"]
+    if cyc["exact"]:
+        print(f"  cycles per step: {cyc['min']:.0f} .. {cyc['max']:.0f} (exact, simavr)")
+    else:
+        print(f"  instructions per step: {ins['min']:.0f} .. {ins['max']:.0f} (counted in "
+              f"QEMU); cycles (estimated, {cyc['cycles_per_instruction']:.2f} per "
+              f"instruction) up to {cyc['max']:.0f}")
     w = r["worst_step"]
     print(f"  worst step {w['latency_ms']:.3f} ms at t = {w['t_s']:.3f} s against the "
           f"{w['period_ms']:.3g} ms period; missed deadlines: {r['missed_deadlines']}")

@@ -1,13 +1,24 @@
 """Processor-in-the-loop control: the plant in Python, the torque on the simulated board.
 
-At each control period the state goes over the simulated UART (USART1 of QEMU's
-netduinoplus2, an STM32F405, connected to a Unix socket) to the firmware, which computes
-the feedforward torque with the generated C and sends it back with the SysTick ticks the
-call took. QEMU runs with ``-icount shift=ICOUNT_SHIFT``: each instruction is 2^shift ns
-of virtual time, so the ticks of the 168 MHz SysTick count instructions
-(``TICKS_PER_INSTRUCTION``); cycles are estimated from them with the ratio of cycles to
-instructions of ``measure`` (the core's timings over the instruction classes of one
-torque). STM32F4 only for now.
+At each control period the state (3 n float32: q, qd, qdd) goes to the firmware, which
+computes the feedforward torque with the generated C and sends tau (n float32) back. How,
+per board (``CHANNELS``):
+
+* stm32f4: USART1 of QEMU's netduinoplus2 (an STM32F405) on a Unix socket. QEMU runs with
+  ``-icount shift=ICOUNT_SHIFT``, each instruction 2^shift ns of virtual time, so the
+  168 MHz SysTick ticks the firmware sends after tau count instructions
+  (``TICKS_PER_INSTRUCTION``).
+* mkr1000: the UART of QEMU's micro:bit (nRF51, Cortex-M0: the MKR1000's ARMv6-M
+  instruction set) on a Unix socket.
+* rpi-zero: fd 0 and fd 1 of the program in qemu-arm (Linux user mode, ARM1176).
+* arduino-mega: memory shared with penndyn's simavr runner, which writes the state into the
+  firmware's RAM, runs it through one torque and reads tau back, with the cycles between
+  two marker stores (exact: simavr counts AVR cycles).
+
+On mkr1000 and rpi-zero penndyn's QEMU plugin counts the instructions between two marker
+functions around the call. On the ARM boards cycles are estimated from the instructions
+with the ratio of cycles to instructions of ``measure`` (the core's timings over the
+instruction classes of one torque).
 """
 
 from __future__ import annotations
@@ -16,6 +27,7 @@ import socket
 import struct
 import subprocess
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,73 +38,168 @@ from penndyn.control import model_dynamics, true_dynamics
 from penndyn.embedded._api import check_fits, generate
 from penndyn.embedded._host import ToolchainError, run_tool, write_sources
 from penndyn.embedded._measure import (
+    AVR_FLASH_WINDOW,
     CROSS_FLAGS,
     START_HEADERS,
+    _host_tool,
     _linker_script,
     _support,
     measure,
+    qemu_plugin,
 )
-from penndyn.embedded._targets import TargetError, get_target
+from penndyn.embedded._targets import Target, TargetError, get_target
 from penndyn.errors import PenndynError
 from penndyn.robots import Robot
 from penndyn.sim import Gains, SampledRun, random_trajectories, simulate_sampled
 
-PIL_TARGETS = ("stm32f4",)
+PIL_TARGETS = ("arduino-mega", "mkr1000", "stm32f4", "rpi-zero")
 ICOUNT_SHIFT = 3
 SYSTICK_HZ = 168e6  # QEMU's netduinoplus2 clocks the SysTick from the 168 MHz SYSCLK
 TICKS_PER_INSTRUCTION = SYSTICK_HZ * 2**ICOUNT_SHIFT * 1e-9
-CHANNEL = ("USART1 of QEMU's netduinoplus2 on a Unix socket, binary float32 frames "
-           f"(3 n in, n + one uint32 out); qemu -icount shift={ICOUNT_SHIFT}")
+_FRAMES = "binary little-endian float32 frames (3 n in, n out"
+CHANNELS = {
+    "stm32f4": (f"USART1 of QEMU's netduinoplus2 on a Unix socket, {_FRAMES} and one uint32 "
+                f"of SysTick ticks); qemu -icount shift={ICOUNT_SHIFT}, instructions from the "
+                "ticks"),
+    "mkr1000": (f"the UART of QEMU's micro:bit (nRF51, Cortex-M0) on a Unix socket, {_FRAMES}"
+                "); instructions counted by penndyn's QEMU plugin between two markers"),
+    "rpi-zero": (f"fd 0 / fd 1 of the program in qemu-arm -cpu arm1176, {_FRAMES}); "
+                 "instructions counted by penndyn's QEMU plugin between two markers"),
+    "arduino-mega": ("memory shared with penndyn's simavr runner (state written into the "
+                     "firmware's RAM, tau read back); exact cycles between two marker stores"),
+}
+
+
+def _simavr_pil() -> Path:
+    return _host_tool("simavr_pil.c", "penndyn-simavr-pil", ["-lsimavr", "-lelf"],
+                      "build of the simavr PIL runner (needs libsimavr-dev, libelf-dev)")
+
+
+def _symbol(elf: Path, name: str, tool: str) -> int:
+    for line in run_tool([tool, str(elf)], f"{tool} of the PIL firmware").stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[2] == name:
+            return int(parts[0], 16)
+    raise ToolchainError(f"the PIL firmware has no {name} symbol")
 
 
 class FirmwareTorque:
-    """The generated torque running in QEMU, called like an inverse dynamics:
-    ``(q, qd, qdd) -> tau`` (float64 (n,)). Each call's instruction count is appended to
-    ``instructions``. Use as a context manager (QEMU is stopped on exit)."""
+    """The generated torque running on a simulated board (``PIL_TARGETS``), called like an
+    inverse dynamics: ``(q, qd, qdd) -> tau`` (float64 (n,)). Each call's count is appended
+    to ``instructions`` (QEMU boards) or ``cycles`` (AVR, exact). Use as a context manager
+    (the simulator is stopped on exit)."""
 
     def __init__(self, sources, target: str = "stm32f4", timeout: float = 30.0):
         if target not in PIL_TARGETS:
             raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
-                              f"{target!r} is not supported yet")
+                              f"{target!r} is not one of them")
         self.target = get_target(target)
         check_fits(sources, target)
         self.dof = int(next(line.split()[-1] for line in
                             sources.files["penndyn_model.h"].splitlines()
                             if line.startswith("#define PENNDYN_DOF")))
+        self.channel = CHANNELS[target]
         self.instructions: list[float] = []
+        self.cycles: list[float] = []
+        self._timeout = timeout
+        self._proc: subprocess.Popen | None = None
+        self._steps = None
         self._dir = tempfile.TemporaryDirectory(prefix="penndyn-pil-")
-        folder = Path(self._dir.name)
-        elf = _build(sources, self.target, folder)
-        path = str(folder / "uart.sock")
-        self._server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self._server.bind(path)
-        self._server.listen(1)
-        self._server.settimeout(timeout)
-        self._qemu = subprocess.Popen(
-            ["qemu-system-arm", "-M", self.target.machine, "-nographic", "-monitor", "none",
-             "-icount", f"shift={ICOUNT_SHIFT}", "-serial", f"unix:{path}", "-kernel",
-             str(elf)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
-            self._sock, _ = self._server.accept()
-        except TimeoutError:
+            self._start(sources, Path(self._dir.name))
+        except BaseException:
             self.close()
-            raise ToolchainError("QEMU did not connect to the UART socket") from None
-        self._sock.settimeout(timeout)
-        self._reply = 4 * self.dof + 4
+            raise
+
+    def _start(self, sources, folder: Path) -> None:
+        t = self.target
+        self._tail = {"stm32f4": 4, "arduino-mega": 8}.get(t.name, 0)
+        if t.simulator == "simavr":
+            elf = _build_avr(sources, t, folder)
+            mark = _symbol(elf, "pd_pil_mark", "avr-nm") - 0x800000  # AVR data addresses
+            io = _symbol(elf, "pd_pil_io", "avr-nm") - 0x800000
+            self._pipe([str(_simavr_pil()), t.machine, str(int(t.clock_hz)), str(elf),
+                        str(mark), str(io), str(self.dof)])
+            return
+        if t.simulator == "qemu-user":
+            elf = _build_linux_arm(sources, t, folder)
+            self._pipe(["qemu-arm", "-cpu", t.machine, "-plugin", self._plugin(elf, folder),
+                        str(elf)])
+            return
+        main = "pil_cortexm.c" if t.name == "stm32f4" else "pil_nrf51.c"
+        elf = _build_cortexm(sources, t, folder, main)
+        extra = (["-icount", f"shift={ICOUNT_SHIFT}"] if t.name == "stm32f4"
+                 else ["-plugin", self._plugin(elf, folder)])
+        path = str(folder / "uart.sock")
+        server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            server.bind(path)
+            server.listen(1)
+            server.settimeout(self._timeout)
+            self._proc = subprocess.Popen(
+                ["qemu-system-arm", "-M", t.machine, "-nographic", "-monitor", "none", *extra,
+                 "-serial", f"unix:{path}", "-kernel", str(elf)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            try:
+                self._sock, _ = server.accept()
+            except TimeoutError:
+                raise ToolchainError("QEMU did not connect to the UART socket") from None
+        finally:
+            server.close()
+        self._sock.settimeout(self._timeout)
         if self._receive(1) != b"R":  # the firmware's receiver is on
-            self.close()
             raise ToolchainError("the PIL firmware did not report ready")
+
+    def _pipe(self, cmd: list[str]) -> None:
+        """Run ``cmd`` with fd 0 and fd 1 on one end of a socket pair (a timeout on reads)."""
+        ours, theirs = socket.socketpair()
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=theirs.fileno(), stdout=theirs.fileno(),
+                                          stderr=subprocess.PIPE)
+        except FileNotFoundError:
+            ours.close()
+            raise ToolchainError(f"{cmd[0]} not found (processor in the loop on "
+                                 f"{self.target.name})") from None
+        finally:
+            theirs.close()
+        self._sock = ours
+        self._sock.settimeout(self._timeout)
+
+    def _plugin(self, elf: Path, folder: Path) -> str:
+        tool = "arm-none-eabi-nm"
+        start, stop = (_symbol(elf, name, tool) & ~1 for name in ("pd_pil_start", "pd_pil_stop"))
+        steps = folder / "steps.txt"
+        steps.touch()
+        self._steps = steps.open()
+        return f"{qemu_plugin()},start={start:#x},stop={stop:#x},steps={steps}"
 
     def __call__(self, q, qd, qdd) -> np.ndarray:
         frame = np.concatenate([np.ravel(q), np.ravel(qd), np.ravel(qdd)]).astype("<f4")
         if frame.size != 3 * self.dof:
             raise PenndynError(f"the firmware takes one state of {self.dof} joints")
         self._sock.sendall(frame.tobytes())
-        data = self._receive(self._reply)
+        data = self._receive(4 * self.dof + self._tail)
         tau = np.frombuffer(data[:4 * self.dof], "<f4").astype(np.float64)
-        (ticks,) = struct.unpack("<I", data[4 * self.dof:])
-        self.instructions.append(ticks / TICKS_PER_INSTRUCTION)
+        if self.target.name == "stm32f4":
+            (ticks,) = struct.unpack("<I", data[4 * self.dof:])
+            self.instructions.append(ticks / TICKS_PER_INSTRUCTION)
+        elif self._tail == 8:
+            self.cycles.append(float(struct.unpack("<Q", data[4 * self.dof:])[0]))
+        else:
+            self.instructions.append(self._step_count())
         return tau
+
+    def _step_count(self) -> float:
+        """The plugin's line for the call just made (written before the reply was sent)."""
+        deadline = time.monotonic() + self._timeout
+        line = ""
+        while not line.endswith("\n"):
+            line += self._steps.readline()
+            if not line.endswith("\n"):
+                if time.monotonic() > deadline:
+                    raise ToolchainError("the QEMU plugin wrote no count for the call")
+                time.sleep(1e-4)
+        return float(line)
 
     def _receive(self, size: int) -> bytes:
         data = b""
@@ -102,20 +209,24 @@ class FirmwareTorque:
             except TimeoutError:
                 raise ToolchainError("the firmware did not answer within the timeout") from None
             if not chunk:
-                raise ToolchainError("QEMU closed the UART (the firmware stopped)")
+                raise ToolchainError(f"the {self.target.name} simulator closed the channel "
+                                     "(the firmware stopped)")
             data += chunk
         return data
 
     def close(self) -> None:
-        for thing in ("_sock", "_server"):
-            if hasattr(self, thing):
-                getattr(self, thing).close()
-        if getattr(self, "_qemu", None) is not None:
-            self._qemu.kill()
-            self._qemu.wait()
-            self._qemu.stdout.close()
-            self._qemu.stderr.close()
-            self._qemu = None
+        if getattr(self, "_sock", None) is not None:
+            self._sock.close()
+            self._sock = None
+        if getattr(self, "_proc", None) is not None:
+            self._proc.kill()
+            self._proc.wait()
+            if self._proc.stderr is not None:
+                self._proc.stderr.close()
+            self._proc = None
+        if getattr(self, "_steps", None) is not None:
+            self._steps.close()
+            self._steps = None
         self._dir.cleanup()
 
     def __enter__(self) -> FirmwareTorque:
@@ -125,17 +236,46 @@ class FirmwareTorque:
         self.close()
 
 
-def _build(sources, target, folder: Path) -> Path:
+def _compile_model(sources, target: Target, folder: Path, cc: str) -> tuple[list[str], Path]:
     write_sources(sources, folder)
-    for name in ("pil_cortexm.c", *START_HEADERS):
+    flags = [*CROSS_FLAGS, *target.cflags]
+    if target.toolchain == "avr" and sources.constant_bytes > AVR_FLASH_WINDOW:
+        flags.append("-DPD_ROM_MEMX")
+    obj = folder / "penndyn_model.o"
+    run_tool([cc, *flags, "-c", "-o", str(obj), str(folder / "penndyn_model.c")],
+             f"{cc} build of the model for {target.name}", cwd=folder)
+    return flags, obj
+
+
+def _build_cortexm(sources, target: Target, folder: Path, main: str) -> Path:
+    flags, obj = _compile_model(sources, target, folder, "arm-none-eabi-gcc")
+    for name in (main, "pil_markers.h", "nrf51_uart.h", *START_HEADERS):
         (folder / name).write_text(_support(name))
     (folder / "image.ld").write_text(_linker_script(target))
     elf = folder / "pil.elf"
-    flags = [*CROSS_FLAGS, *target.cflags]
     run_tool(["arm-none-eabi-gcc", *flags, "-nostdlib", "-nostartfiles", "-T",
-              str(folder / "image.ld"), "-o", str(elf), str(folder / "pil_cortexm.c"),
-              str(folder / "penndyn_model.c"), "-lgcc"], "link of the PIL firmware",
-             cwd=folder)
+              str(folder / "image.ld"), "-o", str(elf), str(folder / main), str(obj),
+              "-lgcc"], "link of the PIL firmware", cwd=folder)
+    return elf
+
+
+def _build_linux_arm(sources, target: Target, folder: Path) -> Path:
+    flags, obj = _compile_model(sources, target, folder, "arm-none-eabi-gcc")
+    for name in ("pil_linux_arm.c", "pil_markers.h"):
+        (folder / name).write_text(_support(name))
+    elf = folder / "pil.elf"
+    run_tool(["arm-none-eabi-gcc", *flags, "-nostdlib", "-nostartfiles", "-static", "-o",
+              str(elf), str(folder / "pil_linux_arm.c"), str(obj), "-lgcc"],
+             "link of the PIL program", cwd=folder)
+    return elf
+
+
+def _build_avr(sources, target: Target, folder: Path) -> Path:
+    flags, obj = _compile_model(sources, target, folder, "avr-gcc")
+    (folder / "pil_avr.c").write_text(_support("pil_avr.c"))
+    elf = folder / "pil.elf"
+    run_tool(["avr-gcc", *flags, "-o", str(elf), str(folder / "pil_avr.c"), str(obj)],
+             "link of the PIL firmware", cwd=folder)
     return elf
 
 
@@ -147,57 +287,76 @@ class PILResult:
     runs: dict[str, SampledRun]
 
 
+class DeadlineError(TargetError):
+    """A board whose torque takes longer than the control period."""
+
+
 def pil_control(model, robot: Robot, target: str = "stm32f4", int8: bool = False,
                 calibration=None, rate: float = 200.0, seconds: float = 10.0,
                 seed: int = 12345, gains: Gains | None = None,
-                progress: bool = False) -> PILResult:
+                progress: bool = False, allow_missed: bool = False) -> PILResult:
     """Track an unseen reference (sinusoids, ``seed``) with the firmware's torque in the
     loop at ``rate`` Hz, and with the Python float64 model and the true model in the
-    same sampled loop; per step the firmware's instructions, estimated cycles and
-    latency against the period; deadlines missed (``report["missed_deadlines"]``)."""
+    same sampled loop; per step the firmware's cycles (AVR: exact; ARM: estimated from the
+    instructions counted), latency against the period, and the deadlines missed
+    (``report["missed_deadlines"]``). A board whose measured torque takes longer than the
+    period is refused (``DeadlineError``) before the loop runs, unless ``allow_missed``."""
     gains = gains or Gains()
     if model.config.dof != robot.dof:
         raise PenndynError(f"the model has {model.config.dof} joints, {robot.name} has "
                            f"{robot.dof}")
+    if target not in PIL_TARGETS:
+        raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
+                          f"{target!r} is not one of them")
     sources = generate(model, int8, calibration)
     t = get_target(target)
-    cost = measure(sources, t, reps=2)  # cycles per instruction of this torque
-    cycles_per_instruction = (1.0 if cost.instructions is None
+    check_fits(sources, target)
+    cost = measure(sources, t, reps=2)  # the latency, and cycles per instruction (ARM)
+    period_ms = 1e3 / rate
+    if cost.latency_ms > period_ms and not allow_missed:
+        raise DeadlineError(
+            f"the {t.board} takes {cost.latency_ms:.3g} ms per torque "
+            f"({cost.cycles:.0f} cycles at {t.clock_hz / 1e6:g} MHz), more than the "
+            f"{period_ms:.3g} ms period at {rate:g} Hz; lower --rate or choose a smaller model")
+    cycles_per_instruction = (None if cost.instructions is None
                               else cost.cycles / cost.instructions)
     reference = random_trajectories(robot, 1, seconds, "sinusoid", seed=seed)[0]
     runs: dict[str, SampledRun] = {}
     with FirmwareTorque(sources, target) as firmware:
         runs["firmware"] = simulate_sampled(robot, reference, seconds, rate, firmware,
                                             gains, progress=progress)
-        instructions = np.array(firmware.instructions[:len(runs["firmware"].t)])
+        steps = len(runs["firmware"].t)
+        instructions = np.array(firmware.instructions[:steps])
+        exact = np.array(firmware.cycles[:steps])
     runs["python float model"] = simulate_sampled(robot, reference, seconds, rate,
                                                   model_dynamics(model), gains)
     runs["true model"] = simulate_sampled(robot, reference, seconds, rate,
                                           true_dynamics(robot), gains)
-    cycles = instructions * cycles_per_instruction
+    cycles = exact if cycles_per_instruction is None else instructions * cycles_per_instruction
     latency_ms = 1e3 * cycles / t.clock_hz
-    period_ms = 1e3 / rate
     worst = int(np.argmax(latency_ms))
+    counted = {"min": float(instructions.min()), "median": float(np.median(instructions)),
+               "max": float(instructions.max())} if instructions.size else None
     return PILResult({
         "target": target, "board": t.board, "int8": int8, "rate_hz": rate,
-        "period_ms": period_ms, "seconds": seconds, "steps": int(len(instructions)),
-        "channel": CHANNEL,
+        "period_ms": period_ms, "seconds": seconds, "steps": steps,
+        "channel": CHANNELS[target],
         "tracking_rms_rad": {k: r.tracking_rms_rad for k, r in runs.items()},
         "tracking_rms_per_joint_rad": {k: r.tracking_rms_per_joint_rad
                                        for k, r in runs.items()},
         "tracking_ratio_firmware_over_python": (runs["firmware"].tracking_rms_rad
                                                 / runs["python float model"].tracking_rms_rad),
-        "instructions": {"min": float(instructions.min()),
-                         "median": float(np.median(instructions)),
-                         "max": float(instructions.max())},
-        "cycles_estimated": {"median": float(np.median(cycles)), "max": float(cycles.max()),
-                             "cycles_per_instruction": cycles_per_instruction,
-                             "assumptions": t.assumptions},
+        "instructions": counted,
+        "cycles": {"exact": cycles_per_instruction is None,
+                   "min": float(cycles.min()), "median": float(np.median(cycles)),
+                   "max": float(cycles.max()),
+                   "cycles_per_instruction": cycles_per_instruction,
+                   "assumptions": t.assumptions},
         "latency_ms": {"median": float(np.median(latency_ms)), "max": float(latency_ms.max())},
         "worst_step": {"index": worst, "t_s": float(runs["firmware"].t[worst]),
                        "latency_ms": float(latency_ms[worst]), "period_ms": period_ms},
         "missed_deadlines": int(np.sum(latency_ms > period_ms)),
         "per_step": {"t_s": runs["firmware"].t.tolist(),
-                     "instructions": instructions.tolist(),
+                     "cycles": cycles.tolist(),
                      "latency_ms": latency_ms.tolist()},
     }, runs)

@@ -44,7 +44,8 @@ def reproduce_fig1_pil(out: Path, quick: bool = False, seed: int = 0, progress: 
     results, runs = {}, {}
     for rate in RATES:
         r = pil_control(model, robot, TARGET, int8=True, calibration=(data.q, data.qd),
-                        rate=rate, seconds=seconds, seed=12345, progress=progress)
+                        rate=rate, seconds=seconds, seed=12345, progress=progress,
+                        allow_missed=True)  # 1 kHz is shown missing its deadlines
         rep = dict(r.report)
         rep["meets"] = {"deadlines": rep["missed_deadlines"] == 0,
                         "tracking": rep["tracking_ratio_firmware_over_python"]
