@@ -121,7 +121,32 @@ def test_int8_torque_is_close_to_float(config):
     ref = float64_torque(model, q[:300], qd[:300], qdd[:300])
     got = int8_torque(qm, q[:300], qd[:300], qdd[:300])
     error = np.linalg.norm(got - ref) / np.linalg.norm(ref)
-    assert error < 0.05, error
+    assert error < 0.035, error
+
+
+def test_int16_inputs_and_row_normalized_derivative_passes_cut_the_int8_error(monkeypatch):
+    """Against the plain scheme (int8 network inputs at 127 levels, derivative passes on
+    fixed scales), the int16 inputs and the per-sample normalization of the tangent and
+    cotangent give a smaller int8 torque error on every configuration, a third smaller on
+    average (measured: 0.50-0.90 of the plain error)."""
+    import penndyn.quant._int8 as q8
+
+    ratios = []
+    for config in CONFIGS:
+        model, _ = model_for(config, seed=2)
+        q, qd, qdd = states(config.dof, 2000)
+        ref = float64_torque(model, q[:300], qd[:300], qdd[:300])
+        errors = []
+        for row_normalized, levels in ((False, 127.0), (True, 32767.0)):
+            monkeypatch.setattr(q8, "ROW_NORMALIZED", row_normalized)
+            monkeypatch.setattr(q8, "INPUT_LEVELS", levels)
+            qm = quantize(model, q, qd)
+            assert qm.mass.row_normalized == row_normalized
+            got = int8_torque(qm, q[:300], qd[:300], qdd[:300])
+            errors.append(np.linalg.norm(got - ref) / np.linalg.norm(ref))
+        assert errors[1] < errors[0], (config, errors)
+        ratios.append(errors[1] / errors[0])
+    assert np.mean(ratios) < 0.75, ratios
 
 
 def test_quantize_rejects_nonfinite_weights_and_bad_calibration():

@@ -11,9 +11,11 @@ and qdd.
 3. **filter**: a Butterworth low-pass of order ``FILTER_ORDER`` run forwards and
    backwards (``scipy.signal.sosfiltfilt``: zero phase, so torque and motion stay
    aligned), with a cut-off per signal in Hz;
-4. **derivatives**: qd (when not logged, or when ``derive="always"``) and qdd from q by
-   Savitzky-Golay (``derivative="savgol"``) or by central differences of the filtered q
-   (``"gradient"``).
+4. **derivatives**: with ``derive="auto"`` and a logged qd, qd is kept and qdd is its
+   derivative (one differentiation, not two); otherwise (qd not logged, or
+   ``derive="always"``) qd and qdd are the first and second derivatives of q. Either by
+   Savitzky-Golay (``derivative="savgol"``) or by central differences of the filtered
+   signal (``"gradient"``).
 
 Every choice and every count lands in the data set's ``metadata["import"]``.
 """
@@ -182,15 +184,17 @@ def _piece(log, signals, local_t, rows, grid, need, cutoff, rate, prep):
     for name, hz in cutoff.items():
         if hz is not None and name in values:
             values[name] = _lowpass(values[name], hz, rate)
-    qd, qdd = _derivatives(values["q"], rate, prep)
     if "qd" in values and prep.derive == "auto":
-        qd = values["qd"]
+        qd, qdd = values["qd"], _derivatives(values["qd"], rate, prep)[0]
+    else:
+        qd, qdd = _derivatives(values["q"], rate, prep)
     return grid, values["q"], qd, qdd, values["tau"]
 
 
 def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts) -> dict:
     """What ``metadata["import"]`` says about how the data set was made."""
-    derived = ["qdd"] + (["qd"] if log.qd is None or prep.derive == "always" else [])
+    from_q = log.qd is None or prep.derive == "always"
+    derived = {"qdd": "q" if from_q else "qd", **({"qd": "q"} if from_q else {})}
     gaps = steps[cuts].tolist()
     inner = steps[steps <= max_gap]
     return {
@@ -204,9 +208,11 @@ def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts) -> d
         "scale": factors,
         "filter": {"kind": "butterworth", "order": FILTER_ORDER, "zero_phase": True,
                    "cutoff_hz": cutoff},
-        "derived": {name: ({"method": "savgol", "window": prep.savgol_window,
-                            "order": prep.savgol_order} if prep.derivative == "savgol"
-                           else {"method": "gradient of the filtered q"}) for name in derived},
+        "derived": {name: {"from": source,
+                           **({"method": "savgol", "window": prep.savgol_window,
+                               "order": prep.savgol_order} if prep.derivative == "savgol"
+                              else {"method": f"gradient of the filtered {source}"})}
+                    for name, source in derived.items()},
         "preprocessing": {k: (dict(v) if isinstance(v, Mapping) else v)
                           for k, v in asdict(prep).items()},
     }
@@ -260,6 +266,7 @@ def _lowpass(values: np.ndarray, hz: float, rate: float) -> np.ndarray:
 
 
 def _derivatives(q: np.ndarray, rate: float, prep: Preprocessing):
+    """The first and second derivatives of ``q`` (samples along axis 0)."""
     step = 1.0 / rate
     if prep.derivative == "savgol":
         return tuple(savgol_filter(q, prep.savgol_window, prep.savgol_order, deriv=d,

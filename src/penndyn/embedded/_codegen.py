@@ -142,9 +142,13 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
         ng = e.array("float", f"{name}_NG", net.input_gain)
         no = e.array("float", f"{name}_NO", net.input_offset)
         xi, dxi = f"{x}[i] * {ng}[i] + {no}[i]", f"{dx}[i] * {ng}[i]"
-    body.append(f"    for (int i = 0; i < {cols0}; ++i) {{ pd_x[i] = i < {net.widths[0]} ? "
-                f"pd_quant({xi}, {_fmt_float(1.0 / net.input_scale)}) : 0;"
-                + (f" pd_dx[i] = i < {net.widths[0]} ? pd_quant({dxi}, "
+    if dx and net.row_normalized:  # the tangent input's peak, then dx / peak
+        _row_peak(body, "pd_tp", net.widths[0], f"({dxi})")
+        dxi = f"({dxi}) * pd_tpi"
+    # the network input at int16 (INPUT_LEVELS), the first layer's only
+    body.append(f"    for (int i = 0; i < {cols0}; ++i) {{ pd_x16[i] = i < {net.widths[0]} ? "
+                f"pd_quant16({xi}, {_fmt_float(1.0 / net.input_scale)}) : 0;"
+                + (f" pd_dx16[i] = i < {net.widths[0]} ? pd_quant16({dxi}, "
                    f"{_fmt_float(1.0 / net.tangent_input_scale)}) : 0;" if dx else "")
                 + " }")
     for li in range(n_layers):
@@ -153,12 +157,13 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
         W = e.array("int8_t", f"{name}{li}_W", _padded(w), align=True)
         B = e.array("int32_t", f"{name}{li}_B", net.biases[li])
         last = li == n_layers - 1
+        kind, x_in, dx_in = ("i16", "pd_x16", "pd_dx16") if li == 0 else ("i8", "pd_x", "pd_dx")
         if dx:
-            body.append(f"    pd_mv2_i8({W}, {B}, {rows}, {cols}, pd_x, pd_dx, pd_acc, "
+            body.append(f"    pd_mv2_{kind}({W}, {B}, {rows}, {cols}, {x_in}, {dx_in}, pd_acc, "
                         "pd_accd);")
             macs += 2 * w.size
         else:
-            body.append(f"    pd_mv_i8({W}, {B}, {rows}, {cols}, pd_x, pd_acc);")
+            body.append(f"    pd_mv_{kind}({W}, {B}, {rows}, {cols}, {x_in}, pd_acc);")
             macs += w.size
         if not last:
             h = net.hidden[li]
@@ -179,8 +184,9 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
                         f"(float)pd_acc[o] * {od}[o];")
             if dx:
                 td = e.array("float", f"{name}{li}_TD", net.tangent_dequant[:rows_tangent])
+                back = " * pd_tp" if net.row_normalized else ""
                 body.append(f"    for (int o = 0; o < {rows_tangent}; ++o) {dout}[o] = "
-                            f"(float)pd_accd[o] * {td}[o];")
+                            f"(float)pd_accd[o] * {td}[o]{back};")
     return macs
 
 
@@ -192,8 +198,12 @@ def _int8_reverse(e: _Emitter, name: str, net: QuantNet, body: list[str], bar: s
     rq = e.array("float", f"{name}R_Q", net.reverse_quant)
     WT = e.array("int8_t", f"{name}{n_layers - 1}_WT", _padded(last.T.copy()), align=True)
     macs = last.size
+    scaled = f"{bar}[o]"
+    if net.row_normalized:  # the cotangent's peak, then bar / peak
+        _row_peak(body, "pd_rp", rows, f"{bar}[i]")
+        scaled = f"({bar}[o] * pd_rpi)"
     body.append(f"    for (int o = 0; o < {_pad4(rows)}; ++o) pd_x[o] = o < {rows} ? "
-                f"pd_quant({bar}[o] * {rq}[o], 1.0f) : 0;")
+                f"pd_quant({scaled} * {rq}[o], 1.0f) : 0;")
     body.append(f"    pd_mv_i8({WT}, 0, {last.shape[1]}, {_pad4(rows)}, pd_x, pd_acc);")
     for li in range(n_layers - 2, -1, -1):
         w = net.weights[li]
@@ -206,9 +216,20 @@ def _int8_reverse(e: _Emitter, name: str, net: QuantNet, body: list[str], bar: s
         body.append(f"    pd_mv_i8({WTl}, 0, {w.shape[1]}, {_pad4(w.shape[0])}, pd_x, pd_acc);")
         macs += w.size
     gain = "" if net.input_gain is None else f" * {name}_NG[i]"
+    back = " * pd_rp" if net.row_normalized else ""
     body.append(f"    for (int i = 0; i < {net.widths[0]}; ++i) {grad}[i] = (float)pd_acc[i] * "
-                f"{_fmt_float(net.reverse_dequant)}{gain};")
+                f"{_fmt_float(net.reverse_dequant)}{back}{gain};")
     return macs
+
+
+def _row_peak(body: list[str], name: str, count: int, value: str) -> None:
+    """``name`` = max |value| over i < count (1 if all are 0) and ``name``i = 1 / it,
+    as ``quant._int8._row_peak`` and the float32 division of the numpy twin."""
+    body.append(f"    {name} = 0.0f;")
+    body.append(f"    for (int i = 0; i < {count}; ++i) {{ float v = {value}; "
+                f"v = v < 0.0f ? -v : v; if (v > {name}) {name} = v; }}")
+    body.append(f"    if (!({name} > 0.0f)) {name} = 1.0f;")
+    body.append(f"    {name}i = 1.0f / {name};")
 
 
 def generate_int8(qm: QuantizedModel) -> Sources:
@@ -257,12 +278,14 @@ def generate_int8(qm: QuantizedModel) -> Sources:
     buffers = [
         *scale_buffers,
         f"static int8_t pd_x[{widest}], pd_dx[{widest}];",
+        f"static int16_t pd_x16[{_pad4(n)}], pd_dx16[{_pad4(n)}];",
         f"static int32_t pd_acc[{widest}], pd_accd[{widest}];",
         f"static int16_t pd_slope[{len(hidden_widths)}][{max(hidden_widths)}];",
         f"static float pd_out[{mass_out}], pd_dout[{m}], pd_grad[{n}];",
         *_latent_buffers(n, qm.gravity is not None,
                          qm.friction is not None or qm.friction_head is not None),
         f"static float pd_L[{n * n}], pd_Ld[{n * n}], pd_sd[{n}], pd_ihq[{n}], pd_bar[{m}];",
+        *(["static float pd_tp, pd_tpi, pd_rp, pd_rpi;"] if qm.mass.row_normalized else []),
     ]
     return _sources(qm.dof, e, buffers, body, widest, True, macs, gbody, fbody)
 

@@ -24,9 +24,10 @@ def round_half_away(y: np.ndarray) -> np.ndarray:
     return np.where(y >= 0, y + F(0.5), y - F(0.5)).astype(np.int64)
 
 
-def quantize(x: np.ndarray, inverse_scale) -> np.ndarray:
-    """Real values -> int8 codes: round(clamp(x * inverse_scale, -127, 127))."""
-    y = np.clip(np.asarray(x, F) * np.asarray(inverse_scale, F), F(-127), F(127))
+def quantize(x: np.ndarray, inverse_scale, limit: float = 127.0) -> np.ndarray:
+    """Real values -> integer codes: round(clamp(x * inverse_scale, -limit, limit)) (int8
+    codes with the default 127; the networks' int16 inputs with 32767)."""
+    y = np.clip(np.asarray(x, F) * np.asarray(inverse_scale, F), F(-limit), F(limit))
     return round_half_away(y)
 
 

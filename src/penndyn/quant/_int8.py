@@ -4,9 +4,17 @@ Scheme (what the generated C does, bit for bit):
 
 * weights: symmetric int8 per output channel, ``W ~ s_w[o] * Wq[o, i]``; biases int32 in
   units of ``s_w[o] * s_in``;
-* every vector between layers (activations, the forward-mode tangents along qd, the
+* a network's input (q or qd, and the tangent qd) is int16 (``INPUT_LEVELS`` = 32767
+  levels: at 127, a joint range of 2 pi would be cut into 0.025 rad steps, which alone
+  cost about 1 % of g), so the first layer multiplies int8 weights by int16 codes;
+* every other vector between layers (activations, the forward-mode tangents along qd, the
   reverse-pass cotangents) is int8 with one calibrated scale per tensor (max |value| on the
-  calibration states / 127);
+  calibration states / 127). Both derivative passes are linear in their input (qd, and the
+  output cotangent qd v^T), so each sample's input is first divided by its own largest
+  entry (a float32 max over n or n(n+1)/2 values) and the pass's output multiplied back
+  (``QuantNet.row_normalized``): the scales are calibrated on these unit-peak inputs, and a
+  slow state keeps the full 127 levels instead of the few that a scale set by the fastest
+  calibration state would leave it;
 * dot products accumulate in int32; requantization multiplies by a fixed-point multiplier
   (a 31-bit mantissa and a right shift, with rounding), as in TFLite/CMSIS-NN;
 * hidden activations and their slopes come from 257-entry int16 tables over the 16-bit
@@ -106,7 +114,7 @@ class QuantNet:
     activation: str
     weights: list[np.ndarray]  # int8 (out, in)
     biases: list[np.ndarray]  # int32 (out,)
-    input_scale: float  # real value of one int8 step of the network input
+    input_scale: float  # real value of one int16 step of the network input
     hidden: list[HiddenLayer]
     out_dequant: np.ndarray  # float32 (out,): s_w * s_in of the last layer
     tangent_input_scale: float | None = None
@@ -118,6 +126,9 @@ class QuantNet:
     #: int8 input (tangents: dx * input_gain; the input gradient is multiplied by the gain)
     input_gain: np.ndarray | None = None
     input_offset: np.ndarray | None = None
+    #: the tangent input and the output cotangent are divided by their row's peak |value|
+    #: before int8 and the pass's result multiplied by it (see the module's docstring)
+    row_normalized: bool = False
 
     @property
     def widths(self) -> list[int]:
@@ -195,11 +206,13 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
             raise QuantizationError("the model has non-finite weights; it cannot be exported")
     qw, sw, qb = [], [], []
-    in_scale = _scale(x)
+    in_scale = _scale(x, INPUT_LEVELS)
     tangent = dx is not None
+    if tangent and ROW_NORMALIZED:
+        dx = dx / _row_peak(dx)[:, None]
     scales_in, tan_scales, slopes, pre = [in_scale], [], [], []
     if tangent:
-        tan_scales.append(_scale(dx))
+        tan_scales.append(_scale(dx, INPUT_LEVELS))
     h, dh = x, dx
     # forward (and tangent) calibration
     for li, (w, b) in enumerate(layers):
@@ -229,6 +242,8 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
     u_scales = [0.0] * len(layers)
     if out_bar is not None:
         bar = out_bar(out, dout)  # (B, reverse_rows)
+        if ROW_NORMALIZED:
+            bar = bar / _row_peak(bar)[:, None]
         w_last = layers[-1][0][:reverse_rows]
         u_scales[-1] = _scale(bar * sw[-1][:reverse_rows])
         zbar = bar @ w_last
@@ -262,7 +277,20 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
         if out_bar is not None else None,
         reverse_dequant=u_scales[0] if out_bar is not None else None,
         input_gain=gain, input_offset=offset,
+        row_normalized=ROW_NORMALIZED and (tangent or out_bar is not None),
     )
+
+
+#: New quantizations normalize the derivative passes' inputs per sample (``QuantNet``).
+ROW_NORMALIZED = True
+#: Levels of a network's int16 input (q, qd and the tangent qd; see the module's docstring).
+INPUT_LEVELS = 32767.0
+
+
+def _row_peak(x: np.ndarray) -> np.ndarray:
+    """max |x| of each row (1 where a row is all zeros), in x's dtype: the C's loop."""
+    peak = np.max(np.abs(x), axis=1).astype(x.dtype)
+    return np.where(peak > 0, peak, x.dtype.type(1))
 
 
 def _act_range(activation: str, a: np.ndarray) -> float:
@@ -330,8 +358,13 @@ def _net_forward(net: QuantNet, x: np.ndarray, dx: np.ndarray | None = None):
     if net.input_gain is not None:
         x = x * net.input_gain + net.input_offset
         dx = None if dx is None else dx * net.input_gain
-    h = fm.quantize(x, F(1.0 / net.input_scale))
-    dh = None if dx is None else fm.quantize(dx, F(1.0 / net.tangent_input_scale))
+    h = fm.quantize(x, F(1.0 / net.input_scale), INPUT_LEVELS)
+    peak = None
+    if dx is not None and net.row_normalized:
+        peak = _row_peak(dx)
+        dx = dx * (F(1) / peak)[:, None]
+    dh = None if dx is None else fm.quantize(dx, F(1.0 / net.tangent_input_scale),
+                                             INPUT_LEVELS)
     slopes = []
     for li, layer in enumerate(net.hidden):
         w = net.weights[li].astype(np.int64)
@@ -345,11 +378,17 @@ def _net_forward(net: QuantNet, x: np.ndarray, dx: np.ndarray | None = None):
     w = net.weights[-1].astype(np.int64)
     out = (h @ w.T + net.biases[-1]).astype(F) * net.out_dequant
     dout = None if dh is None else (dh @ w.T).astype(F) * net.tangent_dequant
+    if peak is not None:
+        dout = dout * peak[:, None]
     return out, dout, slopes
 
 
 def _net_input_gradient(net: QuantNet, slopes, out_bar: np.ndarray) -> np.ndarray:
     rows = net.reverse_rows
+    peak = None
+    if net.row_normalized:
+        peak = _row_peak(out_bar)
+        out_bar = out_bar * (F(1) / peak)[:, None]
     u = fm.quantize(out_bar * net.reverse_quant, F(1))
     acc = u @ net.weights[-1][:rows].astype(np.int64)
     for li in range(len(net.hidden) - 1, -1, -1):
@@ -358,6 +397,8 @@ def _net_input_gradient(net: QuantNet, slopes, out_bar: np.ndarray) -> np.ndarra
         u = np.clip(requantize(t, layer.rev_mult, layer.rev_shift), -127, 127)
         acc = u @ net.weights[li].astype(np.int64)
     grad = acc.astype(F) * F(net.reverse_dequant)
+    if peak is not None:
+        grad = grad * peak[:, None]
     return grad if net.input_gain is None else grad * net.input_gain
 
 

@@ -40,6 +40,14 @@ static inline int8_t pd_quant(float x, float inv) {
     return (int8_t)pd_round(y);
 }
 
+/* real -> int16 code of a network input: round(clamp(x * inv, -32767, 32767)) */
+static inline int16_t pd_quant16(float x, float inv) {
+    float y = x * inv;
+    if (y > 32767.0f) y = 32767.0f;
+    if (y < -32767.0f) y = -32767.0f;
+    return (int16_t)pd_round(y);
+}
+
 /* x = k ln2 + r: returns expm1(r) and sets *two_k = 2^k; x clamped to [-87, 88] */
 static float pd_expm1_parts(float x, float *two_k) {
     if (x < -87.0f) x = -87.0f;
@@ -135,6 +143,13 @@ static void pd_pack(const int8_t *x, int cols, uint32_t *p) {
         p[2 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
     }
 }
+/* the same pairs from a network's int16 input (the first layer) */
+static void pd_pack16(const int16_t *x, int cols, uint32_t *p) {
+    for (int j = 0; j < cols / 4; ++j) {
+        p[2 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
+        p[2 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
+    }
+}
 static uint32_t pd_xp[PD_MAX_COLS / 2];
 #endif
 
@@ -193,22 +208,40 @@ static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
 #endif
 }
 
+/* the first layer: int8 weights against the network's int16 input */
+static void pd_mv_i16(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                      const int16_t *x, int32_t *acc) {
+#if defined(PD_SIMD32)
+    pd_pack16(x, cols, pd_xp);
+    pd_rows_simd(W, bias, rows, cols, pd_xp, acc);
+#else
+    for (int o = 0; o < rows; ++o) {
+        int32_t a = bias ? bias[o] : 0;
+        PD_ROM int8_t *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) a += (int32_t)(int16_t)row[i] * x[i];
+        acc[o] = a;
+    }
+#endif
+}
+
 /* the same rows against two vectors (value and tangent) */
 #if defined(PD_SIMD32)
 /* x and dx packed together, (x even, x odd, dx even, dx odd) per 4 columns, so that each
  * weight word is loaded and unpacked once for both vectors and both rows */
 static uint32_t pd_xd[PD_MAX_COLS];
 #endif
-static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
-                      const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
 #if defined(PD_SIMD32)
-    int words = cols / 4, o = 0;
-    for (int j = 0; j < words; ++j) {
-        pd_xd[4 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
-        pd_xd[4 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
-        pd_xd[4 * j + 2] = (uint16_t)dx[4 * j] | ((uint32_t)(uint16_t)dx[4 * j + 2] << 16);
-        pd_xd[4 * j + 3] = (uint16_t)dx[4 * j + 1] | ((uint32_t)(uint16_t)dx[4 * j + 3] << 16);
+/* x and dx (int8 or int16 codes) into pd_xd */
+#define PD_PACK2(x, dx, words) \
+    for (int j = 0; j < (words); ++j) { \
+        pd_xd[4 * j] = (uint16_t)(x)[4 * j] | ((uint32_t)(uint16_t)(x)[4 * j + 2] << 16); \
+        pd_xd[4 * j + 1] = (uint16_t)(x)[4 * j + 1] | ((uint32_t)(uint16_t)(x)[4 * j + 3] << 16); \
+        pd_xd[4 * j + 2] = (uint16_t)(dx)[4 * j] | ((uint32_t)(uint16_t)(dx)[4 * j + 2] << 16); \
+        pd_xd[4 * j + 3] = (uint16_t)(dx)[4 * j + 1] | ((uint32_t)(uint16_t)(dx)[4 * j + 3] << 16); \
     }
+static void pd_rows2_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                          int32_t *acc, int32_t *accd) {
+    int words = cols / 4, o = 0;
     const uint32_t *w32 = (const uint32_t *)W;
     for (; o + 1 < rows; o += 2) {
         const uint32_t *r0 = w32 + (int32_t)o * words, *r1 = r0 + words;
@@ -245,6 +278,13 @@ static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols
         }
         acc[o] = a0; accd[o] = d0;
     }
+}
+#endif
+static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                      const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
+#if defined(PD_SIMD32)
+    PD_PACK2(x, dx, cols / 4)
+    pd_rows2_simd(W, bias, rows, cols, acc, accd);
 #else
     for (int o = 0; o < rows; ++o) {
         int32_t a = bias[o], d = 0;
@@ -253,6 +293,27 @@ static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols
             int8_t w = row[i];
             a += (int16_t)w * x[i];
             d += (int16_t)w * dx[i];
+        }
+        acc[o] = a;
+        accd[o] = d;
+    }
+#endif
+}
+
+/* the first layer of the mass network: int16 input and tangent */
+static void pd_mv2_i16(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                       const int16_t *x, const int16_t *dx, int32_t *acc, int32_t *accd) {
+#if defined(PD_SIMD32)
+    PD_PACK2(x, dx, cols / 4)
+    pd_rows2_simd(W, bias, rows, cols, acc, accd);
+#else
+    for (int o = 0; o < rows; ++o) {
+        int32_t a = bias[o], d = 0;
+        PD_ROM int8_t *row = W + (int32_t)o * cols;
+        for (int i = 0; i < cols; ++i) {
+            int16_t w = row[i];
+            a += (int32_t)w * x[i];
+            d += (int32_t)w * dx[i];
         }
         acc[o] = a;
         accd[o] = d;
