@@ -119,12 +119,28 @@ def test_bag_gives_back_the_trajectory_by_name(storage, arm, log_data, tmp_path)
     np.testing.assert_allclose(data.qd, log_data.qd, atol=1e-9)
     np.testing.assert_allclose(data.tau_m, log_data.tau_m, atol=1e-9)
     np.testing.assert_allclose(data.t, log_data.t, atol=1e-9)
-    inner = slice(20, -20)  # qdd by Savitzky-Golay from q: close to the simulator's
+    inner = slice(20, -20)  # qdd by Savitzky-Golay from the logged qd: near the simulator's
     err = np.sqrt(np.mean((data.qdd[inner] - log_data.qdd[inner]) ** 2))
     assert err < 0.05 * np.sqrt(np.mean(log_data.qdd[inner] ** 2))
     meta = data.metadata["import"]
     assert meta["joints"] == names and meta["storage"] == storage
     assert data.metadata["rate_hz"] == 100.0
+
+
+def test_qdd_comes_from_the_logged_qd(arm, log_data, tmp_path):
+    """With qd in the messages, qdd is its derivative (one differentiation): about half
+    the error of qdd twice from q (derive="always"); the metadata says which."""
+    path = write_bag(bag_path(tmp_path, "ros2-mcap"), "ros2-mcap", log_data, arm.joint_names)
+    log = read_bag(path, "/joint_states", arm.joint_names)
+    inner = slice(20, -20)
+    errors = {}
+    for derive in ("auto", "always"):
+        data = preprocess(log, Preprocessing(rate=100.0, cutoff={}, derive=derive))
+        errors[derive] = np.sqrt(np.mean((data.qdd[inner] - log_data.qdd[inner]) ** 2))
+        derived = data.metadata["import"]["derived"]
+        assert derived["qdd"]["from"] == ("qd" if derive == "auto" else "q")
+        assert ("qd" in derived) == (derive == "always")
+    assert errors["auto"] < 0.7 * errors["always"], errors
 
 
 def test_jitter_and_a_gap_are_resampled_and_split(arm, log_data, tmp_path):

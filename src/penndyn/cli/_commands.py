@@ -105,9 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                      f"{DEFAULT_CUTOFF_FRACTION:g} x rate for each")
     bag.add_argument("--no-filter", action="store_true", help="filter no signal")
     bag.add_argument("--derive", choices=("auto", "always"), default="auto",
-                     help="qd from q only when not logged (auto) or always")
+                     help="auto: a logged qd is kept and qdd is its derivative; always: qd "
+                     "and qdd from q")
     bag.add_argument("--derivative", choices=DERIVATIVES, default="savgol",
-                     help="Savitzky-Golay, or central differences of the filtered q")
+                     help="Savitzky-Golay, or central differences of the filtered signal")
     csv_args = p.add_argument_group("CSV files")
     csv_args.add_argument("--robot-dof", type=count(1, 64), help="number of joints (CSV)")
     csv_args.add_argument("--robot", help="check the DoF against this robot (CSV)")

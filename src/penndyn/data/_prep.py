@@ -55,7 +55,8 @@ class Preprocessing:
     cutoff: Hz per signal (q, qd, tau), None (or left out) for no filter on it, ``"auto"``
         for ``DEFAULT_CUTOFF_FRACTION`` x rate; ``"auto"`` alone (the default) is that for
         every signal, ``{}`` filters nothing.
-    derive: ``auto`` (qd from q only when not logged) or ``always``.
+    derive: ``auto`` (a logged qd is kept and qdd is its derivative; without one, qd and
+        qdd from q) or ``always`` (qd and qdd from q).
     scale: per signal, ``deg``, ``rad``, a number, or one number per joint.
     """
 
