@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from penndyn.cli import main
+from penndyn.data import Dataset
 from penndyn.embedded import (
     HostTorque,
     TargetError,
@@ -621,3 +622,28 @@ def test_control_on_a_board_too_slow_for_the_rate_is_refused(toolchain, tmp_path
     err = capsys.readouterr().err
     assert "ms per torque" in err and "more than the 1 ms period at 1000 Hz" in err, err
     assert err.count("\n") == 1 and not out.exists()
+
+
+@pytest.mark.parametrize("target,rate", [("arduino-mega", 50.0), ("rpi-zero", 1000.0)])
+def test_control_on_a_board_writes_every_steps_cost(toolchain, tmp_path, capsys, target, rate):
+    """`penndyn control --on`: the --json report has one cost per step (exact cycles on the
+    AVR; instructions and estimated cycles on the ARM boards), the worst step and the
+    missed deadlines, counted against the period."""
+    model, calib = random_model(SMALL, seed=3)
+    folder = save_model(model, tmp_path / "m")
+    data = tmp_path / "d.npz"
+    Dataset(t=np.arange(len(calib[0])) * 0.01, q=calib[0], qd=calib[1],
+            qdd=np.zeros_like(calib[0]), tau_m=np.zeros_like(calib[0])).save(data)
+    out = tmp_path / "pil.json"
+    assert main(["control", str(folder), "--robot", "robot-friction", "--on", target,
+                 "--int8", "--data", str(data), "--rate", f"{rate:g}", "--seconds", "0.2",
+                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    steps = r["per_step"]
+    assert r["steps"] == len(steps["cycles"]) == len(steps["latency_ms"]) == round(0.2 * rate)
+    assert r["cycles"]["exact"] == (target == "arduino-mega")
+    assert ("instructions" in steps) == (target != "arduino-mega")
+    assert r["missed_deadlines"] == sum(x > 1e3 / rate for x in steps["latency_ms"])
+    assert r["worst_step"]["latency_ms"] == max(steps["latency_ms"])
+    assert "missed deadlines: " in capsys.readouterr().out
+

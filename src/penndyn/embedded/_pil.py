@@ -357,6 +357,7 @@ def pil_control(model, robot: Robot, target: str = "stm32f4", int8: bool = False
                        "latency_ms": float(latency_ms[worst]), "period_ms": period_ms},
         "missed_deadlines": int(np.sum(latency_ms > period_ms)),
         "per_step": {"t_s": runs["firmware"].t.tolist(),
+                     **({"instructions": instructions.tolist()} if instructions.size else {}),
                      "cycles": cycles.tolist(),
                      "latency_ms": latency_ms.tolist()},
     }, runs)
