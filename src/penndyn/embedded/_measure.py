@@ -162,11 +162,10 @@ def _model_memory(target: Target, obj: Path, su: Path) -> tuple[int, int]:
     return flash, sram + stack
 
 
-def build_firmware(sources: Sources, target: Target, reps: int, folder: Path) -> Path:
-    """Compile and link the harness with the generated torque; returns the ELF."""
+def compile_model(sources: Sources, target: Target, folder: Path) -> tuple[list[str], Path]:
+    """Write the sources to ``folder`` and compile the model for ``target``: (the flags,
+    the object)."""
     write_sources(sources, folder)
-    for name in ("bench_main.c", f"start_{_start_name(target)}.c", *START_HEADERS):
-        (folder / name).write_text(_support(name))
     cc = _compiler(target)
     flags = [*CROSS_FLAGS, *target.cflags]
     if target.toolchain == "avr" and sources.constant_bytes > AVR_FLASH_WINDOW:
@@ -174,6 +173,15 @@ def build_firmware(sources: Sources, target: Target, reps: int, folder: Path) ->
     obj = folder / "penndyn_model.o"
     run_tool([cc, *flags, "-c", "-o", str(obj), str(folder / "penndyn_model.c")],
              f"{cc} build of the model for {target.name}", cwd=folder)
+    return flags, obj
+
+
+def build_firmware(sources: Sources, target: Target, reps: int, folder: Path) -> Path:
+    """Compile and link the harness with the generated torque; returns the ELF."""
+    flags, obj = compile_model(sources, target, folder)
+    for name in ("bench_main.c", f"start_{_start_name(target)}.c", *START_HEADERS):
+        (folder / name).write_text(_support(name))
+    cc = _compiler(target)
     elf = folder / f"bench{reps}.elf"
     harness = [str(folder / "bench_main.c"), str(folder / f"start_{_start_name(target)}.c")]
     defs = [f"-DPD_REPS={reps}", f"-DPD_INPUTS={_inputs(_dof(sources))}"]

@@ -36,14 +36,13 @@ import numpy as np
 
 from penndyn.control import model_dynamics, true_dynamics
 from penndyn.embedded._api import check_fits, generate
-from penndyn.embedded._host import ToolchainError, run_tool, write_sources
+from penndyn.embedded._host import ToolchainError, run_tool
 from penndyn.embedded._measure import (
-    AVR_FLASH_WINDOW,
-    CROSS_FLAGS,
     START_HEADERS,
     _host_tool,
     _linker_script,
     _support,
+    compile_model,
     measure,
     qemu_plugin,
 )
@@ -236,19 +235,8 @@ class FirmwareTorque:
         self.close()
 
 
-def _compile_model(sources, target: Target, folder: Path, cc: str) -> tuple[list[str], Path]:
-    write_sources(sources, folder)
-    flags = [*CROSS_FLAGS, *target.cflags]
-    if target.toolchain == "avr" and sources.constant_bytes > AVR_FLASH_WINDOW:
-        flags.append("-DPD_ROM_MEMX")
-    obj = folder / "penndyn_model.o"
-    run_tool([cc, *flags, "-c", "-o", str(obj), str(folder / "penndyn_model.c")],
-             f"{cc} build of the model for {target.name}", cwd=folder)
-    return flags, obj
-
-
 def _build_cortexm(sources, target: Target, folder: Path, main: str) -> Path:
-    flags, obj = _compile_model(sources, target, folder, "arm-none-eabi-gcc")
+    flags, obj = compile_model(sources, target, folder)
     for name in (main, "pil_markers.h", "nrf51_uart.h", *START_HEADERS):
         (folder / name).write_text(_support(name))
     (folder / "image.ld").write_text(_linker_script(target))
@@ -260,7 +248,7 @@ def _build_cortexm(sources, target: Target, folder: Path, main: str) -> Path:
 
 
 def _build_linux_arm(sources, target: Target, folder: Path) -> Path:
-    flags, obj = _compile_model(sources, target, folder, "arm-none-eabi-gcc")
+    flags, obj = compile_model(sources, target, folder)
     for name in ("pil_linux_arm.c", "pil_markers.h"):
         (folder / name).write_text(_support(name))
     elf = folder / "pil.elf"
@@ -271,7 +259,7 @@ def _build_linux_arm(sources, target: Target, folder: Path) -> Path:
 
 
 def _build_avr(sources, target: Target, folder: Path) -> Path:
-    flags, obj = _compile_model(sources, target, folder, "avr-gcc")
+    flags, obj = compile_model(sources, target, folder)
     (folder / "pil_avr.c").write_text(_support("pil_avr.c"))
     elf = folder / "pil.elf"
     run_tool(["avr-gcc", *flags, "-o", str(elf), str(folder / "pil_avr.c"), str(obj)],

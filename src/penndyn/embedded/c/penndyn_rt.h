@@ -135,21 +135,13 @@ static inline int32_t pd_lut(PD_ROM int16_t *table, int32_t a16) {
 /* ---- int8 dot products: acc[o] = bias[o] + sum_i W[o][i] x[i] --------------------------
  * W is row-major with `cols` a multiple of 4 (zero padded), x has `cols` entries. */
 #if defined(PD_SIMD32)
-/* x as pairs for SXTB16/SMLAD, interleaved: p[2j] = (x[4j], x[4j+2]),
+/* x (int8 or int16 codes) as pairs for SXTB16/SMLAD, interleaved: p[2j] = (x[4j], x[4j+2]),
  * p[2j+1] = (x[4j+1], x[4j+3]) */
-static void pd_pack(const int8_t *x, int cols, uint32_t *p) {
-    for (int j = 0; j < cols / 4; ++j) {
-        p[2 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
-        p[2 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
+#define PD_PACK(x, cols, p) \
+    for (int j = 0; j < (cols) / 4; ++j) { \
+        (p)[2 * j] = (uint16_t)(x)[4 * j] | ((uint32_t)(uint16_t)(x)[4 * j + 2] << 16); \
+        (p)[2 * j + 1] = (uint16_t)(x)[4 * j + 1] | ((uint32_t)(uint16_t)(x)[4 * j + 3] << 16); \
     }
-}
-/* the same pairs from a network's int16 input (the first layer) */
-static void pd_pack16(const int16_t *x, int cols, uint32_t *p) {
-    for (int j = 0; j < cols / 4; ++j) {
-        p[2 * j] = (uint16_t)x[4 * j] | ((uint32_t)(uint16_t)x[4 * j + 2] << 16);
-        p[2 * j + 1] = (uint16_t)x[4 * j + 1] | ((uint32_t)(uint16_t)x[4 * j + 3] << 16);
-    }
-}
 static uint32_t pd_xp[PD_MAX_COLS / 2];
 #endif
 
@@ -193,35 +185,30 @@ static void pd_rows_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int c
 }
 #endif
 
-static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
-                     const int8_t *x, int32_t *acc) {
+/* acc = bias + W x for int8 or int16 codes x; PROD holds one product (int16_t for int8
+ * codes, int32_t for int16 codes: int is 16 bits on the AVR) */
 #if defined(PD_SIMD32)
-    pd_pack(x, cols, pd_xp);
+#define PD_MV(x, PROD) \
+    PD_PACK(x, cols, pd_xp) \
     pd_rows_simd(W, bias, rows, cols, pd_xp, acc);
 #else
-    for (int o = 0; o < rows; ++o) {
-        int32_t a = bias ? bias[o] : 0;
-        PD_ROM int8_t *row = W + (int32_t)o * cols;
-        for (int i = 0; i < cols; ++i) a += (int16_t)row[i] * x[i];
-        acc[o] = a;
+#define PD_MV(x, PROD) \
+    for (int o = 0; o < rows; ++o) { \
+        int32_t a = bias ? bias[o] : 0; \
+        PD_ROM int8_t *row = W + (int32_t)o * cols; \
+        for (int i = 0; i < cols; ++i) a += (PROD)row[i] * (x)[i]; \
+        acc[o] = a; \
     }
 #endif
+static void pd_mv_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                     const int8_t *x, int32_t *acc) {
+    PD_MV(x, int16_t)
 }
 
 /* the first layer: int8 weights against the network's int16 input */
 static void pd_mv_i16(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
                       const int16_t *x, int32_t *acc) {
-#if defined(PD_SIMD32)
-    pd_pack16(x, cols, pd_xp);
-    pd_rows_simd(W, bias, rows, cols, pd_xp, acc);
-#else
-    for (int o = 0; o < rows; ++o) {
-        int32_t a = bias ? bias[o] : 0;
-        PD_ROM int8_t *row = W + (int32_t)o * cols;
-        for (int i = 0; i < cols; ++i) a += (int32_t)(int16_t)row[i] * x[i];
-        acc[o] = a;
-    }
-#endif
+    PD_MV(x, int32_t)
 }
 
 /* the same rows against two vectors (value and tangent) */
@@ -280,45 +267,35 @@ static void pd_rows2_simd(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int 
     }
 }
 #endif
-static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
-                      const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
+/* acc = bias + W x and accd = W dx for int8 or int16 codes x, dx; PROD holds one product
+ * (int16_t for int8 codes, int32_t for int16 codes: int is 16 bits on the AVR) */
 #if defined(PD_SIMD32)
-    PD_PACK2(x, dx, cols / 4)
+#define PD_MV2(x, dx, PROD) \
+    PD_PACK2(x, dx, cols / 4) \
     pd_rows2_simd(W, bias, rows, cols, acc, accd);
 #else
-    for (int o = 0; o < rows; ++o) {
-        int32_t a = bias[o], d = 0;
-        PD_ROM int8_t *row = W + (int32_t)o * cols;
-        for (int i = 0; i < cols; ++i) {
-            int8_t w = row[i];
-            a += (int16_t)w * x[i];
-            d += (int16_t)w * dx[i];
-        }
-        acc[o] = a;
-        accd[o] = d;
+#define PD_MV2(x, dx, PROD) \
+    for (int o = 0; o < rows; ++o) { \
+        int32_t a = bias[o], d = 0; \
+        PD_ROM int8_t *row = W + (int32_t)o * cols; \
+        for (int i = 0; i < cols; ++i) { \
+            PROD w = row[i]; \
+            a += w * (x)[i]; \
+            d += w * (dx)[i]; \
+        } \
+        acc[o] = a; \
+        accd[o] = d; \
     }
 #endif
+static void pd_mv2_i8(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
+                      const int8_t *x, const int8_t *dx, int32_t *acc, int32_t *accd) {
+    PD_MV2(x, dx, int16_t)
 }
 
 /* the first layer of the mass network: int16 input and tangent */
 static void pd_mv2_i16(PD_ROM int8_t *W, PD_ROM int32_t *bias, int rows, int cols,
                        const int16_t *x, const int16_t *dx, int32_t *acc, int32_t *accd) {
-#if defined(PD_SIMD32)
-    PD_PACK2(x, dx, cols / 4)
-    pd_rows2_simd(W, bias, rows, cols, acc, accd);
-#else
-    for (int o = 0; o < rows; ++o) {
-        int32_t a = bias[o], d = 0;
-        PD_ROM int8_t *row = W + (int32_t)o * cols;
-        for (int i = 0; i < cols; ++i) {
-            int16_t w = row[i];
-            a += (int32_t)w * x[i];
-            d += (int32_t)w * dx[i];
-        }
-        acc[o] = a;
-        accd[o] = d;
-    }
-#endif
+    PD_MV2(x, dx, int32_t)
 }
 
 /* hidden layer: 16-bit pre-activation, activation and slope from the tables, tangent */
