@@ -143,6 +143,7 @@ def test_int16_inputs_and_row_normalized_derivative_passes_cut_the_int8_error(mo
             monkeypatch.setattr(q8, "INPUT_LEVELS", levels)
             qm = quantize(model, q, qd)
             assert qm.mass.row_normalized == row_normalized
+            assert qm.mass.input_levels == levels
             got = int8_torque(qm, q[:300], qd[:300], qdd[:300])
             errors.append(np.linalg.norm(got - ref) / np.linalg.norm(ref))
         assert errors[1] < errors[0], (config, errors)

@@ -145,7 +145,9 @@ def _int8_net(e: _Emitter, name: str, net: QuantNet, body: list[str], x: str, dx
     if dx and net.row_normalized:  # the tangent input's peak, then dx / peak
         _row_peak(body, "pd_tp", net.widths[0], f"({dxi})")
         dxi = f"({dxi}) * pd_tpi"
-    # the network input at int16 (INPUT_LEVELS), the first layer's only
+    # the network input at int16, the first layer's only (pd_quant16 clamps at 32767)
+    if net.input_levels > 32767:
+        raise ValueError(f"int16 input codes hold at most 32767 levels, not {net.input_levels:g}")
     body.append(f"    for (int i = 0; i < {cols0}; ++i) {{ pd_x16[i] = i < {net.widths[0]} ? "
                 f"pd_quant16({xi}, {_fmt_float(1.0 / net.input_scale)}) : 0;"
                 + (f" pd_dx16[i] = i < {net.widths[0]} ? pd_quant16({dxi}, "

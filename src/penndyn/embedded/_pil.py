@@ -82,6 +82,12 @@ def _symbol(elf: Path, name: str, tool: str) -> int:
     raise ToolchainError(f"the PIL firmware has no {name} symbol")
 
 
+def _check_pil_target(target: str) -> None:
+    if target not in PIL_TARGETS:
+        raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
+                          f"{target!r} is not one of them")
+
+
 class FirmwareTorque:
     """The generated torque running on a simulated board (``PIL_TARGETS``), called like an
     inverse dynamics: ``(q, qd, qdd) -> tau`` (float64 (n,)). Each call's count is appended
@@ -89,9 +95,7 @@ class FirmwareTorque:
     (the simulator is stopped on exit)."""
 
     def __init__(self, sources, target: str = "stm32f4", timeout: float = 30.0):
-        if target not in PIL_TARGETS:
-            raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
-                              f"{target!r} is not one of them")
+        _check_pil_target(target)
         self.target = get_target(target)
         check_fits(sources, target)
         self.dof = int(next(line.split()[-1] for line in
@@ -112,7 +116,10 @@ class FirmwareTorque:
 
     def _start(self, sources, folder: Path) -> None:
         t = self.target
-        self._tail = {"stm32f4": 4, "arduino-mega": 8}.get(t.name, 0)
+        # bytes after tau in the reply, and how a call's count is read
+        self._tail, self._count = {"stm32f4": (4, self._count_systick),
+                                   "arduino-mega": (8, self._count_cycles)
+                                   }.get(t.name, (0, self._count_plugin))
         if t.simulator == "simavr":
             elf = _build_avr(sources, t, folder)
             mark = _symbol(elf, "pd_pil_mark", "avr-nm") - 0x800000  # AVR data addresses
@@ -179,16 +186,18 @@ class FirmwareTorque:
         self._sock.sendall(frame.tobytes())
         data = self._receive(4 * self.dof + self._tail)
         tau = np.frombuffer(data[:4 * self.dof], "<f4").astype(np.float64)
-        if self.target.name == "stm32f4":
-            (ticks,) = struct.unpack("<I", data[4 * self.dof:])
-            self.instructions.append(ticks / TICKS_PER_INSTRUCTION)
-        elif self._tail == 8:
-            self.cycles.append(float(struct.unpack("<Q", data[4 * self.dof:])[0]))
-        else:
-            self.instructions.append(self._step_count())
+        self._count(data[4 * self.dof:])
         return tau
 
-    def _step_count(self) -> float:
+    def _count_systick(self, tail: bytes) -> None:
+        """stm32f4: the SysTick ticks the firmware sent, under -icount instructions."""
+        self.instructions.append(struct.unpack("<I", tail)[0] / TICKS_PER_INSTRUCTION)
+
+    def _count_cycles(self, tail: bytes) -> None:
+        """arduino-mega: the exact cycles the simavr runner sent."""
+        self.cycles.append(float(struct.unpack("<Q", tail)[0]))
+
+    def _count_plugin(self, tail: bytes) -> None:
         """The plugin's line for the call just made (written before the reply was sent)."""
         deadline = time.monotonic() + self._timeout
         line = ""
@@ -198,7 +207,7 @@ class FirmwareTorque:
                 if time.monotonic() > deadline:
                     raise ToolchainError("the QEMU plugin wrote no count for the call")
                 time.sleep(1e-4)
-        return float(line)
+        self.instructions.append(float(line))
 
     def _receive(self, size: int) -> bytes:
         data = b""
@@ -293,9 +302,7 @@ def pil_control(model, robot: Robot, target: str = "stm32f4", int8: bool = False
     if model.config.dof != robot.dof:
         raise PenndynError(f"the model has {model.config.dof} joints, {robot.name} has "
                            f"{robot.dof}")
-    if target not in PIL_TARGETS:
-        raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
-                          f"{target!r} is not one of them")
+    _check_pil_target(target)
     sources = generate(model, int8, calibration)
     t = get_target(target)
     check_fits(sources, target)

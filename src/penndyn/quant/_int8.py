@@ -129,6 +129,8 @@ class QuantNet:
     #: the tangent input and the output cotangent are divided by their row's peak |value|
     #: before int8 and the pass's result multiplied by it (see the module's docstring)
     row_normalized: bool = False
+    #: levels of the int16 input codes (``INPUT_LEVELS`` for new quantizations)
+    input_levels: float = 127.0
 
     @property
     def widths(self) -> list[int]:
@@ -278,6 +280,7 @@ def _quantize_net(net, activation: str, x: np.ndarray, dx: np.ndarray | None = N
         reverse_dequant=u_scales[0] if out_bar is not None else None,
         input_gain=gain, input_offset=offset,
         row_normalized=ROW_NORMALIZED and (tangent or out_bar is not None),
+        input_levels=INPUT_LEVELS,
     )
 
 
@@ -358,13 +361,13 @@ def _net_forward(net: QuantNet, x: np.ndarray, dx: np.ndarray | None = None):
     if net.input_gain is not None:
         x = x * net.input_gain + net.input_offset
         dx = None if dx is None else dx * net.input_gain
-    h = fm.quantize(x, F(1.0 / net.input_scale), INPUT_LEVELS)
+    h = fm.quantize(x, F(1.0 / net.input_scale), net.input_levels)
     peak = None
     if dx is not None and net.row_normalized:
         peak = _row_peak(dx)
         dx = dx * (F(1) / peak)[:, None]
     dh = None if dx is None else fm.quantize(dx, F(1.0 / net.tangent_input_scale),
-                                             INPUT_LEVELS)
+                                             net.input_levels)
     slopes = []
     for li, layer in enumerate(net.hidden):
         w = net.weights[li].astype(np.int64)
