@@ -15,7 +15,7 @@ from penndyn._io import atomic_write_text
 from penndyn.cli._args import count, output_file, positive, real
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
-from penndyn.models import FRICTION_HEADS
+from penndyn.models import FRICTION_HEADS, MASS_MODELS
 
 DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,64,64"}
 
@@ -37,6 +37,13 @@ def add_parsers(sub) -> None:
                    "Coulomb, Stribeck per joint, which keeps dry friction's step at rest; "
                    "the default), the paper's network f(qd) (the default when "
                    "--friction-hidden is given) or both")
+    p.add_argument("--mass-model", default="auto", choices=["auto", *MASS_MODELS],
+                   help="what models H(q), c and g: chain (link inertias and rotor inertias "
+                   "learned on the kinematic chain of --robot: exact rigid-body structure, "
+                   "for arms whose kinematics are known), network (the paper's networks, "
+                   "no kinematics needed) or auto (chain when --robot is given)")
+    p.add_argument("--robot", help="the arm's kinematics (preset, real arm or URDF) for the "
+                   "chain mass model; its inertial parameters are not used")
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
     p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
     p.add_argument("--static-epochs", type=count(0), default=train.TrainConfig.static_epochs)
@@ -116,6 +123,9 @@ def add_parsers(sub) -> None:
                    "workspace ('none': held-out motion only)")
     p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
                    help="arms: the PENNs' friction model (default: penndyn train's)")
+    p.add_argument("--mass-model", choices=list(MASS_MODELS),
+                   help="arms: the PENNs' mass model (default: chain, what penndyn train "
+                   "does given the arm's URDF; network: the paper's networks)")
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--threads", type=count(1, 1024), default=2, help="torch threads for training")
     p.add_argument("--workers", type=count(1, 1024), default=2, help="fig8/fig9: parallel children")
@@ -212,6 +222,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         friction_hidden=_widths(args.friction_hidden), activation=args.activation,
         friction_head=args.friction_head,
     )
+    mass_model = args.mass_model
+    if mass_model == "auto":
+        mass_model = "chain" if args.robot else "network"
+    if mass_model == "chain":
+        if not args.robot:
+            raise PenndynError("the chain mass model needs the arm's kinematics: "
+                               "--robot NAME|URDF")
+        config = train.chain_config(config, robots.load(args.robot))
     tc = train.TrainConfig(
         epochs=args.epochs, static_epochs=args.static_epochs,
         refine_epochs=args.refine_epochs, batch_size=args.batch_size,
@@ -221,7 +239,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
                          progress=progress(), force=args.force)
     m = result.metrics
-    print(f"{args.out}: {m['kind']} alpha {m['alpha']:g} ({m['alpha_source']}), "
+    print(f"{args.out}: {m['kind']}, mass model {mass_model}, alpha {m['alpha']:g} "
+          f"({m['alpha_source']}), "
           f"validation error {m['validation_error_percent']:.3f} %, test error "
           f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
     print("  test error per joint (%): " + _per_joint(m["test_error_percent_per_joint"]))
@@ -331,6 +350,7 @@ def _print_tracking(result: dict[str, Any]) -> None:
 #: The options of ``reproduce`` that only some of its figures take.
 REPRODUCE_OPTIONS = {"--robots": ("table1", "arms"), "--methods": ("arms",),
                      "--splits": ("arms",), "--friction-head": ("arms",),
+                     "--mass-model": ("arms",),
                      "--report-only": ("arms", "noise")}
 
 
@@ -373,7 +393,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             out, args.quick, tuple(args.robots.split(",")) if args.robots else ARMS,
             tuple(args.methods.split(",")) if args.methods else METHODS, splits,
             seed=args.seed, threads=args.threads, friction_head=args.friction_head,
-            progress=progress(), report_only=args.report_only)
+            mass_model=args.mass_model or "chain", progress=progress(),
+            report_only=args.report_only)
     elif args.what == "fig1-pil":
         payload = reproduce_fig1_pil(out, args.quick, seed=args.seed, progress=progress(),
                                      threads=args.threads)

@@ -3,11 +3,13 @@ dynamics drives the simulated robot, compared with the true model and PD alone."
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+import torch
 
 from penndyn._checks import number
 from penndyn.errors import DataError
@@ -17,9 +19,19 @@ from penndyn.sim import Gains, InverseDynamics, computed_torque, random_trajecto
 
 
 def model_dynamics(model: LagrangianModel) -> InverseDynamics:
-    """The controller's dynamics from a trained model (float64 numpy snapshot):
-    (q, qd, qdd_command) -> H qdd + c + g - f."""
-    return NumpyTorque(model)
+    """The controller's dynamics from a trained model (float64 snapshot):
+    (q, qd, qdd_command) -> H qdd + c + g - f; numpy for the network mass model, the
+    model itself in float64 for the chain."""
+    if model.config.mass_model == "network":
+        return NumpyTorque(model)
+    snapshot = copy.deepcopy(model).double().eval()
+
+    def torque(q, qd, qdd):
+        with torch.no_grad():
+            x = [torch.as_tensor(np.atleast_2d(v), dtype=torch.float64) for v in (q, qd, qdd)]
+            tau = snapshot.torque(*x).numpy()
+        return tau[0] if np.ndim(q) == 1 else tau
+    return torque
 
 
 def true_dynamics(robot: Robot) -> InverseDynamics:

@@ -13,6 +13,7 @@ from importlib import resources
 import numpy as np
 
 from penndyn.errors import PenndynError
+from penndyn.models import require_network
 from penndyn.quant import QuantizedModel, QuantNet
 
 #: The smallest normal float32: a constant below it (other than 0) loses its precision
@@ -341,6 +342,7 @@ def _float_net(e: _Emitter, name: str, layers, softplus: bool, body: list[str], 
 
 def generate_float(model) -> Sources:
     """C for the float32 torque of a ``LagrangianModel``."""
+    require_network(model, "the C generator")
     c = model.config
     n, m = c.dof, model.n_entries
     softplus = c.activation == "softplus"

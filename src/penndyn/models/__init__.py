@@ -8,10 +8,12 @@
 torch.Size([8, 3])
 """
 
+from penndyn.models._chain import RigidBodyChain
 from penndyn.models._config import (
     ACTIVATIONS,
     FRICTION_HEADS,
     KINDS,
+    MASS_MODELS,
     ModelConfig,
     ModelConfigError,
 )
@@ -23,6 +25,7 @@ from penndyn.models._lagrangian import (
     TSPENN,
     LagrangianModel,
     build,
+    require_network,
 )
 from penndyn.models._numpy import NumpyTorque, activation_and_slope
 from penndyn.models._predict import predict
@@ -37,10 +40,13 @@ __all__ = [
     "PENN",
     "TSPENN",
     "LagrangianModel",
+    "MASS_MODELS",
+    "RigidBodyChain",
     "ModelConfig",
     "ModelConfigError",
     "NumpyTorque",
     "activation_and_slope",
     "build",
     "predict",
+    "require_network",
 ]

@@ -19,6 +19,9 @@ ACTIVATIONS = ("softplus", "tanh")
 #: What models the friction of penn and tspenn: the paper's network f(qd), the
 #: structured head (viscous, Coulomb, Stribeck per joint), or both summed.
 FRICTION_HEADS = ("network", "structured", "structured+network")
+#: What models H(q) and g(q): the paper's networks, or link inertias on the known
+#: kinematic chain (``models._chain``).
+MASS_MODELS = ("network", "chain")
 
 
 class ModelConfigError(PenndynError):
@@ -63,6 +66,15 @@ class ModelConfig:
     qd_std: per-joint spread of qd (rad/s); the friction network sees qd / qd_std.
     diagonal_shift, diagonal_epsilon: diag(L) = softplus(raw + shift) + epsilon, in
         virtual units.
+    mass_model: ``network`` (the paper's: networks give L(q) and g(q)) or ``chain``
+        (learned link inertias and armatures on the known kinematic chain: H, c and g
+        from the Newton-Euler recursion, see ``models._chain``; tspenn's g is a second
+        chain of its own). ``hidden`` and ``gravity_hidden`` are then unused.
+    kinematics: the chain, one row of 15 numbers per joint (``robots.kinematic_chain``);
+        chain only.
+    gravity_vector: the base's gravity acceleration (m/s^2, 3); chain only.
+    chain_scale: (m0 kg, l0 m), the size of the link parameters at the start; chain
+        only (``penndyn.train`` chooses it from the data).
     """
 
     kind: str
@@ -80,6 +92,10 @@ class ModelConfig:
     mass_input_std: float | None = None
     diagonal_shift: float = 0.0
     diagonal_epsilon: float = 1e-4
+    mass_model: str = "network"
+    kinematics: tuple[tuple[float, ...], ...] | None = None
+    gravity_vector: tuple[float, ...] | None = None
+    chain_scale: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         self._check_types()
@@ -96,6 +112,7 @@ class ModelConfig:
                     raise ModelConfigError(
                         f"{name} must be a list of numbers, got {value!r}") from None
         object.__setattr__(self, "dof", int(self.dof))
+        self._check_chain()
         if self.kind not in KINDS:
             raise ModelConfigError(f"unknown model kind {self.kind!r}; use one of {KINDS}")
         if self.dof < 1:
@@ -154,6 +171,40 @@ class ModelConfig:
         if self.kind == "tspenn" and not self.gravity_hidden:
             object.__setattr__(self, "gravity_hidden", (32, 32, 32, 32))
 
+    def _check_chain(self) -> None:
+        """The chain fields: present with ``mass_model="chain"``, absent otherwise."""
+        fields_ = ("kinematics", "gravity_vector", "chain_scale")
+        if not isinstance(self.mass_model, str) or self.mass_model not in MASS_MODELS:
+            raise ModelConfigError(
+                f"unknown mass_model {self.mass_model!r}; use one of {MASS_MODELS}")
+        if self.mass_model == "network":
+            given = [f for f in fields_ if getattr(self, f) is not None]
+            if given:
+                raise ModelConfigError(f"{', '.join(given)}: only for mass_model 'chain'")
+            return
+        if self.kinematics is None or self.gravity_vector is None:
+            raise ModelConfigError("mass_model 'chain' needs kinematics and gravity_vector "
+                                   "(robots.kinematic_chain)")
+        try:
+            rows = tuple(tuple(float(v) for v in row) for row in self.kinematics)
+            gravity = tuple(float(v) for v in self.gravity_vector)
+            scale = None if self.chain_scale is None else \
+                tuple(float(v) for v in self.chain_scale)
+        except (TypeError, ValueError):
+            raise ModelConfigError("kinematics, gravity_vector and chain_scale must hold "
+                                   "numbers") from None
+        if len(rows) != self.dof or any(len(r) != 15 for r in rows):
+            raise ModelConfigError(f"kinematics needs {self.dof} rows of 15 numbers")
+        if len(gravity) != 3 or (scale is not None and len(scale) != 2):
+            raise ModelConfigError("gravity_vector needs 3 numbers and chain_scale 2")
+        values = [*(v for r in rows for v in r), *gravity, *(scale or ())]
+        if not all(math.isfinite(v) for v in values) or (scale and min(scale) <= 0):
+            raise ModelConfigError("kinematics, gravity_vector and chain_scale must be "
+                                   "finite, chain_scale > 0")
+        object.__setattr__(self, "kinematics", rows)
+        object.__setattr__(self, "gravity_vector", gravity)
+        object.__setattr__(self, "chain_scale", scale)
+
     def _check_types(self) -> None:
         """Types and bounds before anything is computed from them (a configuration may
         come from a file that is not penndyn's)."""
@@ -197,7 +248,9 @@ class ModelConfig:
         return self.joint_scale is not None and any(k != 1.0 for k in self.joint_scale)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        def plain(v):
+            return [plain(x) for x in v] if isinstance(v, tuple) else v
+        return {k: plain(v) for k, v in asdict(self).items()}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)

@@ -21,11 +21,14 @@ scalar alpha.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from penndyn.models._config import ModelConfig
+from penndyn.models._chain import RigidBodyChain
+from penndyn.models._config import ModelConfig, ModelConfigError
 from penndyn.models._friction import FrictionHead
 from penndyn.models._mlp import MLP
 
@@ -53,14 +56,20 @@ class LagrangianModel(nn.Module):
         if config.mass_input_std is not None:  # one gain for all joints, in virtual units
             mass_norm = _normalization(k, config.q_mean, [
                 v * config.mass_input_std for v in (config.joint_scale or (1.0,) * n)])
-        self.mass_net = MLP(n, config.hidden, self.n_entries + (n if shared_g else 0),
-                            config.activation, *mass_norm)
-        if shared_g:  # g comes out of the mass network
-            q_norm = mass_norm
-        self.gravity_net = (
-            MLP(n, config.gravity_hidden, n, config.activation, *q_norm)
-            if config.gravity_hidden else None
-        )
+        self.chain = self.gravity_chain = self.mass_net = self.gravity_net = None
+        if config.mass_model == "chain":
+            self.chain = _chain(config)
+            if not shared_g:  # TS-PENN: g from a chain of its own
+                self.gravity_chain = _chain(config)
+        else:
+            self.mass_net = MLP(n, config.hidden, self.n_entries + (n if shared_g else 0),
+                                config.activation, *mass_norm)
+            if shared_g:  # g comes out of the mass network
+                q_norm = mass_norm
+            self.gravity_net = (
+                MLP(n, config.gravity_hidden, n, config.activation, *q_norm)
+                if config.gravity_hidden else None
+            )
         self.friction_net = (
             MLP(n, config.friction_hidden, n, config.activation, *qd_norm)
             if config.friction_hidden else None
@@ -99,6 +108,22 @@ class LagrangianModel(nn.Module):
             f = h if f is None else f + h
         return torch.zeros_like(qd) if f is None else f
 
+    def mass_parameters(self) -> list[nn.Parameter]:
+        """The parameters of H (and of g where one model gives both)."""
+        return list((self.chain or self.mass_net).parameters())
+
+    def gravity_parameters(self) -> list[nn.Parameter]:
+        """The parameters of TS-PENN's separate g model (empty for lnn and penn)."""
+        separate = self.gravity_chain or self.gravity_net
+        return [] if separate is None else list(separate.parameters())
+
+    def physical_parameters(self) -> list[nn.Parameter]:
+        """The parameters with physical meaning (the friction head's coefficients, the
+        chains' link inertias), which training moves at their own learning rate."""
+        return [*(self.friction_head.parameters() if self.friction_head is not None else ()),
+                *(p for c in (self.chain, self.gravity_chain) if c is not None
+                  for p in c.parameters())]
+
     def friction_parameters(self) -> list[nn.Parameter]:
         """The parameters of f: the friction network's and the structured head's."""
         return [*(self.friction_net.parameters() if self.friction_net is not None else ()),
@@ -123,6 +148,8 @@ class LagrangianModel(nn.Module):
 
     def _virtual_terms(self, q, qd, qdd):
         """(H qdd, c, g, f) of the virtual robot, each (B, n), from real q, qd, qdd."""
+        if self.chain is not None:
+            return self._chain_terms(q, qd, qdd)
         n = self.config.dof
         q, qd, qdd = self.to_virtual(q, qd, qdd)
         out, out_dot, slopes = self.mass_net.forward_tangent(q, qd)
@@ -146,6 +173,20 @@ class LagrangianModel(nn.Module):
         friction = self._virtual_friction(qd)
         return inertia, coriolis, gravity, friction
 
+    def _to_virtual_torque(self, real: torch.Tensor) -> torch.Tensor:
+        """alpha k tau of a torque tau (B, n) in N m."""
+        return real * self._alpha * (self._k if self.scaled else 1.0)
+
+    def _chain_terms(self, q, qd, qdd):
+        """The chain's (H qdd, c, g, f) in virtual units: the Newton-Euler terms of the
+        real robot, scaled to the virtual one."""
+        inertia, coriolis, gravity = self.chain.terms(q, qd, qdd)
+        if self.gravity_chain is not None:
+            gravity = self.gravity_chain.gravity(q)
+        (qd_virtual,) = self.to_virtual(qd)
+        return (*(self._to_virtual_torque(t) for t in (inertia, coriolis, gravity)),
+                self._virtual_friction(qd_virtual))
+
     # -- public API ------------------------------------------------------------------------
     def torque(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Motor torque tau_m = H qdd + c + g - f (N m)."""
@@ -153,6 +194,14 @@ class LagrangianModel(nn.Module):
 
     def virtual_torque(self, q, qd, qdd) -> torch.Tensor:
         """alpha k tau_m, what the networks are trained on (q, qd, qdd real)."""
+        if self.chain is not None:  # one recursion (and g's own for tspenn)
+            (qd_virtual,) = self.to_virtual(qd)
+            if self.gravity_chain is None:
+                tau = self.chain.torque(q, qd, qdd)
+            else:
+                tau = self.chain.torque(q, qd, qdd, gravity=False) + \
+                    self.gravity_chain.gravity(q)
+            return self._to_virtual_torque(tau) - self._virtual_friction(qd_virtual)
         inertia, coriolis, gravity, friction = self._virtual_terms(q, qd, qdd)
         return inertia + coriolis + gravity - friction
 
@@ -165,6 +214,8 @@ class LagrangianModel(nn.Module):
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """H(q) (kg m^2), (B, n, n), symmetric positive definite."""
+        if self.chain is not None:
+            return self.chain.mass_matrix(q)
         (q,) = self.to_virtual(q)
         L, _ = self._cholesky(self.mass_net(q)[:, : self.n_entries])
         h = L @ L.transpose(1, 2)
@@ -179,6 +230,9 @@ class LagrangianModel(nn.Module):
 
     def virtual_gravity(self, q_virtual: torch.Tensor) -> torch.Tensor:
         """g' = alpha k g at virtual positions q' = q / k, what TS-PENN's step 1 fits."""
+        if self.chain is not None:
+            q = q_virtual * self._k if self.scaled else q_virtual
+            return self._to_virtual_torque((self.gravity_chain or self.chain).gravity(q))
         out = None if self.gravity_net is not None else self.mass_net(q_virtual)
         return self._virtual_gravity(q_virtual, out)
 
@@ -197,7 +251,26 @@ class LagrangianModel(nn.Module):
         return 1.0 / (float(self._alpha) * self._k.double())
 
     def extra_repr(self) -> str:
-        return f"kind={self.config.kind}, dof={self.config.dof}, alpha={self.config.alpha:g}"
+        c = self.config
+        return f"kind={c.kind}, dof={c.dof}, alpha={c.alpha:g}, mass_model={c.mass_model}"
+
+
+def require_network(model: LagrangianModel, what: str) -> None:
+    """Refuse ``what`` (an export that reads the networks' weights) for a chain model."""
+    if model.config.mass_model != "network":
+        raise ModelConfigError(
+            f"{what} handles the network mass model only; this model's mass model is the "
+            f"{model.config.mass_model} (train with --mass-model network to export it)")
+
+
+def _chain(config: ModelConfig) -> RigidBodyChain:
+    """A chain of the configuration's kinematics; l0 defaults to the mean joint offset."""
+    if config.chain_scale is not None:
+        mass, length = config.chain_scale
+    else:
+        offsets = [math.dist(row[9:12], (0.0, 0.0, 0.0)) for row in config.kinematics]
+        mass, length = 1.0, max(sum(offsets) / len(offsets), 0.05)
+    return RigidBodyChain(config.kinematics, config.gravity_vector, mass, length)
 
 
 def _normalization(k: torch.Tensor, mean, std) -> tuple[torch.Tensor | None, torch.Tensor | None]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from penndyn._checks import states
 from penndyn.errors import DataError
-from penndyn.models._lagrangian import LagrangianModel
+from penndyn.models._lagrangian import LagrangianModel, require_network
 
 
 def _layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -51,6 +51,7 @@ class NumpyTorque:
     """
 
     def __init__(self, model: LagrangianModel):
+        require_network(model, "the numpy torque")
         c = model.config
         self.dof = c.dof
         self.alpha = float(c.alpha)

@@ -33,7 +33,7 @@ import numpy as np
 
 from penndyn._checks import states
 from penndyn.errors import PenndynError
-from penndyn.models import activation_and_slope
+from penndyn.models import activation_and_slope, require_network
 from penndyn.quant import _f32math as fm
 
 F = np.float32
@@ -306,6 +306,7 @@ def quantize(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray | None = None
              samples: int = 4096, seed: int = 0) -> QuantizedModel:
     """Post-training int8 quantization of ``model`` calibrated on states (q, qd) (rad,
     rad/s), e.g. a training set's; ``samples`` of them are drawn at random."""
+    require_network(model, "int8 quantization")
     c = model.config
     q, qd = np.asarray(q, np.float64), np.asarray(qd, np.float64)
     if q.ndim != 2 or q.shape != qd.shape or q.shape[1] != c.dof:

@@ -2,7 +2,9 @@
 
 ``penndyn reproduce arms``: for each arm, 10 minutes of controlled motion at 100 Hz
 (20 references of 30 s: via points with a hold at rest every 2.5 s, alternating with
-sums of sinusoids), trained with ``penndyn train``'s defaults; scored on 4 references
+sums of sinusoids), trained with ``penndyn train``'s defaults given the arm's URDF
+(``--robot``: the chain mass model, ``mass_model="chain"``; ``"network"`` for the paper's
+networks, which do not use the kinematics); scored on 4 references
 of 30 s simulated separately (held-out motion that no split saw). Arms:
 
 * ``robot-light``: robot-a scaled down (0.8 in length, 0.51 in mass), viscous friction;
@@ -38,7 +40,7 @@ from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.metrics import torque_error_percent
-from penndyn.models import ModelConfig, build
+from penndyn.models import MASS_MODELS, ModelConfig, build
 from penndyn.progress import Progress, Task
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import JointFriction, Robot
@@ -113,11 +115,18 @@ def arm(name: str, budget: ArmBudget, seed: int = 0) -> Robot:
 
 def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a fit of ``method`` depends on: TS-PENN's own scaling threshold only
-    for TS-PENN (a journal from before that threshold existed keeps its other rows)."""
+    for TS-PENN, the mass model and the physical parameters' learning rate only for the
+    PENNs (a journal from before these settings existed keeps the rows they leave)."""
     auto = dict(settings.get("auto_scaling") or {})
     if method != "tspenn":
         auto.pop("spread_tspenn", None)
-    return {**settings, "auto_scaling": auto}
+    out = {**settings, "auto_scaling": auto}
+    if method not in ("tspenn", "penn"):
+        out.pop("mass_model", None)
+        out.pop("physical_lr_gain", None)
+    elif "mass_model" not in out:  # written before the chain: the networks, gain 1
+        out.update(mass_model="network", physical_lr_gain=1.0)
+    return out
 
 
 def _speed(data: Dataset, scale: np.ndarray) -> np.ndarray:
@@ -136,11 +145,13 @@ def extrapolation(split: str, data: Dataset, held: Dataset) -> tuple[Dataset, Da
 
 
 def _fit(method: str, robot: Robot, data: Dataset, config: train.TrainConfig,
-         friction_head: str | None):
+         friction_head: str | None, mass_model: str = "chain"):
     """A fitted model with ``latents`` or a LagrangianModel, and its wall time (s)."""
     started = time.perf_counter()
     if method in ("tspenn", "penn"):
         mc = ModelConfig(method, robot.dof, friction_head=friction_head)
+        if mass_model == "chain":
+            mc = train.chain_config(mc, robot)
         model = train.train(data, mc, config).model
     elif method == "mlp":
         size = train.parameter_count(build(ModelConfig("penn", robot.dof)))
@@ -199,7 +210,7 @@ def _verdict(row: dict[str, Any], coulomb: bool) -> dict[str, bool]:
 
 def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                    splits=SPLITS, seed: int = 0, threads: int = 2,
-                   friction_head: str | None = None,
+                   friction_head: str | None = None, mass_model: str = "chain",
                    progress: bool | Progress = False, report_only: bool = False) -> dict[str, Any]:
     """Run the benchmark; writes arms.{md,csv,json} and arms.png to ``out``.
 
@@ -211,12 +222,15 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
     for m in methods:
         if m not in METHODS:
             raise PenndynError(f"unknown method {m!r}; use {', '.join(METHODS)}")
+    if mass_model not in MASS_MODELS:
+        raise PenndynError(f"unknown mass model {mass_model!r}; use {', '.join(MASS_MODELS)}")
     for s in splits:
         if s not in SPLITS:
             raise PenndynError(f"unknown split {s!r}; use {', '.join(SPLITS)}")
     budget = ArmBudget.quick() if quick else ArmBudget()
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-                "friction_head": friction_head, "threads": threads,
+                "friction_head": friction_head, "threads": threads, "mass_model": mass_model,
+                "physical_lr_gain": train.TrainConfig.physical_lr_gain,
                 "auto_scaling": {"spread": train.AUTO_SPREAD,
                                  "spread_tspenn": train.AUTO_SPREAD_TSPENN,
                                  "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}
@@ -274,7 +288,8 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                         continue  # extrapolation compares the physics with the black box
                     row = done.get((name, method, split))
                     if row is None:
-                        model, wall = _fit(method, robot, train_data, config, friction_head)
+                        model, wall = _fit(method, robot, train_data, config, friction_head,
+                                           mass_model)
                         row = {"arm": name, "dof": robot.dof, "coulomb": coulomb,
                                "method": method, "split": split, "train_seconds": wall,
                                "held_out": score(model, test)}
@@ -284,7 +299,8 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                     rows.append(row)
                     task.step(task.done + 1, fit=f"{name} {method} {split}")
     payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-               "friction_head": friction_head, "arms": laws, "rows": rows,
+               "friction_head": friction_head, "mass_model": mass_model, "arms": laws,
+               "rows": rows,
                "wall_seconds": time.perf_counter() - started}
     flat = [{"arm": r["arm"], "method": r["method"], "split": r["split"],
              "error_percent": r["held_out"]["all"]["error_percent"],
@@ -293,7 +309,8 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
              "g_mae_percent": r["held_out"]["g_mae_percent"],
              "f_mae_percent": r["held_out"]["f_mae_percent"],
              "train_seconds": r["train_seconds"]} for r in rows]
-    write_outputs(out, "arms", payload, flat, _markdown(rows, laws, quick, friction_head))
+    write_outputs(out, "arms", payload, flat,
+                  _markdown(rows, laws, quick, friction_head, mass_model))
     _plot(out / "arms.png", rows, arms, methods)
     return payload
 
@@ -302,12 +319,13 @@ def _f(v, digits=2) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def _markdown(rows, laws, quick: bool, friction_head: str | None) -> str:
+def _markdown(rows, laws, quick: bool, friction_head: str | None, mass_model: str) -> str:
     lines = ["# Real arms: per-joint torque error of TS-PENN, PENN, MLP and least squares"
              + (" (quick mode: the budget is far too small for the bars)" if quick else ""),
              "",
-             f"`penndyn train` defaults (friction head: {friction_head or 'structured'}); "
-             "held-out motion. "
+             f"`penndyn train` defaults (mass model: {mass_model}"
+             + (", from the arm's URDF" if mass_model == "chain" else "")
+             + f"; friction head: {friction_head or 'structured'}); held-out motion. "
              "Error % = 100 ||tau_hat - tau_m|| / ||tau_m||, per joint on that joint's torque; "
              f"sliding: samples where every |qd| >= {SLIDING_SPEED} rad/s; g and f: MAE in % of "
              "mean |g| and mean |tau_f| (f on sliding samples).",

@@ -21,6 +21,7 @@ from penndyn.robots._build import (
     real_robots_available,
     serial_arm,
 )
+from penndyn.robots._chain import inertial_parameters, kinematic_chain
 from penndyn.robots._friction import JointFriction
 from penndyn.robots._presets import (
     DEFAULT_ROBOT,
@@ -44,6 +45,8 @@ __all__ = [
     "Robot",
     "cylinder_inertia",
     "from_urdf",
+    "inertial_parameters",
+    "kinematic_chain",
     "known_names",
     "load",
     "load_real",

@@ -22,6 +22,7 @@ from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import torque_error_percent
 from penndyn.models import LagrangianModel, ModelConfig, ModelConfigError, build, predict
 from penndyn.progress import Progress, Task
+from penndyn.robots import Robot, kinematic_chain
 from penndyn.train import _folder as folder
 
 #: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
@@ -63,6 +64,10 @@ class TrainConfig:
     constant offset between g and f, the static samples pin it, and the dynamic data
     remove the error g keeps from a limited set of static poses. 0 is the paper's two
     steps exactly (what the third step measured: docs/models.md).
+    ``physical_lr_gain``: the learning rate of the physical parameters (the structured
+    friction head's coefficients and the chain's link inertias) is this many times the
+    networks': they sit on softplus and pseudo-inertia scales where one Adam step of
+    the networks' rate moves them too slowly (docs/models.md).
     """
 
     epochs: int = 300
@@ -83,6 +88,7 @@ class TrainConfig:
     threads: int = 2
     checkpoint_every: int = 10
     compile: bool = False
+    physical_lr_gain: float = 10.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", tuple(float(v) for v in self.split))
@@ -91,8 +97,9 @@ class TrainConfig:
             raise PenndynError(
                 "epochs and batch_size must be >= 1, static_epochs and refine_epochs >= 0"
             )
-        if not (self.learning_rate > 0 and self.final_learning_rate > 0):
-            raise PenndynError("learning rates must be > 0")
+        if not (self.learning_rate > 0 and self.final_learning_rate > 0
+                and self.physical_lr_gain > 0):
+            raise PenndynError("learning rates and physical_lr_gain must be > 0")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -108,6 +115,29 @@ class TrainResult:
     metrics: dict[str, Any]
     folder: Path | None = None
     log: list[dict[str, Any]] = field(default_factory=list)
+
+
+def chain_config(config: ModelConfig, robot: Robot) -> ModelConfig:
+    """``config`` with the chain mass model on ``robot``'s kinematics (its inertias are
+    not used: the model learns them); ``train`` chooses the parameters' scale."""
+    if robot.dof != config.dof:
+        raise DataError(f"robot {robot.name!r} has {robot.dof} joints but the model is "
+                        f"configured for {config.dof}")
+    rows, gravity = kinematic_chain(robot)
+    return replace(config, mass_model="chain", kinematics=rows, gravity_vector=gravity,
+                   chain_scale=None)
+
+
+def choose_chain_scale(data: Dataset, config: ModelConfig) -> tuple[float, float]:
+    """(m0 kg, l0 m) for the chain's parameters: l0 the mean joint offset, m0 the mass
+    whose weight at the arm's reach makes the largest joint RMS torque of ``data``."""
+    offsets = np.linalg.norm(np.asarray(config.kinematics)[:, 9:12], axis=1)
+    length = max(float(offsets.mean()), 0.05)
+    reach = max(float(offsets.sum()), length)
+    gravity = max(float(np.linalg.norm(config.gravity_vector)), 1.0)
+    rms = float(np.sqrt(np.mean(np.square(np.asarray(data.tau_m, np.float64)), axis=0)).max())
+    mass = rms / (gravity * reach) if rms > 0 else 1.0
+    return float(f"{mass:.4g}"), float(f"{length:.4g}")
 
 
 def choose_alpha(tau_m: np.ndarray) -> float:
@@ -253,6 +283,9 @@ def train(
                            else ("scalar", exponent))
     else:
         spread = None
+    if model_config.mass_model == "chain" and model_config.chain_scale is None:
+        model_config = replace(model_config,
+                               chain_scale=choose_chain_scale(train_set, model_config))
     why = "" if spread is None else f"auto (joint torque spread {spread:.3g}): "
     if alpha == "per-joint":
         model_config = choose_joint_scaling(train_set, exponent).apply(model_config)
@@ -367,9 +400,9 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[Phase]:
     val_static = val_set.static_mask(config.speed_tol, config.accel_tol)
     gravity_val = val_set.select(val_static) if val_static.sum() >= 10 else None
     return [
-        Phase("gravity", list(model.gravity_net.parameters()), train_set.select(static),
+        Phase("gravity", model.gravity_parameters(), train_set.select(static),
               gravity_val, config.static_epochs, target="gravity"),
-        Phase("dynamics", [*model.mass_net.parameters(), *model.friction_parameters()],
+        Phase("dynamics", [*model.mass_parameters(), *model.friction_parameters()],
               train_set, val_set, config.epochs, frozen_gravity=True),
         Phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
               learning_rate=config.refine_learning_rate, anchor=train_set.select(static)),
@@ -469,14 +502,13 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
                progress, model_config) -> float:
     """Train ``phase`` from ``first_epoch`` (resuming ``state`` if given); the model ends
     with the phase's best validation weights. Returns the compile time (s)."""
-    if model.gravity_net is not None:  # TS-PENN step 2: g stays as step 1 left it
-        for p in model.gravity_net.parameters():
-            p.requires_grad_(not phase.frozen_gravity)
+    for p in model.gravity_parameters():  # TS-PENN step 2: g stays as step 1 left it
+        p.requires_grad_(not phase.frozen_gravity)
     batches = _PhaseTensors.of(model, phase)
     lr_start = phase.learning_rate or config.learning_rate
     lr_end = min(config.final_learning_rate, lr_start)
-    optimizer = torch.optim.Adam(phase.params, lr=lr_start, weight_decay=config.weight_decay,
-                                 fused=True)
+    optimizer = torch.optim.Adam(_param_groups(model, phase.params, config), lr=lr_start,
+                                 weight_decay=config.weight_decay, fused=True)
     best = _Best()
     if state is not None:
         _load_optimizer(optimizer, state)
@@ -521,6 +553,16 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
         _write_checkpoint(out_dir, model, optimizer, best.weights, model_config, config,
                           p_index + 1, 0, math.inf, -1, 0, fresh_optimizer=True)
     return compile_seconds
+
+
+def _param_groups(model: LagrangianModel, params, config: TrainConfig) -> list[dict]:
+    """Adam's groups: the networks' weights at gain 1, the physical parameters at
+    ``physical_lr_gain`` (a group left empty is dropped)."""
+    physical = {id(p) for p in model.physical_parameters()}
+    groups = [{"params": [p for p in params if id(p) not in physical], "gain": 1.0},
+              {"params": [p for p in params if id(p) in physical],
+               "gain": float(config.physical_lr_gain)}]
+    return [g for g in groups if g["params"]]
 
 
 @dataclass
@@ -573,7 +615,7 @@ def _epoch(model, optimizer, loss_fn, batches: _PhaseTensors, config, p_index: i
     """One pass over the phase's training samples in a seeded random order at learning
     rate ``lr``; the mean training loss."""
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        group["lr"] = lr * group.get("gain", 1.0)
     gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
     n = batches.train[0].shape[0]
     perm = torch.randperm(n, generator=gen)

@@ -1,0 +1,158 @@
+"""The chain mass model: Newton-Euler on a known kinematic chain with learned inertias."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import arm_urdf, random_states
+
+from penndyn import robots, sim, train
+from penndyn.cli import main
+from penndyn.errors import RobotError
+from penndyn.models import ModelConfig, ModelConfigError, build
+
+
+def chain_model(robot, kind="penn"):
+    return build(train.chain_config(ModelConfig(kind, robot.dof), robot)).double()
+
+
+@pytest.mark.parametrize("name", ["robot-a", "robot-7dof", "ur5", "panda"])
+def test_chain_with_the_true_inertias_is_pinocchio(name):
+    robot = robots.load(name)
+    model = chain_model(robot)
+    model.chain.set_inertial_parameters(robots.inertial_parameters(robot), robot.model.armature)
+    q, qd, qdd = random_states(robot, 16, seed=1)
+    x = [torch.tensor(v) for v in (q, qd, qdd)]
+    inertia, coriolis, gravity = (t.detach().numpy() for t in model.chain.terms(*x))
+    scale = np.abs(robot.rigid_body_torque(q, qd, qdd)).max()
+    # float32 kinematics (the model's buffers): agreement to ~1e-7 of the torque scale
+    for ours, ref in ((inertia, robot.inertia_torque(q, qdd)),
+                      (coriolis, robot.coriolis(q, qd)), (gravity, robot.gravity(q)),
+                      (model.chain.torque(*x).detach().numpy(),
+                       robot.rigid_body_torque(q, qd, qdd))):
+        np.testing.assert_allclose(ours, ref, atol=1e-5 * scale)
+    h = model.mass_matrix(x[0]).detach().numpy()
+    np.testing.assert_allclose(h, robot.mass_matrix(q), atol=1e-5 * np.abs(h).max())
+
+
+def test_chain_torque_is_euler_lagrange_of_its_own_mass_matrix():
+    """With random (physically consistent) link parameters, c from the recursion equals
+    dH/dt qd - 1/2 d/dq (qd^T H qd) by float64 autograd of the chain's own H(q), and H is
+    symmetric positive definite."""
+    robot = robots.load("ur5")
+    model = chain_model(robot)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        model.chain.factor.add_(0.3 * torch.randn_like(model.chain.factor))
+        model.chain.armature_raw.add_(torch.randn_like(model.chain.armature_raw))
+    q, qd, qdd = (torch.tensor(v) for v in random_states(robot, 6, seed=2))
+    _, coriolis, _ = model.chain.terms(q, qd, qdd)
+    for b in range(len(q)):
+        qb, qdb = q[b:b + 1].clone().requires_grad_(True), qd[b]
+
+        def mass(x):
+            return model.mass_matrix(x)[0]
+        jac = torch.autograd.functional.jacobian(mass, qb)[..., 0, :]  # (n, n, n): dH_ij/dq_k
+        h_dot_qd = torch.einsum("ijk,k,j->i", jac, qdb, qdb)
+        d_kinetic = 0.5 * torch.einsum("ijk,i,j->k", jac, qdb, qdb)
+        torch.testing.assert_close(coriolis[b], h_dot_qd - d_kinetic, rtol=1e-9, atol=1e-10)
+    h = model.mass_matrix(q)
+    torch.testing.assert_close(h, h.transpose(1, 2))
+    assert torch.linalg.eigvalsh(h).min() > 0
+
+
+def test_chain_learns_what_the_network_cannot(tmp_path):
+    """On a 3-DoF arm, a chain PENN trained on 18 s of motion fits held-out motion to
+    < 1.5 % on every joint (measured 0.86, 0.07, 0.63 %); its folder saves and loads the
+    same torque."""
+    robot = robots.load("robot-friction")
+    refs = sim.random_trajectories(robot, 4, 6.0, "mixed", seed=5)
+    data = sim.simulate(robot, refs, 6.0, rate=100.0, seed=5)
+    held = sim.simulate(robot, sim.random_trajectories(robot, 1, 6.0, "mixed", seed=9), 6.0,
+                        rate=100.0, seed=9)
+    config = train.chain_config(ModelConfig("penn", 3), robot)
+    result = train.train(data, config, train.TrainConfig(epochs=300, batch_size=128,
+                                                         threads=1), out=tmp_path / "m")
+    assert result.model.config.chain_scale is not None
+    tau = result.model.double().torque(*(torch.tensor(v) for v in (held.q, held.qd, held.qdd)))
+    err = tau.detach().numpy() - held.tau_m
+    per_joint = 100 * np.linalg.norm(err, axis=0) / np.linalg.norm(held.tau_m, axis=0)
+    assert per_joint.max() < 1.5, per_joint
+    loaded = train.load_model(tmp_path / "m").double()
+    assert loaded.config == result.model.config
+    torch.testing.assert_close(loaded.torque(*(torch.tensor(v) for v in (
+        held.q, held.qd, held.qdd))), tau)
+
+
+def test_tspenn_chain_keeps_its_gravity_apart_and_frozen_in_step_two():
+    robot = robots.load("robot-a")
+    model = chain_model(robot, "tspenn")
+    gravity_ids = {id(p) for p in model.gravity_parameters()}
+    mass_ids = {id(p) for p in model.mass_parameters()}
+    assert gravity_ids and mass_ids and not gravity_ids & mass_ids
+    q = torch.tensor(random_states(robot, 4)[0])
+    with torch.no_grad():
+        model.gravity_chain.factor.mul_(2.0)  # g follows the gravity chain, not the mass one
+    torch.testing.assert_close(model.gravity(q), model.gravity_chain.gravity(q))
+    assert not torch.allclose(model.gravity(q), model.chain.gravity(q))
+
+
+def test_chain_configuration_errors():
+    robot = robots.load("robot-a")
+    config = train.chain_config(ModelConfig("penn", 3), robot)
+    assert ModelConfig.from_dict(json.loads(config.to_json())) == config
+    with pytest.raises(ModelConfigError, match="needs kinematics"):
+        ModelConfig("penn", 3, mass_model="chain")
+    with pytest.raises(ModelConfigError, match="3 rows of 15"):
+        ModelConfig("penn", 3, mass_model="chain", kinematics=config.kinematics[:2],
+                    gravity_vector=(0, 0, -9.81))
+    with pytest.raises(ModelConfigError, match="only for mass_model 'chain'"):
+        ModelConfig("penn", 3, kinematics=config.kinematics)
+    with pytest.raises(ModelConfigError, match="unknown mass_model"):
+        ModelConfig("penn", 3, mass_model="urdf")
+    with pytest.raises(ModelConfigError, match="finite"):
+        ModelConfig("penn", 3, mass_model="chain", kinematics=config.kinematics,
+                    gravity_vector=(0, 0, float("nan")))
+    from penndyn.quant import quantize  # noqa: PLC0415
+    with pytest.raises(ModelConfigError, match="network mass model only"):
+        quantize(build(config), np.zeros((4, 3)), np.zeros((4, 3)))
+
+
+def test_chain_refuses_a_prismatic_joint(tmp_path):
+    urdf = tmp_path / "slide.urdf"
+    text = arm_urdf("slide", (0.2, 0.2), (1.0, 0.5), 0.02, "zy", (-1, -1), (1, 1), (0, 0))
+    urdf.write_text(text.replace('name="joint2" type="revolute"',
+                                 'name="joint2" type="prismatic"'))
+    with pytest.raises(RobotError, match="not a revolute joint"):
+        robots.kinematic_chain(robots.load(str(urdf)))
+
+
+def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_path):
+    data = tmp_path / "d.npz"
+    assert main(["simulate", "--robot", "robot-friction", "--seconds", "4", "--rate", "50",
+                 "--trajectories", "4", "--hold", "0.4", "--move", "0.5", "--via-step", "0.5",
+                 "--out", str(data)]) == 0
+    capsys.readouterr()
+    status = main(["train", str(data), "--model", "penn", "--mass-model", "chain",
+                   "--epochs", "2", "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert status == 2 and err.startswith("penndyn: error: ") and "--robot" in err
+    assert err.count("\n") == 1 and not (tmp_path / "m").exists()
+    status = main(["train", str(data), "--model", "tspenn", "--robot", "robot-friction",
+                   "--epochs", "2", "--static-epochs", "2", "--refine-epochs", "1",
+                   "--out", str(tmp_path / "m")])
+    out = capsys.readouterr().out
+    assert status == 0 and "mass model chain" in out
+    saved = json.loads((tmp_path / "m" / "config.json").read_text())["model"]
+    assert saved["mass_model"] == "chain" and len(saved["kinematics"]) == 3
+    status = main(["control", str(tmp_path / "m"), "--robot", "robot-friction",
+                   "--seconds", "1"])
+    assert status == 0 and "PD alone" in capsys.readouterr().out
+    status = main(["export", str(tmp_path / "m"), "--target", "host", "--out",
+                   str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert status == 2 and "network mass model only" in err and err.count("\n") == 1
+    assert not (tmp_path / "c").exists()
