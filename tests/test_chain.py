@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -100,6 +101,39 @@ def test_tspenn_chain_keeps_its_gravity_apart_and_frozen_in_step_two():
     assert not torch.allclose(model.gravity(q), model.chain.gravity(q))
 
 
+@pytest.mark.parametrize(("name", "kind", "alpha"), [("ur5", "penn", "per-joint"),
+                                                     ("panda", "tspenn", "scalar")])
+def test_chain_float32_c_matches_the_float64_model(name, kind, alpha):
+    """The generated C (pd_rnea, pd_sincos: no libm) gives the torque, g and f of the
+    float64 model within float32 rounding, with and without the per-joint scale."""
+    from penndyn.embedded import HostTorque, generate  # noqa: PLC0415
+
+    robot = robots.load(name)
+    q, qd, qdd = random_states(robot, 200, seed=4)
+    q = q + np.where(np.arange(200)[:, None] % 2 == 0, 6.0, -7.0)  # beyond +-2 pi too
+    data = sim.simulate(robot, sim.random_trajectories(robot, 1, 2.0, "mixed", seed=1), 2.0,
+                        rate=50.0)
+    config = train.chain_config(ModelConfig(kind, robot.dof), robot)
+    if alpha == "per-joint":
+        config = train.choose_joint_scaling(data).apply(config)
+    config = dataclasses.replace(config, chain_scale=train.choose_chain_scale(data, config))
+    model = build(config)
+    torch.manual_seed(3)
+    with torch.no_grad():  # random, physically consistent links; friction head moved off
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    m64 = build(config).double()
+    m64.load_state_dict(model.state_dict())
+    x = [torch.tensor(v) for v in (q, qd, qdd)]
+    with torch.no_grad():
+        refs = (m64.torque(*x).numpy(), m64.gravity(x[0]).numpy(), m64.friction(x[1]).numpy())
+    host = HostTorque(generate(model), robot.dof)
+    for got, ref in ((host(q, qd, qdd), refs[0]), (host.gravity(q), refs[1]),
+                     (host.friction(qd), refs[2])):
+        per_sample = np.linalg.norm(got - ref, axis=1) / np.linalg.norm(ref, axis=1)
+        assert per_sample.max() < 1e-5, per_sample.max()
+
+
 def test_chain_configuration_errors():
     robot = robots.load("robot-a")
     config = train.chain_config(ModelConfig("penn", 3), robot)
@@ -151,8 +185,21 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
     status = main(["control", str(tmp_path / "m"), "--robot", "robot-friction",
                    "--seconds", "1"])
     assert status == 0 and "PD alone" in capsys.readouterr().out
-    status = main(["export", str(tmp_path / "m"), "--target", "host", "--out",
-                   str(tmp_path / "c")])
+    status = main(["export", str(tmp_path / "m"), "--target", "host", "--int8", "--data",
+                   str(data), "--out", str(tmp_path / "c")])
     err = capsys.readouterr().err
     assert status == 2 and "network mass model only" in err and err.count("\n") == 1
     assert not (tmp_path / "c").exists()
+    status = main(["export", str(tmp_path / "m"), "--target", "host", "--out",
+                   str(tmp_path / "c")])
+    assert status == 0 and "pd_rnea" in (tmp_path / "c" / "penndyn_model.c").read_text()
+
+
+def test_chain_exports_to_onnx(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from penndyn.embedded import export_onnx  # noqa: PLC0415
+
+    robot = robots.load("robot-a")
+    model = build(train.chain_config(ModelConfig("penn", robot.dof), robot))
+    report = export_onnx(model, tmp_path / "a.onnx", states=200)
+    assert report["max_relative_error"] <= 1e-5 and (tmp_path / "a.onnx").stat().st_size

@@ -145,8 +145,9 @@ def measure_targets(model, targets, int8: bool = True, calibration=None, reps: i
                     progress: bool | Progress = False) -> list[dict]:
     """One torque of ``model`` measured on each of ``targets`` (the C generated once): per
     target the ``Measurement``'s figures and ``eq16_ms``, the fitted latency model's
-    estimate (None without one). ``progress`` (see ``penndyn.progress``): task
-    ``latency``, in targets; ``info`` has the target's ``row``."""
+    estimate (None without one, or for the chain mass model). ``progress`` (see
+    ``penndyn.progress``): task ``latency``, in targets; ``info`` has the target's
+    ``row``."""
     fitted = load_latency_models()
     sources = generate(model, int8, calibration)
     rows = []
@@ -154,7 +155,8 @@ def measure_targets(model, targets, int8: bool = True, calibration=None, reps: i
         for name in targets:
             check_fits(sources, name)
             m = measure(sources, get_target(name), reps=reps)
-            lm = fitted.get((name, int8))
+            # eq. 16 counts the networks' MACs: no estimate for the chain mass model
+            lm = fitted.get((name, int8)) if model.config.mass_model == "network" else None
             rows.append({**m.to_dict(),
                          "eq16_ms": None if lm is None else 1e3 * lm.eq16(model.config)})
             task.step(len(rows), row=rows[-1])

@@ -22,7 +22,7 @@ import torch
 
 from penndyn._io import atomic_write_bytes
 from penndyn.errors import PenndynError
-from penndyn.models import LagrangianModel, require_network
+from penndyn.models import LagrangianModel
 
 #: Largest relative error (max |onnx - torch| over max |torch|) accepted on the check.
 TOLERANCE = 1e-5
@@ -44,7 +44,6 @@ def export_onnx(model: LagrangianModel, path: str | os.PathLike[str], states: in
     """Write ``model``'s torque as an ONNX graph to ``path`` (atomically), after checking
     it with onnxruntime on ``states`` random states (within the data's scale: q, qd, qdd
     standard normal). Returns the check's figures and the graph's size."""
-    require_network(model, "ONNX export")
     try:
         import onnx  # noqa: PLC0415
         import onnxruntime  # noqa: PLC0415

@@ -417,4 +417,94 @@ static void pd_assemble(int n, const float *out, const float *dout, const float 
         for (int c = 0; c < r; ++c, ++k) bar[k] = qd[r] * v[c];
 }
 
+/* ---- the chain mass model (float32): Newton-Euler on a serial revolute chain ---------
+ * models/_chain.py. pd_sincos: x = k pi/2 + r, |r| <= pi/4 (two-part pi/2), Taylor
+ * polynomials to r^7 (sin) and r^8 (cos): about 1 ulp on |x| < 100 rad. */
+static void pd_sincos(float x, float *s, float *c) {
+    int32_t k = pd_round(x * 0.636619772f);
+    float r = (x - (float)k * 1.57079637f) - (float)k * -4.37113883e-08f;
+    float r2 = r * r;
+    float sr = r + r * r2 * (-1.66666667e-01f + r2 * (8.33333333e-03f + r2 * (-1.98412698e-04f)));
+    float cr = 1.0f + r2 * (-0.5f + r2 * (4.16666667e-02f + r2 * (-1.38888889e-03f
+                                                                 + r2 * 2.48015873e-05f)));
+    switch (k & 3) {
+        case 0: *s = sr; *c = cr; break;
+        case 1: *s = cr; *c = -sr; break;
+        case 2: *s = -sr; *c = -cr; break;
+        default: *s = -cr; *c = sr; break;
+    }
+}
+
+static inline void pd_cross(const float *a, const float *b, float *out) {
+    out[0] = a[1] * b[2] - a[2] * b[1];
+    out[1] = a[2] * b[0] - a[0] * b[2];
+    out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* y = R^T x (transpose: 1) or R x (0), R row-major 3 x 3. */
+static inline void pd_rot3(const float *R, const float *x, int transpose, float *y) {
+    for (int i = 0; i < 3; ++i)
+        y[i] = transpose ? (R[i] * x[0] + R[3 + i] * x[1]) + R[6 + i] * x[2]
+                         : (R[3 * i] * x[0] + R[3 * i + 1] * x[1]) + R[3 * i + 2] * x[2];
+}
+
+/* Per link PD_CHAIN_STRIDE constants: R0, R0 [a]x, R0 [a]x^2 (9 each, row-major), p (3),
+ * axis a (3), mass, first moment m c (3), inertia about the origin (9), armature. */
+#define PD_CHAIN_STRIDE 47
+static float pd_crot[PD_DOF * 9], pd_cf[PD_DOF * 3], pd_cn[PD_DOF * 3];
+
+/* tau = H(q) qdd + c(q, qd) + g(q) (N m) with base acceleration a0 (-gravity, or 0);
+ * qd or qdd 0: taken as zeros. */
+static void pd_rnea(int n, PD_ROM float *k, const float *a0, const float *q, const float *qd,
+                    const float *qdd, float *tau) {
+    float w[3] = {0.0f, 0.0f, 0.0f}, wd[3] = {0.0f, 0.0f, 0.0f}, a[3];
+    float t[3], u[3], v[3], x[3];
+    for (int j = 0; j < 3; ++j) a[j] = a0[j];
+    for (int i = 0; i < n; ++i) {
+        PD_ROM float *c = k + i * PD_CHAIN_STRIDE;
+        float *R = pd_crot + 9 * i;
+        float s, co, p[3], ax[3], h[3], I[9];
+        pd_sincos(q[i], &s, &co);
+        for (int j = 0; j < 9; ++j) R[j] = (c[j] + s * c[9 + j]) + (1.0f - co) * c[18 + j];
+        for (int j = 0; j < 3; ++j) { p[j] = c[27 + j]; ax[j] = c[30 + j]; h[j] = c[34 + j]; }
+        for (int j = 0; j < 9; ++j) I[j] = c[37 + j];
+        float vi = qd ? qd[i] : 0.0f, ai = qdd ? qdd[i] : 0.0f;
+        /* the origin's acceleration, the angular velocity and acceleration, in link i */
+        pd_cross(w, p, t); pd_cross(w, t, u); pd_cross(wd, p, t);
+        for (int j = 0; j < 3; ++j) v[j] = (a[j] + t[j]) + u[j];
+        pd_rot3(R, v, 1, a);
+        pd_rot3(R, w, 1, v);            /* v: w of the parent, in link i */
+        pd_rot3(R, wd, 1, x);
+        pd_cross(v, ax, t);
+        for (int j = 0; j < 3; ++j) {
+            w[j] = v[j] + vi * ax[j];
+            wd[j] = (x[j] + ai * ax[j]) + vi * t[j];
+        }
+        /* f = m a + wd x h + w x (w x h);  n = I wd + w x (I w) + h x a */
+        float *f = pd_cf + 3 * i, *m = pd_cn + 3 * i;
+        pd_cross(wd, h, t); pd_cross(w, h, u); pd_cross(w, u, v);
+        for (int j = 0; j < 3; ++j) f[j] = (c[33] * a[j] + t[j]) + v[j];
+        for (int j = 0; j < 3; ++j) {
+            u[j] = (I[3 * j] * w[0] + I[3 * j + 1] * w[1]) + I[3 * j + 2] * w[2];
+            x[j] = (I[3 * j] * wd[0] + I[3 * j + 1] * wd[1]) + I[3 * j + 2] * wd[2];
+        }
+        pd_cross(w, u, t); pd_cross(h, a, v);
+        for (int j = 0; j < 3; ++j) m[j] = (x[j] + t[j]) + v[j];
+    }
+    for (int i = n - 1; i >= 0; --i) {
+        PD_ROM float *c = k + i * PD_CHAIN_STRIDE;
+        float *f = pd_cf + 3 * i, *m = pd_cn + 3 * i;
+        if (i < n - 1) {  /* the child's wrench about this link's origin */
+            PD_ROM float *cc = k + (i + 1) * PD_CHAIN_STRIDE;
+            float p[3] = {cc[27], cc[28], cc[29]};
+            pd_rot3(pd_crot + 9 * (i + 1), pd_cf + 3 * (i + 1), 0, t);
+            pd_rot3(pd_crot + 9 * (i + 1), pd_cn + 3 * (i + 1), 0, u);
+            pd_cross(p, t, v);
+            for (int j = 0; j < 3; ++j) { m[j] = (m[j] + u[j]) + v[j]; f[j] = f[j] + t[j]; }
+        }
+        tau[i] = ((c[30] * m[0] + c[31] * m[1]) + c[32] * m[2])
+                 + c[46] * (qdd ? qdd[i] : 0.0f);
+    }
+}
+
 #endif /* PENNDYN_RT_H */
