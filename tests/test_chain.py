@@ -175,6 +175,11 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
     err = capsys.readouterr().err
     assert status == 2 and err.startswith("penndyn: error: ") and "--robot" in err
     assert err.count("\n") == 1 and not (tmp_path / "m").exists()
+    status = main(["train", str(data), "--model", "penn", "--robot", "robot-7dof",
+                   "--epochs", "2", "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert status == 2 and "has 7 joints but the model is configured for 3" in err
+    assert not (tmp_path / "m").exists()
     status = main(["train", str(data), "--model", "tspenn", "--robot", "robot-friction",
                    "--epochs", "2", "--static-epochs", "2", "--refine-epochs", "1",
                    "--out", str(tmp_path / "m")])

@@ -339,16 +339,6 @@ def _float_net(e: _Emitter, name: str, layers, softplus: bool, body: list[str], 
     return macs
 
 
-def _chain_constants(chain) -> np.ndarray:
-    """The chain's ``PD_CHAIN_STRIDE`` constants per link (see ``pd_rnea``), float64."""
-    mass, first, inertia = (t.detach().double().numpy() for t in chain.inertias())
-    armature = chain.armature().detach().double().numpy()
-    parts = [chain._rot0, chain._rot0_k, chain._rot0_k2, chain._p, chain._axis]
-    kin = [t.detach().double().numpy().reshape(chain.dof, -1) for t in parts]
-    return np.concatenate([*kin, mass[:, None], first, inertia.reshape(chain.dof, 9),
-                           armature[:, None]], axis=1)
-
-
 #: Floating-point operations of one link in one ``pd_rnea`` (counted from the C).
 _RNEA_FLOPS_PER_LINK = 190
 
@@ -362,7 +352,7 @@ def _generate_chain_float(model) -> Sources:
     chains = [("CH", model.chain)] + ([("CG", model.gravity_chain)]
                                       if model.gravity_chain is not None else [])
     for name, chain in chains:
-        values = _chain_constants(chain)
+        values = chain.link_constants().numpy()
         if not np.all(np.isfinite(values)):
             raise ValueError("non-finite chain parameters")
         e.array("float", name, values)

@@ -129,6 +129,16 @@ class RigidBodyChain(nn.Module):
                 x = (a / self._armature_scale.double()).clamp_min(1e-12)
                 self.armature_raw.copy_(x + torch.log(-torch.expm1(-x)))  # softplus^-1
 
+    def link_constants(self) -> torch.Tensor:
+        """Per link, float64 (n, 47): R0, R0 [a]x, R0 [a]x^2 (row-major), p, a, m, m c,
+        I about the origin (row-major), armature: what the C recursion ``pd_rnea`` reads."""
+        with torch.no_grad():
+            mass, first, inertia = (t.double() for t in self.inertias())
+            parts = [self._rot0, self._rot0_k, self._rot0_k2, self._p, self._axis]
+            return torch.cat([*(t.double().reshape(self.dof, -1) for t in parts),
+                              mass[:, None], first, inertia.reshape(self.dof, 9),
+                              self.armature().double()[:, None]], dim=1)
+
     # -- dynamics ------------------------------------------------------------------------
     def _rotations(self, q: torch.Tensor) -> torch.Tensor:
         """R_i = R0_i Rot(a_i, q_i) (B, n, 3, 3): link i's axes in link i - 1's frame."""

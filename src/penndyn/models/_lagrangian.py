@@ -17,6 +17,11 @@ tau' = alpha k tau, H' = alpha K H K, g' = alpha k g, f' = alpha k f. The inputs
 mapped to q' = q / k (and qd, qdd alike), the three passes run in the virtual
 coordinates, and the outputs are divided by alpha k. With k = 1 this is the paper's
 scalar alpha.
+
+With ``mass_model="chain"`` the networks for L and g give way to ``RigidBodyChain``s
+(``models._chain``): H qdd + c + g from the Newton-Euler recursion over learned link
+inertias on a known kinematic chain, in real coordinates, scaled by alpha k to the
+virtual robot the loss sees; the friction model is the same.
 """
 
 from __future__ import annotations
@@ -110,11 +115,11 @@ class LagrangianModel(nn.Module):
 
     def mass_parameters(self) -> list[nn.Parameter]:
         """The parameters of H (and of g where one model gives both)."""
-        return list((self.chain or self.mass_net).parameters())
+        return list((self.mass_net if self.chain is None else self.chain).parameters())
 
     def gravity_parameters(self) -> list[nn.Parameter]:
         """The parameters of TS-PENN's separate g model (empty for lnn and penn)."""
-        separate = self.gravity_chain or self.gravity_net
+        separate = self.gravity_net if self.gravity_chain is None else self.gravity_chain
         return [] if separate is None else list(separate.parameters())
 
     def physical_parameters(self) -> list[nn.Parameter]:
@@ -232,7 +237,8 @@ class LagrangianModel(nn.Module):
         """g' = alpha k g at virtual positions q' = q / k, what TS-PENN's step 1 fits."""
         if self.chain is not None:
             q = q_virtual * self._k if self.scaled else q_virtual
-            return self._to_virtual_torque((self.gravity_chain or self.chain).gravity(q))
+            chain = self.chain if self.gravity_chain is None else self.gravity_chain
+            return self._to_virtual_torque(chain.gravity(q))
         out = None if self.gravity_net is not None else self.mass_net(q_virtual)
         return self._virtual_gravity(q_virtual, out)
 
