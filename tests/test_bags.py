@@ -199,10 +199,9 @@ def test_filter_is_zero_phase_and_removes_noise(arm, log_data):
     assert filtered.metadata["import"]["filter"]["cutoff_hz"]["tau"] == 10.0
 
 
-def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
-    """PENN trained from ROS 2 bags (shuffled joints, no filter) and from the simulator's
-    npz, same budget: the same held-out torque error within 20 %. (PENN, not TS-PENN: on
-    a test's budget of data TS-PENN's step 1 has too few static poses to be stable.)"""
+def _bag_and_npz(arm, tmp_path):
+    """Four simulated trajectories of 6 s at 100 Hz, as the npz and as imported from ROS 2
+    MCAP bags (one per trajectory, shuffled joint order, no filter), and a held-out one."""
     refs = sim.random_trajectories(arm, 4, 6.0, "mixed", seed=7)
     data = sim.simulate(arm, refs, 6.0, rate=100.0, seed=7)
     held = sim.simulate(arm, sim.random_trajectories(arm, 1, 6.0, "mixed", seed=70), 6.0,
@@ -221,6 +220,13 @@ def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
                        tau_m=np.concatenate([p.tau_m for p in parts]),
                        trajectory=np.concatenate([np.full(len(p), i) for i, p in
                                                   enumerate(parts)]))
+    return data, from_bag, held
+
+
+def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
+    """PENN trained from ROS 2 bags (shuffled joints, no filter) and from the simulator's
+    npz, same budget: the same held-out torque error within 20 %."""
+    data, from_bag, held = _bag_and_npz(arm, tmp_path)
     config = train.TrainConfig(epochs=150, patience=150, batch_size=64)
     errors = []
     for d in (data, from_bag):
@@ -229,6 +235,30 @@ def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
         errors.append(torque_error_percent(pred, held.tau_m))
     assert errors[0] < 20  # a model that learned something, so the comparison means one
     assert errors[1] <= 1.2 * errors[0] + 0.2, errors
+
+
+def test_a_tspenn_from_the_bag_is_as_good_as_from_the_npz(tmp_path):
+    """TS-PENN with the arm's URDF (the chain mass model), from the bags and from the
+    npz, same budget: torque, g and f errors on held-out motion alike (measured: torque
+    1.28 % npz / 1.41 % bag, g 0.004 / 0.018 %, f 1.95 / 2.11 %). The network TS-PENN
+    is not stable enough on a test's data for this comparison (in an earlier probe on
+    8 trajectories its held-out error ranged 8.8-17.1 % over three seeds)."""
+    arm = robots.load("robot-friction")
+    data, from_bag, held = _bag_and_npz(arm, tmp_path)
+    config = train.chain_config(ModelConfig("tspenn", 3), arm)
+    budget = train.TrainConfig(epochs=150, static_epochs=150, refine_epochs=50,
+                               batch_size=64, patience=150, min_static=20, threads=1)
+    scores = []
+    for d in (data, from_bag):
+        p = predict(train.train(d, config, budget).model, held.q, held.qd, held.qdd)
+        scores.append((torque_error_percent(p["total"], held.tau_m),
+                       100 * np.abs(p["gravity"] - held.g).mean() / np.abs(held.g).mean(),
+                       100 * np.abs(p["friction"] - held.tau_f).mean()
+                       / np.abs(held.tau_f).mean()))
+    (npz_tau, npz_g, npz_f), (bag_tau, bag_g, bag_f) = scores
+    assert npz_tau < 5 and npz_g < 1 and npz_f < 5, scores  # each learned the arm
+    assert bag_tau <= 1.2 * npz_tau + 0.2 and bag_g <= 0.5 and bag_f <= 1.2 * npz_f + 0.5, \
+        scores
 
 
 BAD = [
