@@ -270,3 +270,10 @@ def test_the_arms_journal_refits_only_the_rows_a_changed_rule_touches():
     assert _row_settings(old, "penn") == _row_settings(new, "penn")
     assert _row_settings(old, "tspenn") != _row_settings(new, "tspenn")
     assert _row_settings({**new, "seed": 1}, "penn") != _row_settings(new, "penn")
+
+
+def test_a_checkpoint_from_before_the_physical_gain_resumes_at_gain_one():
+    recorded = dataclasses.asdict(train.TrainConfig())
+    assert train.TrainConfig.from_dict(recorded).physical_lr_gain == 10.0
+    recorded.pop("physical_lr_gain")
+    assert train.TrainConfig.from_dict(recorded).physical_lr_gain == 1.0

@@ -103,8 +103,10 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """The configuration a checkpoint or model folder recorded; one written before
+        ``physical_lr_gain`` existed trained at gain 1, and resumes so."""
         known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return cls(**{"physical_lr_gain": 1.0, **{k: v for k, v in d.items() if k in known}})
 
 
 @dataclass
