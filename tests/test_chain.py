@@ -99,6 +99,18 @@ def test_tspenn_chain_keeps_its_gravity_apart_and_frozen_in_step_two():
         model.gravity_chain.factor.mul_(2.0)  # g follows the gravity chain, not the mass one
     torch.testing.assert_close(model.gravity(q), model.gravity_chain.gravity(q))
     assert not torch.allclose(model.gravity(q), model.chain.gravity(q))
+    # step 2 alone (no step 1, no refinement): the gravity chain keeps its start, exactly
+    friction = robots.load("robot-friction")
+    data = sim.simulate(friction, sim.random_trajectories(friction, 3, 4.0, "mixed", seed=2),
+                        4.0, rate=50.0, seed=2)
+    start = build(train.chain_config(ModelConfig("tspenn", 3), friction))
+    result = train.train(data, train.chain_config(ModelConfig("tspenn", 3), friction),
+                         train.TrainConfig(epochs=3, static_epochs=0, refine_epochs=0,
+                                           speed_tol=0.05, accel_tol=0.5, min_static=10,
+                                           threads=1))
+    trained = result.model
+    assert torch.equal(trained.gravity_chain.factor, start.gravity_chain.factor)
+    assert not torch.equal(trained.chain.factor, start.chain.factor)
 
 
 @pytest.mark.parametrize(("name", "kind", "alpha"), [("ur5", "penn", "per-joint"),
@@ -175,6 +187,10 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
     err = capsys.readouterr().err
     assert status == 2 and err.startswith("penndyn: error: ") and "--robot" in err
     assert err.count("\n") == 1 and not (tmp_path / "m").exists()
+    status = main(["train", str(data), "--model", "penn", "--robot", "robot-friction",
+                   "--mass-model", "network", "--epochs", "2", "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert status == 2 and "does not use it" in err and not (tmp_path / "m").exists()
     status = main(["train", str(data), "--model", "penn", "--robot", "robot-7dof",
                    "--epochs", "2", "--out", str(tmp_path / "m")])
     err = capsys.readouterr().err
@@ -208,3 +224,20 @@ def test_chain_exports_to_onnx(tmp_path):
     model = build(train.chain_config(ModelConfig("penn", robot.dof), robot))
     report = export_onnx(model, tmp_path / "a.onnx", states=200)
     assert report["max_relative_error"] <= 1e-5 and (tmp_path / "a.onnx").stat().st_size
+
+
+@pytest.mark.parametrize("target", ["arduino-mega", "rpi-zero"])
+def test_chain_c_on_a_board_is_the_hosts(toolchain, target):
+    """The chain's C on a simulated board gives the host's torque: on the AVR every
+    constant (the gravity vector too) is read from flash, where a generic pointer would
+    read RAM (it did: joint 2's gravity came out 0.037 for -2.413 N m)."""
+    from penndyn.embedded import HostTorque, generate  # noqa: PLC0415
+    from penndyn.embedded._measure import bench_inputs, measure  # noqa: PLC0415
+    from penndyn.embedded._targets import get_target  # noqa: PLC0415
+
+    robot = robots.load("robot-friction")
+    sources = generate(build(train.chain_config(ModelConfig("tspenn", 3), robot)))
+    q, qd, qdd = (np.array([v]) for v in bench_inputs(3))
+    want = HostTorque(sources, 3)(q, qd, qdd)[0]
+    got = np.asarray(measure(sources, get_target(target), reps=2).result)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())

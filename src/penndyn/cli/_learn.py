@@ -230,6 +230,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise PenndynError("the chain mass model needs the arm's kinematics: "
                                "--robot NAME|URDF")
         config = train.chain_config(config, robots.load(args.robot))
+    elif args.robot:
+        raise PenndynError("--robot gives the chain mass model its kinematics; the network "
+                           "mass model does not use it (drop --robot or --mass-model network)")
     tc = train.TrainConfig(
         epochs=args.epochs, static_epochs=args.static_epochs,
         refine_epochs=args.refine_epochs, batch_size=args.batch_size,

@@ -339,8 +339,10 @@ def _float_net(e: _Emitter, name: str, layers, softplus: bool, body: list[str], 
     return macs
 
 
-#: Floating-point operations of one link in one ``pd_rnea`` (counted from the C).
-_RNEA_FLOPS_PER_LINK = 190
+#: Floating-point operations of one link in one ``pd_rnea``, counted by hand from the C:
+#: pd_sincos 22, the forward pass 232 (nine cross products, five 3 x 3 products), the
+#: backward pass 55.
+_RNEA_FLOPS_PER_LINK = 309
 
 
 def _generate_chain_float(model) -> Sources:

@@ -8,7 +8,7 @@
 torch.Size([8, 3])
 """
 
-from penndyn.models._chain import RigidBodyChain
+from penndyn.models._chain import RigidBodyChain, chain_length_scale
 from penndyn.models._config import (
     ACTIVATIONS,
     FRICTION_HEADS,
@@ -47,6 +47,7 @@ __all__ = [
     "NumpyTorque",
     "activation_and_slope",
     "build",
+    "chain_length_scale",
     "predict",
     "require_network",
 ]

@@ -17,6 +17,8 @@ is (softplus(raw) + epsilon) m0 l0^2, which keeps H definite.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -47,6 +49,12 @@ def _into_child(r: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def _into_parent(r: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """R x for R (B, 3, 3) and x (C, B, 3)."""
     return (x.unsqueeze(-2) @ r.transpose(-1, -2)).squeeze(-2)
+
+
+def chain_length_scale(rows) -> float:
+    """l0 (m) of a chain's kinematic rows: the mean joint offset, at least 5 cm."""
+    offsets = [math.dist(row[9:12], (0.0, 0.0, 0.0)) for row in rows]
+    return max(sum(offsets) / len(offsets), 0.05)
 
 
 class RigidBodyChain(nn.Module):

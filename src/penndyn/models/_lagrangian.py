@@ -26,13 +26,11 @@ virtual robot the loss sees; the friction model is the same.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from penndyn.models._chain import RigidBodyChain
+from penndyn.models._chain import RigidBodyChain, chain_length_scale
 from penndyn.models._config import ModelConfig, ModelConfigError
 from penndyn.models._friction import FrictionHead
 from penndyn.models._mlp import MLP
@@ -270,12 +268,9 @@ def require_network(model: LagrangianModel, what: str) -> None:
 
 
 def _chain(config: ModelConfig) -> RigidBodyChain:
-    """A chain of the configuration's kinematics; l0 defaults to the mean joint offset."""
-    if config.chain_scale is not None:
-        mass, length = config.chain_scale
-    else:
-        offsets = [math.dist(row[9:12], (0.0, 0.0, 0.0)) for row in config.kinematics]
-        mass, length = 1.0, max(sum(offsets) / len(offsets), 0.05)
+    """A chain of the configuration's kinematics; without a chain_scale, m0 = 1 kg and
+    l0 the mean joint offset."""
+    mass, length = config.chain_scale or (1.0, chain_length_scale(config.kinematics))
     return RigidBodyChain(config.kinematics, config.gravity_vector, mass, length)
 
 

@@ -20,7 +20,14 @@ from penndyn._io import append_json_line, read_json_lines
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import torque_error_percent
-from penndyn.models import LagrangianModel, ModelConfig, ModelConfigError, build, predict
+from penndyn.models import (
+    LagrangianModel,
+    ModelConfig,
+    ModelConfigError,
+    build,
+    chain_length_scale,
+    predict,
+)
 from penndyn.progress import Progress, Task
 from penndyn.robots import Robot, kinematic_chain
 from penndyn.train import _folder as folder
@@ -133,9 +140,9 @@ def chain_config(config: ModelConfig, robot: Robot) -> ModelConfig:
 def choose_chain_scale(data: Dataset, config: ModelConfig) -> tuple[float, float]:
     """(m0 kg, l0 m) for the chain's parameters: l0 the mean joint offset, m0 the mass
     whose weight at the arm's reach makes the largest joint RMS torque of ``data``."""
-    offsets = np.linalg.norm(np.asarray(config.kinematics)[:, 9:12], axis=1)
-    length = max(float(offsets.mean()), 0.05)
-    reach = max(float(offsets.sum()), length)
+    length = chain_length_scale(config.kinematics)
+    reach = max(float(np.linalg.norm(np.asarray(config.kinematics)[:, 9:12], axis=1).sum()),
+                length)
     gravity = max(float(np.linalg.norm(config.gravity_vector)), 1.0)
     rms = float(np.sqrt(np.mean(np.square(np.asarray(data.tau_m, np.float64)), axis=0)).max())
     mass = rms / (gravity * reach) if rms > 0 else 1.0

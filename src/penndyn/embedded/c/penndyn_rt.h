@@ -453,10 +453,10 @@ static inline void pd_rot3(const float *R, const float *x, int transpose, float 
 #define PD_CHAIN_STRIDE 47
 static float pd_crot[PD_DOF * 9], pd_cf[PD_DOF * 3], pd_cn[PD_DOF * 3];
 
-/* tau = H(q) qdd + c(q, qd) + g(q) (N m) with base acceleration a0 (-gravity, or 0);
- * qd or qdd 0: taken as zeros. */
-static void pd_rnea(int n, PD_ROM float *k, const float *a0, const float *q, const float *qd,
-                    const float *qdd, float *tau) {
+/* tau = H(q) qdd + c(q, qd) + g(q) (N m) with base acceleration a0 (-gravity, or 0; in
+ * flash like k); qd or qdd 0: taken as zeros. */
+static void pd_rnea(int n, PD_ROM float *k, PD_ROM float *a0, const float *q,
+                    const float *qd, const float *qdd, float *tau) {
     float w[3] = {0.0f, 0.0f, 0.0f}, wd[3] = {0.0f, 0.0f, 0.0f}, a[3];
     float t[3], u[3], v[3], x[3];
     for (int j = 0; j < 3; ++j) a[j] = a0[j];
