@@ -15,6 +15,7 @@ from penndyn.cli._args import Parser, count, output_file, positive, real
 from penndyn.data import (
     DEFAULT_CUTOFF_FRACTION,
     DEFAULT_GAP_STEPS,
+    DEFAULT_ORDER,
     DERIVATIVES,
     STAMPS,
     Dataset,
@@ -124,8 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=positive(1e6),
                    help="bags: the grid's rate in Hz (default the log's); CSV: the rate when "
                    "there is no time column")
-    p.add_argument("--savgol-window", type=count(3), default=15)
-    p.add_argument("--savgol-order", type=count(0), default=3)
+    p.add_argument("--savgol-window", type=_window, default="auto", metavar="N|auto",
+                   help="Savitzky-Golay window for derived qd and qdd: odd samples, or auto "
+                   "(default: per joint, from the log's noise)")
+    p.add_argument("--savgol-order", type=count(0), default=DEFAULT_ORDER,
+                   help=f"the Savitzky-Golay fit's polynomial order (default {DEFAULT_ORDER})")
     p.set_defaults(handler=cmd_data_import)
     _learn.add_parsers(sub)
     _embedded.add_parsers(sub)
@@ -388,6 +392,20 @@ def _preprocessing(args: argparse.Namespace, dof: int, scale: dict[str, Any]) ->
                          derive=args.derive, derivative=args.derivative,
                          savgol_window=args.savgol_window, savgol_order=args.savgol_order,
                          scale=scale)
+
+
+def _window(text: str) -> int | str:
+    """``--savgol-window``: ``auto`` or an odd count of samples (>= 3)."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"give 'auto' or an odd number of samples, got "
+                                         f"{text!r}") from None
+    if value < 3 or value % 2 == 0:
+        raise argparse.ArgumentTypeError(f"the window must be odd and >= 3, got {value}")
+    return value
 
 
 def _hz(text: str, name: str) -> float:

@@ -11,6 +11,7 @@
 from penndyn.data._bag import STAMPS, JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
+from penndyn.data._derive import DEFAULT_ORDER, savgol_derivative
 from penndyn.data._diagnose import diagnose, plot_diagnosis, qdd_noise
 from penndyn.data._plot import plot_dataset
 from penndyn.data._prep import (
@@ -25,6 +26,7 @@ from penndyn.data._prep import (
 
 __all__ = [
     "DEFAULT_CUTOFF_FRACTION",
+    "DEFAULT_ORDER",
     "DEFAULT_GAP_STEPS",
     "DERIVATIVES",
     "STAMPS",
@@ -44,6 +46,7 @@ __all__ = [
     "parse_scale",
     "preprocess",
     "read_bag",
+    "savgol_derivative",
     "plot_dataset",
     "read_csv",
     "write_csv",

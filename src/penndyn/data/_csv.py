@@ -8,13 +8,14 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from penndyn._io import atomic_write_text
 from penndyn.data._bag import JointLog
 from penndyn.data._dataset import LATENTS, SIGNALS, Dataset
+from penndyn.data._derive import DEFAULT_ORDER, candidate_windows, check_window, savgol_derivative
 from penndyn.data._prep import Preprocessing, join, preprocess
 from penndyn.errors import DataError
 
@@ -108,8 +109,8 @@ def read_csv(
     columns: Mapping[str, str] | None = None,
     index_base: int = 1,
     rate: float | None = None,
-    savgol_window: int = 15,
-    savgol_order: int = 3,
+    savgol_window: int | str = "auto",
+    savgol_order: int = DEFAULT_ORDER,
     uniform_tolerance: float = 0.05,
     metadata: Mapping | None = None,
     preprocessing: Preprocessing | None = None,
@@ -124,7 +125,8 @@ def read_csv(
             number. Units must be SI (rad, rad/s, rad/s^2, N m, s).
         index_base: the number of the first joint in column names (1 or 0).
         rate: sampling rate (Hz) to make t from when the log has no time column.
-        savgol_window, savgol_order: Savitzky-Golay window (samples, odd) and polynomial
+        savgol_window, savgol_order: Savitzky-Golay window (samples, odd, or ``"auto"``:
+            chosen per joint from the log's noise, see ``data._derive``) and polynomial
             order used to derive missing qd and qdd from q (uniform sampling needed).
         uniform_tolerance: largest relative deviation of a time step from the median
             step accepted when deriving qd and qdd.
@@ -159,25 +161,22 @@ def read_csv(
                  for log in _joint_logs(tbl, source, t, ids, q, qd, tau_m)]
         first = parts[0].metadata
         return join(parts, {**first, "source": str(source), "dof": dof, **(metadata or {})})
-    derived = []
+    derived: dict[str, Any] = {}
     if qd is None or qdd is None:
-        d1, d2 = _derivatives(
+        d1, d2, how = _derivatives(
             q, t, ids, savgol_window, savgol_order, uniform_tolerance, source.name
         )
         if qd is None:
-            qd, derived = d1, [*derived, "qd"]
+            qd, derived["qd"] = d1, how[0]
         if qdd is None:
-            qdd, derived = d2, [*derived, "qdd"]
+            qdd, derived["qdd"] = d2, how[1]
     latents = {name: tbl.take(name, False) for name in LATENTS}
     if any(v is None for v in latents.values()):
         latents = {}
     meta = {
         "source": str(source),
         "dof": dof,
-        "derived": {
-            name: {"method": "savgol", "window": savgol_window, "order": savgol_order}
-            for name in derived
-        },
+        "derived": derived,
         **(metadata or {}),
     }
     return Dataset(t=t, q=q, qd=qd, qdd=qdd, tau_m=tau_m, trajectory=traj, **latents,
@@ -272,16 +271,17 @@ def _is_float(text: str) -> bool:
 
 
 def _derivatives(q, t, ids, window, order, tolerance, name):
-    if window % 2 == 0 or window <= order:
-        raise DataError(f"savgol window must be odd and > order, got {window}, {order}")
-    qd = np.empty_like(q)
-    qdd = np.empty_like(q)
+    """qd, qdd and how each was made (the trajectories grouped by sampling rate; the
+    record is a list, one per rate, when there are several)."""
+    check_window(window, order)
+    fewest = window if window != "auto" else candidate_windows(order, 10**9, 1e12)[0]
+    groups: dict[float, list[np.ndarray]] = {}
     for tid in np.unique(ids):
         idx = np.flatnonzero(ids == tid)
-        if idx.size < window:
+        if idx.size < fewest:
             raise DataError(
                 f"{name}: trajectory {tid} has {idx.size} samples, fewer than the Savitzky-"
-                f"Golay window {window}; give qd and qdd columns or a smaller window"
+                f"Golay window {fewest}; give qd and qdd columns or a smaller window"
             )
         dt = np.diff(t[idx])
         step = float(np.median(dt))
@@ -292,6 +292,14 @@ def _derivatives(q, t, ids, window, order, tolerance, name):
                 f"{name}: time steps range from {dt.min():.6g} to {dt.max():.6g} s; deriving "
                 "qd and qdd needs uniform sampling: resample the log or give qd and qdd"
             )
-        for deriv, out in ((1, qd), (2, qdd)):
-            out[idx] = savgol_filter(q[idx], window, order, deriv=deriv, delta=step, axis=0)
-    return qd, qdd
+        groups.setdefault(float(f"{1.0 / step:.6g}"), []).append(idx)
+    qd, qdd = np.empty_like(q), np.empty_like(q)
+    how: list[list[dict[str, Any]]] = [[], []]
+    for rate, members in groups.items():
+        for k, out in enumerate((qd, qdd)):
+            parts, record = savgol_derivative([q[i] for i in members], rate, k + 1, window,
+                                              order)
+            for i, part in zip(members, parts, strict=True):
+                out[i] = part
+            how[k].append({**record, "rate_hz": rate} if len(groups) > 1 else record)
+    return qd, qdd, [h[0] if len(h) == 1 else h for h in how]

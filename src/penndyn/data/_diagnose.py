@@ -103,6 +103,9 @@ def diagnose(data: Dataset, lower: np.ndarray | None = None, upper: np.ndarray |
         warnings.append(f"{counts[1]} static samples (|qd| <= {speed_tol:g}, |qdd| <= "
                         f"{accel_tol:g}); TS-PENN needs about {need}: {hint}")
     noise = qdd_noise(data)
+    propagated = _propagated_qdd_noise(data)
+    if propagated is not None:  # smoothing hides noise from qdd's own differences
+        noise = np.maximum(noise, propagated)
     out["qdd_noise_relative"] = noise.tolist()
     noisy = [j + 1 for j in range(n) if noise[j] > NOISY_QDD]
     if noisy:
@@ -129,6 +132,20 @@ def qdd_noise(data: Dataset) -> np.ndarray:
     mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
     rms = np.sqrt(np.mean(data.qdd**2, axis=0))
     return 1.4826 * mad / math.sqrt(6) / np.where(rms > 0, rms, 1.0)
+
+
+def _propagated_qdd_noise(data: Dataset) -> np.ndarray | None:
+    """Per joint, the noise std of a derived qdd over RMS(qdd), as its Savitzky-Golay
+    record says (the signal's noise through the filter's coefficients), or None."""
+    records = [data.metadata.get("import", {}).get("derived", {}).get("qdd"),
+               data.metadata.get("derived", {}).get("qdd")]
+    for record in records:
+        items = record if isinstance(record, list) else [record]
+        stds = [r.get("noise_std") for r in items if isinstance(r, dict)]
+        if stds and all(s is not None and len(s) == data.dof for s in stds):
+            rms = np.sqrt(np.mean(data.qdd**2, axis=0))
+            return np.max(stds, axis=0) / np.where(rms > 0, rms, 1.0)
+    return None
 
 
 def plot_diagnosis(data: Dataset, report: dict[str, Any],

@@ -14,8 +14,9 @@ and qdd.
 4. **derivatives**: with ``derive="auto"`` and a logged qd, qd is kept and qdd is its
    derivative (one differentiation, not two); otherwise (qd not logged, or
    ``derive="always"``) qd and qdd are the first and second derivatives of q. Either by
-   Savitzky-Golay (``derivative="savgol"``) or by central differences of the filtered
-   signal (``"gradient"``).
+   Savitzky-Golay (``derivative="savgol"``; its window ``"auto"``, the default, is
+   chosen per joint and per derivative from the log's own noise: see ``data._derive``)
+   or by central differences of the filtered signal (``"gradient"``).
 
 Every choice and every count lands in the data set's ``metadata["import"]``.
 """
@@ -29,10 +30,17 @@ from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.signal import butter, savgol_filter, sosfiltfilt
+from scipy.signal import butter, sosfiltfilt
 
 from penndyn.data._bag import JointLog
 from penndyn.data._dataset import Dataset
+from penndyn.data._derive import (
+    DEFAULT_ORDER,
+    candidate_windows,
+    check_window,
+    impulse_response,
+    savgol_derivative,
+)
 from penndyn.errors import DataError
 
 FILTER_ORDER = 4
@@ -57,6 +65,8 @@ class Preprocessing:
         every signal, ``{}`` filters nothing.
     derive: ``auto`` (a logged qd is kept and qdd is its derivative; without one, qd and
         qdd from q) or ``always`` (qd and qdd from q).
+    savgol_window: odd samples, or ``"auto"`` (per joint, from the log's noise);
+    savgol_order: the fit's polynomial order.
     scale: per signal, ``deg``, ``rad``, a number, or one number per joint.
     """
 
@@ -65,8 +75,8 @@ class Preprocessing:
     cutoff: Mapping[str, float | None] | str = "auto"
     derive: str = "auto"
     derivative: str = "savgol"
-    savgol_window: int = 15
-    savgol_order: int = 3
+    savgol_window: int | str = "auto"
+    savgol_order: int = DEFAULT_ORDER
     scale: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -95,9 +105,7 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
     if prep.derivative not in DERIVATIVES:
         raise DataError(f"derivative must be one of {', '.join(DERIVATIVES)}, got "
                         f"{prep.derivative!r}")
-    if prep.savgol_window % 2 == 0 or prep.savgol_window <= prep.savgol_order:
-        raise DataError(f"the Savitzky-Golay window must be odd and > its order, got "
-                        f"{prep.savgol_window}, {prep.savgol_order}")
+    check_window(prep.savgol_window, prep.savgol_order)
     if log.tau is None:
         raise DataError("the log has no torque (tau)")
     signals, factors = _scaled(log, prep.scale)
@@ -116,7 +124,9 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
         raise DataError(f"max_gap ({max_gap:g} s) must exceed the grid step 1/rate "
                         f"({1.0 / rate:g} s)")
     cutoff = _cutoffs(prep.cutoff, rate)
-    need = max(prep.savgol_window, _filter_length() if any(cutoff.values()) else 0, 4)
+    fewest = (prep.savgol_window if prep.savgol_window != "auto"
+              else candidate_windows(prep.savgol_order, 10**9, 1e12)[0])
+    need = max(fewest, _filter_length() if any(cutoff.values()) else 0, 4)
     cuts = np.flatnonzero(steps > max_gap)
     bounds = list(zip(np.r_[0, cuts + 1], np.r_[cuts + 1, t.size], strict=True))
     pieces, dropped = [], 0
@@ -131,25 +141,40 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
         raise DataError(f"no stretch of the log between gaps (> {max_gap:g} s) has the "
                         f"{need} samples at {rate:g} Hz that the filter and the derivatives "
                         f"need; the longest has {longest}")
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "q", "qd", "qdd", "tau", "id")}
+    grids, raw = [], []
     for start, stop, grid in pieces:
-        piece = _piece(log, signals, t[start:stop], slice(start, stop), grid, need, cutoff,
-                       rate, prep)
+        piece = _resampled(log, signals, t[start:stop], slice(start, stop), grid, need)
         if piece is None:  # the torque topic does not cover enough of it
             dropped += 1
             continue
-        for key, value in zip(("t", "q", "qd", "qdd", "tau"), piece, strict=True):
-            out[key].append(value)
-        out["id"].append(np.full(piece[0].size, len(out["id"]), np.int64))
-    if not out["t"]:
+        grids.append(piece[0])
+        raw.append(piece[1])
+    if not grids:
         raise DataError("the torque topic does not overlap any stretch of the joint states "
                         "long enough to use")
+    filtered = [{name: _lowpass(v, cutoff[name], rate) if cutoff.get(name) else v
+                 for name, v in values.items()} for values in raw]
+    from_q = "qd" not in raw[0] or prep.derive == "always"
+    source = "q" if from_q else "qd"
+    response = (impulse_response(lambda x: _lowpass(x, cutoff[source], rate),
+                                 int(20 * rate / cutoff[source]))
+                if cutoff.get(source) else None)
+    derivs = (1, 2) if from_q else (1,)
+    made, how = {}, {}
+    for deriv, name in zip(derivs, ("qd", "qdd") if from_q else ("qdd",), strict=False):
+        made[name], how[name] = _derivative([v[source] for v in filtered],
+                                            [v[source] for v in raw], rate, deriv, prep,
+                                            response)
+    qd = made.get("qd", [v.get("qd") for v in filtered])
     record = _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors,
-                     {"trajectories": len(out["t"]), "dropped_short_stretches": dropped})
+                     {"trajectories": len(grids), "dropped_short_stretches": dropped},
+                     source, how)
     meta = {**(metadata or {}), "rate_hz": rate, "joints": list(log.joints), "import": record}
-    return Dataset(t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
-                   qd=np.concatenate(out["qd"]), qdd=np.concatenate(out["qdd"]),
-                   tau_m=np.concatenate(out["tau"]), trajectory=np.concatenate(out["id"]),
+    return Dataset(t=np.concatenate(grids), q=np.concatenate([v["q"] for v in filtered]),
+                   qd=np.concatenate(qd), qdd=np.concatenate(made["qdd"]),
+                   tau_m=np.concatenate([v["tau"] for v in filtered]),
+                   trajectory=np.concatenate([np.full(g.size, k, np.int64)
+                                              for k, g in enumerate(grids)]),
                    metadata=meta)
 
 
@@ -168,9 +193,9 @@ def _scaled(log: JointLog, scale: Mapping[str, Any]):
     return signals, factors
 
 
-def _piece(log, signals, local_t, rows, grid, need, cutoff, rate, prep):
-    """(t, q, qd, qdd, tau) of one stretch between gaps on its grid: resampled,
-    filtered, differentiated; None if the torque topic covers too little of it."""
+def _resampled(log, signals, local_t, rows, grid, need):
+    """(t, {q, qd if logged, tau}) of one stretch between gaps on its grid; None if the
+    torque topic covers too little of it."""
     values = {name: _resample(local_t, signals[name][rows], grid)
               for name in ("q", "qd") if signals[name] is not None}
     if log.tau_t is None:
@@ -182,20 +207,12 @@ def _piece(log, signals, local_t, rows, grid, need, cutoff, rate, prep):
         grid = grid[inside]
         values = {k: v[inside] for k, v in values.items()}
         values["tau"] = _resample(log.tau_t, signals["tau"], grid)
-    for name, hz in cutoff.items():
-        if hz is not None and name in values:
-            values[name] = _lowpass(values[name], hz, rate)
-    if "qd" in values and prep.derive == "auto":
-        qd, qdd = values["qd"], _derivatives(values["qd"], rate, prep)[0]
-    else:
-        qd, qdd = _derivatives(values["q"], rate, prep)
-    return grid, values["q"], qd, qdd, values["tau"]
+    return grid, values
 
 
-def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts) -> dict:
+def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts, source,
+            how) -> dict:
     """What ``metadata["import"]`` says about how the data set was made."""
-    from_q = log.qd is None or prep.derive == "always"
-    derived = {"qdd": "q" if from_q else "qd", **({"qd": "q"} if from_q else {})}
     gaps = steps[cuts].tolist()
     inner = steps[steps <= max_gap]
     return {
@@ -209,11 +226,7 @@ def _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors, counts) -> d
         "scale": factors,
         "filter": {"kind": "butterworth", "order": FILTER_ORDER, "zero_phase": True,
                    "cutoff_hz": cutoff},
-        "derived": {name: {"from": source,
-                           **({"method": "savgol", "window": prep.savgol_window,
-                               "order": prep.savgol_order} if prep.derivative == "savgol"
-                              else {"method": f"gradient of the filtered {source}"})}
-                    for name, source in derived.items()},
+        "derived": {name: {"from": source, **record} for name, record in how.items()},
         "preprocessing": {k: (dict(v) if isinstance(v, Mapping) else v)
                           for k, v in asdict(prep).items()},
     }
@@ -266,14 +279,18 @@ def _lowpass(values: np.ndarray, hz: float, rate: float) -> np.ndarray:
     return sosfiltfilt(sos, values, axis=0)
 
 
-def _derivatives(q: np.ndarray, rate: float, prep: Preprocessing):
-    """The first and second derivatives of ``q`` (samples along axis 0)."""
-    step = 1.0 / rate
+def _derivative(pieces, raw, rate: float, deriv: int, prep: Preprocessing, response):
+    """The ``deriv``-th derivative of each stretch (samples along axis 0) and how it
+    was made."""
     if prep.derivative == "savgol":
-        return tuple(savgol_filter(q, prep.savgol_window, prep.savgol_order, deriv=d,
-                                   delta=step, axis=0) for d in (1, 2))
-    qd = np.gradient(q, step, axis=0)
-    return qd, np.gradient(qd, step, axis=0)
+        return savgol_derivative(pieces, rate, deriv, prep.savgol_window, prep.savgol_order,
+                                 raw, response)
+    out = []
+    for p in pieces:
+        for _ in range(deriv):
+            p = np.gradient(p, 1.0 / rate, axis=0)
+        out.append(p)
+    return out, {"method": f"gradient of the filtered signal, {deriv} time(s)"}
 
 
 

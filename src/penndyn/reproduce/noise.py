@@ -23,7 +23,15 @@ import numpy as np
 
 from penndyn._io import append_json_line, read_json_lines
 from penndyn._plotting import pyplot, save_png
-from penndyn.data import Dataset, JointLog, Preprocessing, diagnose, join, preprocess
+from penndyn.data import (
+    DEFAULT_ORDER,
+    Dataset,
+    JointLog,
+    Preprocessing,
+    diagnose,
+    join,
+    preprocess,
+)
 from penndyn.errors import PenndynError
 from penndyn.eval import evaluate
 from penndyn.progress import Progress, track
@@ -81,7 +89,8 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
     base = TrainConfig(epochs=budget.epochs, static_epochs=budget.static_epochs, seed=seed,
                        min_static=10 if quick else 100, threads=threads)
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-                "levels": [list(level) for level in levels]}  # as JSON gives it back
+                "levels": [list(level) for level in levels],  # as JSON gives it back
+                "savgol": [Preprocessing().savgol_window, Preprocessing().savgol_order]}
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "noise.jsonl"
     done = {(r["row"]["q_std"], r["row"]["preprocessing"]): r["row"]
@@ -100,7 +109,8 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
         row = done.get((q_std, prep_name))
         if row is None:
             logs = noisy_log(clean, q_std, tau_std, seed + 17)
-            data = join([preprocess(log, PREPROCESSING[prep_name]) for log in logs])
+            parts = [preprocess(log, PREPROCESSING[prep_name]) for log in logs]
+            data = join(parts)
             report = diagnose(data, min_static=base.min_static)
             config, loosened = base, None
             if report["static"]["samples"] < report["static"]["needed"]:
@@ -111,7 +121,8 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
                    "static_thresholds": {"speed_tol": config.speed_tol,
                                          "accel_tol": config.accel_tol},
                    "loosened": loosened is not None,
-                   "qdd_noise_relative": report["qdd_noise_relative"], "models": {}}
+                   "qdd_noise_relative": report["qdd_noise_relative"],
+                   "savgol_windows": _windows(parts), "models": {}}
             for name in MODELS:
                 refine = min(REFINE_EPOCHS, budget.epochs) if name == "TS-PENN" else 0
                 try:
@@ -143,6 +154,16 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
     return payload
 
 
+def _windows(parts: list[Dataset]) -> dict[str, list[int]]:
+    """The median Savitzky-Golay window (samples) per joint that the import chose for
+    qd and for qdd, over the trajectories (one log each)."""
+    out = {}
+    for name in ("qd", "qdd"):
+        chosen = [p.metadata["import"]["derived"][name]["window"] for p in parts]
+        out[name] = np.median(np.asarray(chosen, float), axis=0).astype(int).tolist()
+    return out
+
+
 def _criteria(models: dict[str, Any]) -> dict[str, bool | None]:
     penn, ts = models.get("PENN", {}).get("mae"), models.get("TS-PENN", {}).get("mae")
     if penn is None or ts is None:
@@ -168,6 +189,11 @@ def _holds_up_to(rows, prep: str) -> dict[str, float | None]:
     return out
 
 
+def _window_cell(row) -> str:
+    w = row.get("savgol_windows")
+    return "-" if w is None else f"{w['qd'][0]} / {w['qdd'][0]}"
+
+
 def _f(v, fmt=".4f") -> str:
     return "-" if v is None else format(v, fmt)
 
@@ -183,20 +209,21 @@ def _markdown(rows, holds, quick: bool, missing: list[str]) -> str:
     lines = ["# Noise study: TS-PENN and PENN against measurement noise on q and tau"
              + (" (quick mode: tiny budget, no conclusions)" if quick else ""), "",
              f"{ROBOT}; q and tau_m measured with Gaussian noise, qd and qdd derived from q "
-             "(Savitzky-Golay, window 15, order 3); `none`: no filter, `default`: Butterworth "
-             "order 4 at 0.1 x rate, zero phase. MAE (N m) on clean unseen motion against "
-             "the ground truth. Fig. 5's criteria: g and f MAE >= 95 % below PENN's, tau_m "
-             "MAE <= 2 x PENN's.", "",
-             "| q std (rad) | tau std (N m) | filter | static tol | PENN tau / g / f | "
-             "TS-PENN tau / g / f | TS-PENN error % | g, f reduction % | criteria |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"(Savitzky-Golay of order {DEFAULT_ORDER}, the window chosen per joint from the "
+             "log's noise: `window` is the median over the trajectories, for qd / qdd, of "
+             "joint 1); `none`: no filter, `default`: Butterworth order 4 at 0.1 x rate, "
+             "zero phase. MAE (N m) on clean unseen motion against the ground truth. Fig. "
+             "5's criteria: g and f MAE >= 95 % below PENN's, tau_m MAE <= 2 x PENN's.", "",
+             "| q std (rad) | tau std (N m) | filter | window | static tol | PENN tau / g / f"
+             " | TS-PENN tau / g / f | TS-PENN error % | g, f reduction % | criteria |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p, t = r["models"].get("PENN", {}), r["models"].get("TS-PENN", {})
         c = r["criteria"]
         verdict = ", ".join(f"{k} {'ok' if c.get(k) else 'MISSES'}" for k in ("g", "f", "tau_m"))
         tol = r["static_thresholds"]
         lines.append(
-            f"| {r['q_std']:g} | {r['tau_std']:g} | {r['preprocessing']} | "
+            f"| {r['q_std']:g} | {r['tau_std']:g} | {r['preprocessing']} | {_window_cell(r)} | "
             f"{tol['speed_tol']:g}, {tol['accel_tol']:g}{' (loosened)' if r['loosened'] else ''}"
             f" | {_trio(p)} | {_trio(t)} | {_f(t.get('torque_error_percent'), '.2f')} | "
             f"{_f(c.get('g_reduction_percent'), '.1f')}, {_f(c.get('f_reduction_percent'), '.1f')}"

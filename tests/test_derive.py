@@ -1,0 +1,155 @@
+"""Derived qd and qdd: the Savitzky-Golay window chosen from the log's noise
+(``data._derive``), checked against the simulator's accelerations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from penndyn import robots, sim
+from penndyn.cli import main
+from penndyn.data import (
+    JointLog,
+    Preprocessing,
+    diagnose,
+    preprocess,
+    savgol_derivative,
+)
+from penndyn.data._derive import candidate_windows, impulse_response, noise_std
+from penndyn.errors import DataError
+
+RATE = 100.0
+INNER = slice(40, -40)  # away from the ends, where any window is fitted off-centre
+
+
+@pytest.fixture(scope="module")
+def clean():
+    """Four trajectories of 8 s at 100 Hz of robot-a: via points with holds (jerky)."""
+    arm = robots.load("robot-a")
+    refs = sim.random_trajectories(arm, 4, 8.0, "mixed", seed=11)
+    return sim.simulate(arm, refs, 8.0, rate=RATE, seed=11)
+
+
+def _pieces(data, q_std, seed=0):
+    rng = np.random.default_rng(seed)
+    return [data.q[data.trajectory == i] + q_std * rng.standard_normal(
+        data.q[data.trajectory == i].shape) for i in data.trajectory_ids]
+
+
+def _rms(parts, data, name="qdd"):
+    truth = getattr(data, name)
+    err = [p[INNER] - truth[data.trajectory == i][INNER]
+           for p, i in zip(parts, data.trajectory_ids, strict=True)]
+    return np.sqrt(np.mean(np.concatenate(err) ** 2, axis=0))
+
+
+@pytest.mark.parametrize("q_std", [1e-4, 1e-3, 3e-3])
+@pytest.mark.parametrize("deriv", [1, 2])
+def test_the_chosen_window_is_near_the_best_fixed_one(clean, q_std, deriv):
+    """Per joint, the error of the chosen window is within 35 % of the best fixed window
+    of the same order (an oracle that knows the truth), at every noise level; and it
+    beats the old fixed default (15 samples, order 3) on qdd."""
+    pieces = _pieces(clean, q_std)
+    name = "qd" if deriv == 1 else "qdd"
+    auto, record = savgol_derivative(pieces, RATE, deriv)
+    assert record["window_choice"] == "auto" and len(record["window"]) == 3
+    chosen = _rms(auto, clean, name)
+    fixed = np.stack([_rms(savgol_derivative(pieces, RATE, deriv, w)[0], clean, name)
+                      for w in candidate_windows(5, 800, RATE)])
+    assert np.all(chosen <= 1.35 * fixed.min(axis=0)), (record["window"], chosen,
+                                                        fixed.min(axis=0))
+    if deriv == 2:
+        old = _rms(savgol_derivative(pieces, RATE, 2, 15, 3)[0], clean)
+        assert np.all(chosen < old), (chosen, old)
+
+
+def test_a_clean_log_gets_a_narrow_window(clean):
+    """Without measurement noise the only error left is the simulator's own (its
+    integration error, not white): a narrow window is taken and qd and qdd are
+    within 0.2 % and 7 % of their RMS (on qdd, 1.9-3.0 % measured; 15 samples of order 3
+    leave 1.5-1.9 % here: this error is not white, and the choice cannot tell it apart
+    from bias)."""
+    pieces = _pieces(clean, 0.0)
+    for deriv, name, bound in ((1, "qd", 0.002), (2, "qdd", 0.07)):
+        out, record = savgol_derivative(pieces, RATE, deriv)
+        assert max(record["window"]) <= 11, record
+        rms = np.sqrt(np.mean(getattr(clean, name) ** 2, axis=0))
+        assert np.all(_rms(out, clean, name) < bound * rms)
+
+
+def test_the_window_grows_with_the_noise(clean):
+    windows = [savgol_derivative(_pieces(clean, s), RATE, 2)[1]["window"]
+               for s in (0.0, 1e-4, 1e-3)]
+    assert all(a < b for a, b in zip(np.min(windows, 1)[:-1], np.min(windows, 1)[1:],
+                                     strict=True)), windows
+
+
+def test_noise_estimates_match_the_noise(clean):
+    """The signal's noise std is estimated to 10 %, and the recorded noise std of qdd
+    (sigma through the chosen coefficients) is what the noise alone puts on qdd."""
+    q_std = 1e-3
+    noisy, smooth = _pieces(clean, q_std), _pieces(clean, 0.0)
+    np.testing.assert_allclose(noise_std(noisy), q_std, rtol=0.1)
+    assert np.all(noise_std(smooth) < 0.01 * q_std)  # a smooth motion is not noise
+    out, record = savgol_derivative(noisy, RATE, 2)
+    same = savgol_derivative(smooth, RATE, 2, record["window"][0])[0]
+    if len(set(record["window"])) == 1:  # the noise part alone, same coefficients
+        part = np.concatenate([a[INNER] - b[INNER] for a, b in zip(out, same, strict=True)])
+        np.testing.assert_allclose(np.sqrt(np.mean(part**2, 0)), record["noise_std"],
+                                   rtol=0.15)
+
+
+def test_a_filtered_signal_gets_the_window_its_filtered_noise_needs(clean):
+    """After a 10 Hz Butterworth, the noise is no longer white: the choice goes through
+    the filter's impulse response and stays within 35 % of the best fixed window."""
+    from penndyn.data._prep import _lowpass
+
+    raw = _pieces(clean, 1e-3)
+    pieces = [_lowpass(p, 10.0, RATE) for p in raw]
+    response = impulse_response(lambda x: _lowpass(x, 10.0, RATE), 200)
+    assert abs(response.sum() - 1.0) < 1e-6  # a low-pass keeps the mean
+    auto, record = savgol_derivative(pieces, RATE, 2, raw=raw, response=response)
+    chosen = _rms(auto, clean)
+    fixed = np.stack([_rms(savgol_derivative(pieces, RATE, 2, w)[0], clean)
+                      for w in candidate_windows(5, 800, RATE)])
+    assert np.all(chosen <= 1.35 * fixed.min(axis=0)), (record["window"], chosen, fixed)
+    # ignoring the filter (white noise assumed) would misjudge the noise
+    white = savgol_derivative(pieces, RATE, 2, raw=raw)[1]
+    assert white["noise_std"] != record["noise_std"]
+
+
+def test_preprocess_records_the_windows_and_info_uses_their_noise(clean):
+    """An imported log says which window each derivative took per joint, and ``data info``
+    takes the noise those windows leave on qdd (which the smoothed qdd's own differences
+    hide) into its estimate."""
+    one = clean.select(clean.trajectory == 0)
+    rng = np.random.default_rng(3)
+    log = JointLog(("a", "b", "c"), one.t, one.q + 1e-3 * rng.standard_normal(one.q.shape),
+                   None, one.tau_m)
+    data = preprocess(log, Preprocessing(cutoff={}))
+    derived = data.metadata["import"]["derived"]
+    assert derived["qd"]["from"] == "q" and derived["qdd"]["from"] == "q"
+    assert all(isinstance(w, int) and w % 2 for w in derived["qdd"]["window"])
+    propagated = np.asarray(derived["qdd"]["noise_std"]) / np.sqrt(np.mean(data.qdd**2, 0))
+    from penndyn.data import qdd_noise
+
+    seen = qdd_noise(data)  # what the old estimate saw: less than the noise there is
+    assert np.all(seen < propagated), (seen, propagated)
+    np.testing.assert_allclose(diagnose(data)["qdd_noise_relative"], propagated)
+
+
+def test_bad_windows_are_one_line(clean, tmp_path, capsys):
+    pieces = _pieces(clean, 0.0)
+    for window, order in ((4, 3), (5, 5), ("wide", 3)):
+        with pytest.raises(DataError, match="window must be 'auto' or odd"):
+            savgol_derivative(pieces, RATE, 2, window, order)
+    with pytest.raises(DataError, match="order must be an integer"):
+        savgol_derivative(pieces, RATE, 2, "auto", -1)
+    path = clean.save(tmp_path / "d.npz")
+    for value in ("4", "auto5"):
+        out = tmp_path / "o.npz"
+        status = main(["data", "import", str(path), "--savgol-window", value, "--out",
+                       str(out)])
+        err = capsys.readouterr().err
+        assert status == 2 and not out.exists()
+        assert "--savgol-window" in err and len(err.strip().splitlines()) == 1, err
