@@ -201,6 +201,9 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
                    "--out", str(tmp_path / "m")])
     out = capsys.readouterr().out
     assert status == 0 and "mass model chain" in out
+    links = next(line for line in out.splitlines() if "identified links" in line)
+    masses = [float(v) for v in links.split("mass (kg) ")[1].split(";")[0].split()]
+    assert len(masses) == 3 and all(v > 0 for v in masses)
     saved = json.loads((tmp_path / "m" / "config.json").read_text())["model"]
     assert saved["mass_model"] == "chain" and len(saved["kinematics"]) == 3
     status = main(["control", str(tmp_path / "m"), "--robot", "robot-friction",

@@ -153,3 +153,28 @@ def test_bad_windows_are_one_line(clean, tmp_path, capsys):
         err = capsys.readouterr().err
         assert status == 2 and not out.exists()
         assert "--savgol-window" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_csv_without_qd_gets_chosen_windows_and_says_so(clean, tmp_path, capsys):
+    """``penndyn data import log.csv`` with q and tau only, q with 1e-4 rad of noise:
+    qd and qdd come from the chosen windows (printed), closer to the simulator's than
+    the old fixed window's."""
+    from penndyn.data import Dataset
+
+    rng = np.random.default_rng(5)
+    noisy = clean.q + 1e-4 * rng.standard_normal(clean.q.shape)
+    lines = ["t,trajectory," + ",".join(f"q{j}" for j in (1, 2, 3)) + ","
+             + ",".join(f"tau{j}" for j in (1, 2, 3))]
+    lines += [",".join(map(repr, [float(clean.t[i]), int(clean.trajectory[i]), *noisy[i].tolist(),
+                                  *clean.tau_m[i].tolist()])) for i in range(len(clean))]
+    path = tmp_path / "log.csv"
+    path.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "d.npz"
+    assert main(["data", "import", str(path), "--robot-dof", "3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "qdd: Savitzky-Golay of q, order 5, window" in printed and "(auto)" in printed
+    data = Dataset.load(out)
+    parts = [data.qdd[data.trajectory == i] for i in data.trajectory_ids]
+    old = savgol_derivative([noisy[clean.trajectory == i] for i in clean.trajectory_ids],
+                            RATE, 2, 15, 3)[0]
+    assert np.all(_rms(parts, clean) < _rms(old, clean))  # 12-25 % lower measured

@@ -340,6 +340,23 @@ def test_measured_cost_is_repeatable_and_grows_with_the_model(toolchain, target)
 
 
 @pytest.mark.toolchain
+def test_avr_build_refuses_a_flash_pointer_read_as_ram(toolchain, tmp_path):
+    """On the AVR a constant in flash read through a generic pointer reads RAM (the
+    chain's gravity-vector bug): the target's flags make that conversion a build error."""
+    source = tmp_path / "p.c"
+    source.write_text("static const __flash float a[2] = {1.0f, 2.0f};\n"
+                      "static float first(const float *p) { return p[0]; }\n"
+                      "float use(void) { return first((const float *)a); }\n")
+    flags = [*get_target("arduino-mega").cflags, "-std=gnu99", "-c", "-o", "/dev/null"]
+    run = subprocess.run(["avr-gcc", *flags, str(source)], capture_output=True, text=True)
+    assert run.returncode != 0 and "addr-space-convert" in run.stderr, run.stderr
+    source.write_text(source.read_text().replace("const float *p", "const __flash float *p")
+                      .replace("(const float *)a", "a"))
+    run = subprocess.run(["avr-gcc", *flags, str(source)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+
+
+@pytest.mark.toolchain
 def test_cortex_m4_build_uses_smlad(toolchain):
     model, calib = random_model(SMALL)
     m = measure(generate(model, True, calib), get_target("stm32f4"), reps=2)

@@ -311,7 +311,25 @@ def cmd_data_import(args: argparse.Namespace) -> int:
     if counts:
         print("  messages: " + ", ".join(f"{k.replace('_', ' ')} {v}"
                                           for k, v in counts.items()))
+    derived = data.metadata.get("import", {}).get("derived") or data.metadata.get("derived")
+    for name, record in (derived or {}).items():
+        print(f"  {name}: {_derived_line(record)}")
     return 0
+
+
+def _derived_line(record: Any) -> str:
+    """How one derived signal was made, in a line (a list: one record per rate)."""
+    if isinstance(record, list):
+        return "; ".join(f"{r.get('rate_hz', '?'):g} Hz: {_derived_line(r)}" for r in record)
+    if record.get("method") != "savgol":
+        return f"{record.get('method')}" + (f" of {record['from']}" if "from" in record
+                                            else "")
+    windows = record["window"] if isinstance(record["window"], list) else [record["window"]]
+    noise = record.get("noise_std")
+    return (f"Savitzky-Golay of {record.get('from', 'q')}, order {record['order']}, window "
+            f"{' '.join(map(str, windows))} samples ({record.get('window_choice', 'fixed')})"
+            + ("" if noise is None else
+               "; noise left about " + " ".join(f"{v:.2g}" for v in noise)))
 
 
 def _import_csv(args: argparse.Namespace) -> Dataset:

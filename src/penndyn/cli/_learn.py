@@ -250,6 +250,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     if m.get("friction_law"):
         law = robots.JointFriction.make(data.dof, **m["friction_law"])
         print(f"  identified friction: {law.describe()}")
+    if result.model.chain is not None:
+        mass, _, _ = result.model.chain.inertias()
+        armature = result.model.chain.armature()
+        print("  identified links (only the combinations that move the torque are "
+              "determined): mass (kg) " + " ".join(f"{v:.4g}" for v in mass.tolist())
+              + "; armature (kg m^2) " + " ".join(f"{v:.3g}" for v in armature.tolist()))
     write_json(args.json, m)
     return 0
 

@@ -96,10 +96,11 @@ def savgol_derivative(pieces: Sequence[np.ndarray], rate: float, deriv: int,
     check_window(window, order)
     dof = pieces[0].shape[1]
     step = 1.0 / rate
-    sigma = noise_std(raw if raw is not None else pieces)
+    raw = raw if raw is not None else pieces
+    sigma = np.maximum(noise_std(raw), _pair_noise(raw, rate, deriv, order))
     longest = max(p.shape[0] for p in pieces)
     if window == "auto":
-        windows, sigma = _lepski(pieces, rate, deriv, order, sigma, response)
+        windows = _lepski(pieces, rate, deriv, order, sigma, response)
     else:
         windows = [int(window)] * dof
     out = []
@@ -147,6 +148,29 @@ def _gain(w: int, order: int, deriv: int, step: float, response: np.ndarray | No
     return float(np.linalg.norm(c))
 
 
+def _pair_noise(raw, rate, deriv, order) -> np.ndarray:
+    """Per column, the white-noise std that would explain the RMS difference of the two
+    narrowest windows' estimates on the unfiltered stretches (zeros if too short)."""
+    dof = raw[0].shape[1]
+    windows = candidate_windows(order, max(p.shape[0] for p in raw), rate)[:2]
+    if len(windows) < 2:
+        return np.zeros(dof)
+    step = 1.0 / rate
+    a, b = windows
+    sq, count = np.zeros(dof), 0
+    for p in raw:
+        if p.shape[0] < b:
+            continue
+        diff = (savgol_filter(p, b, order, deriv=deriv, delta=step, axis=0)
+                - savgol_filter(p, a, order, deriv=deriv, delta=step, axis=0))[b // 2:-(b // 2)]
+        sq += np.sum(diff**2, axis=0)
+        count += diff.shape[0]
+    if count == 0:
+        return np.zeros(dof)
+    gain = np.sum((_kernel(b, order, deriv, step, b) - _kernel(a, order, deriv, step, b)) ** 2)
+    return np.sqrt(sq / count / gain)
+
+
 def _lepski(pieces, rate, deriv, order, sigma, response) -> list[int]:
     """Per column, the widest window that passes against every narrower one."""
     dof = pieces[0].shape[1]
@@ -178,8 +202,6 @@ def _lepski(pieces, rate, deriv, order, sigma, response) -> list[int]:
             if count == 0:
                 continue
             diff = cw - cv if response is None else np.convolve(cw - cv, response)
-            if len(done) == 1:  # the two narrowest: their difference is noise
-                sigma = np.maximum(sigma, np.sqrt(sq / count / float(np.sum(diff**2))))
             noise = sigma**2 * float(np.sum(diff**2))
             ok &= sq / count <= KAPPA2 * noise
         for j in np.flatnonzero(ok):
@@ -188,7 +210,7 @@ def _lepski(pieces, rate, deriv, order, sigma, response) -> list[int]:
         if not alive.any():
             break
         done.append((est, cw))
-    return chosen, sigma
+    return chosen
 
 
 def impulse_response(filt, length: int) -> np.ndarray:

@@ -159,9 +159,8 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
     response = (impulse_response(lambda x: _lowpass(x, cutoff[source], rate),
                                  int(20 * rate / cutoff[source]))
                 if cutoff.get(source) else None)
-    derivs = (1, 2) if from_q else (1,)
     made, how = {}, {}
-    for deriv, name in zip(derivs, ("qd", "qdd") if from_q else ("qdd",), strict=False):
+    for deriv, name in enumerate(("qd", "qdd") if from_q else ("qdd",), start=1):
         made[name], how[name] = _derivative([v[source] for v in filtered],
                                             [v[source] for v in raw], rate, deriv, prep,
                                             response)

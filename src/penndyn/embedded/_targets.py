@@ -55,7 +55,7 @@ _ARM1176 = {"alu": 1, "load": 1, "store": 1, "multiple_base": 1, "multiple_reg":
 TARGETS: dict[str, Target] = {
     "arduino-mega": Target(
         "arduino-mega", "Arduino Mega 2560", "ATmega2560 (AVR8)", 16e6, 256 * 1024, 8 * 1024,
-        "avr", ("-mmcu=atmega2560",), "simavr", "atmega2560",
+        "avr", ("-mmcu=atmega2560", "-Werror=addr-space-convert"), "simavr", "atmega2560",
         assumptions="exact cycles from simavr"),
     "mkr1000": Target(
         "mkr1000", "Arduino MKR1000", "SAMD21 (Cortex-M0+)", 48e6, 256 * 1024, 32 * 1024,
