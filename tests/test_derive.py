@@ -116,6 +116,12 @@ def test_a_filtered_signal_gets_the_window_its_filtered_noise_needs(clean):
     # ignoring the filter (white noise assumed) would misjudge the noise
     white = savgol_derivative(pieces, RATE, 2, raw=raw)[1]
     assert white["noise_std"] != record["noise_std"]
+    # a clean log stays narrow after the filter: what the filter left of the motion is
+    # not noise (the noise is judged on the signal before the filter)
+    smooth = _pieces(clean, 0.0)
+    filtered = [_lowpass(p, 10.0, RATE) for p in smooth]
+    narrow = savgol_derivative(filtered, RATE, 2, raw=smooth, response=response)[1]
+    assert max(narrow["window"]) <= 11, narrow["window"]
 
 
 def test_preprocess_records_the_windows_and_info_uses_their_noise(clean):

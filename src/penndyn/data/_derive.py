@@ -11,7 +11,7 @@ estimate differs from that of every narrower window by no more than the noise ex
   (1.4826 x median absolute deviation / sqrt(70), which a smooth motion leaves alone),
   or from the RMS difference of the two narrowest windows' estimates where that is
   larger (noise in bursts, or not white: a median misses it, and the narrowest windows
-  differ by little else);
+  differ by little else); both on the signal before any low-pass filter;
 - two Savitzky-Golay estimates differ by a linear filter of the signal, so the noise
   part of their difference has the RMS sigma x ||c_w - c_v|| / h^d (the coefficients,
   through the low-pass filter's impulse response where the signal was filtered);
