@@ -15,7 +15,7 @@ import numpy as np
 from penndyn._io import atomic_write_text
 from penndyn.data._bag import JointLog
 from penndyn.data._dataset import LATENTS, SIGNALS, Dataset
-from penndyn.data._derive import DEFAULT_ORDER, candidate_windows, check_window, savgol_derivative
+from penndyn.data._derive import DEFAULT_ORDER, check_window, savgol_derivative, smallest_window
 from penndyn.data._prep import Preprocessing, join, preprocess
 from penndyn.errors import DataError
 
@@ -274,7 +274,7 @@ def _derivatives(q, t, ids, window, order, tolerance, name):
     """qd, qdd and how each was made (the trajectories grouped by sampling rate; the
     record is a list, one per rate, when there are several)."""
     check_window(window, order)
-    fewest = window if window != "auto" else candidate_windows(order, 10**9, 1e12)[0]
+    fewest = window if window != "auto" else smallest_window(order)
     groups: dict[float, list[np.ndarray]] = {}
     for tid in np.unique(ids):
         idx = np.flatnonzero(ids == tid)

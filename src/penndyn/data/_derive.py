@@ -1,9 +1,10 @@
 """Derivatives of sampled joint signals by Savitzky-Golay filtering, with the window
 chosen from the data.
 
-No fixed window suits every log: 15 samples of a clean 100 Hz log of a jerky motion
-bias qdd by 8 % of its RMS, and 15 samples of a noisy 1 kHz log leave it buried in
-noise. ``window="auto"`` picks, per joint and per derivative, the widest window whose
+No fixed window suits every log: on the noise study's clean 100 Hz log of a jerky
+motion, 15 samples of order 3 bias qdd by 8 % of its RMS, and with 1e-3 rad of noise on
+q, 7 samples of order 5 leave 10 rad/s^2 of noise on it (about 4 times its RMS).
+``window="auto"`` picks, per joint and per derivative, the widest window whose
 estimate differs from that of every narrower window by no more than the noise explains
 (Lepski's method, applied to the RMS of the differences over the whole log):
 
@@ -54,11 +55,16 @@ def noise_std(pieces: Sequence[np.ndarray]) -> np.ndarray:
     return 1.4826 * mad / math.sqrt(math.comb(8, 4))
 
 
+def smallest_window(order: int) -> int:
+    """The narrowest odd window a fit of ``order`` takes."""
+    return order + 1 if (order + 1) % 2 else order + 2
+
+
 def candidate_windows(order: int, longest: int, rate: float) -> list[int]:
     """Odd windows above ``order``, growing by about 15 %, up to ``MAX_WINDOW_SECONDS``
     of samples and the longest stretch."""
     top = min(longest, max(int(rate * MAX_WINDOW_SECONDS), order + 2))
-    w = order + 1 if (order + 1) % 2 else order + 2
+    w = smallest_window(order)
     out = []
     while w <= top:
         out.append(w)
@@ -89,7 +95,7 @@ def savgol_derivative(pieces: Sequence[np.ndarray], rate: float, deriv: int,
     window: odd samples, or ``"auto"`` (chosen per column, see the module docstring).
     raw: the stretches before any low-pass filter, for the noise estimate (default
         ``pieces``); response: that filter's impulse response (None: none).
-    The record: ``window`` and ``order`` per column, the signal's estimated noise std
+    The record: ``order``, ``window`` (per column when chosen), the signal's noise std
     (``signal_noise_std``, as the window choice saw it) and the estimate's own noise std
     (``noise_std``, in the signal's unit / s^deriv).
     """

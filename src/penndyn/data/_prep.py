@@ -36,10 +36,10 @@ from penndyn.data._bag import JointLog
 from penndyn.data._dataset import Dataset
 from penndyn.data._derive import (
     DEFAULT_ORDER,
-    candidate_windows,
     check_window,
     impulse_response,
     savgol_derivative,
+    smallest_window,
 )
 from penndyn.errors import DataError
 
@@ -125,7 +125,7 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
                         f"({1.0 / rate:g} s)")
     cutoff = _cutoffs(prep.cutoff, rate)
     fewest = (prep.savgol_window if prep.savgol_window != "auto"
-              else candidate_windows(prep.savgol_order, 10**9, 1e12)[0])
+              else smallest_window(prep.savgol_order))
     need = max(fewest, _filter_length() if any(cutoff.values()) else 0, 4)
     cuts = np.flatnonzero(steps > max_gap)
     bounds = list(zip(np.r_[0, cuts + 1], np.r_[cuts + 1, t.size], strict=True))
