@@ -142,7 +142,10 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
     holds = {p: _holds_up_to(rows, p) for p in PREPROCESSING}
     payload = {"quick": quick, "robot": ROBOT, "budget": budget.__dict__, "seed": seed,
                "rows": rows, "criteria_hold_up_to": holds,
-               "wall_seconds": time.perf_counter() - started}
+               # a report from the journal alone fitted nothing: no wall time of its own
+               "wall_seconds": None if report_only else time.perf_counter() - started,
+               "fit_seconds": sum(m.get("train_seconds", 0.0) for r in rows
+                                  for m in r["models"].values())}
     flat = [{"q_std": r["q_std"], "tau_std": r["tau_std"], "preprocessing": r["preprocessing"],
              **{f"{m}_{k}": r["models"].get(m, {}).get("mae", {}).get(k)
                 for m in MODELS for k in ("tau_m", "g", "f")}} for r in rows]
@@ -189,6 +192,16 @@ def _holds_up_to(rows, prep: str) -> dict[str, float | None]:
     return out
 
 
+def _held(level: float | None, levels: list[float]) -> str:
+    """Where a criterion holds, in words: up to ``level`` (q std, rad) of ``levels``."""
+    if level is None:
+        return f"fails at the lowest level (q std {levels[0]:g} rad)" if levels else "-"
+    if level == levels[-1]:
+        return f"holds at every level fitted (up to q std {level:g} rad)"
+    after = levels[levels.index(level) + 1]
+    return f"holds up to q std {level:g} rad, fails at {after:g} rad"
+
+
 def _window_cell(row) -> str:
     w = row.get("savgol_windows")
     return "-" if w is None else f"{w['qd'][0]} / {w['qdd'][0]}"
@@ -233,11 +246,8 @@ def _markdown(rows, holds, quick: bool, missing: list[str]) -> str:
         lines += ["", "Not fitted (the run was stopped before them; `--report-only` "
                   "reports what the journal holds): " + ", ".join(missing) + "."]
     for prep, h in holds.items():
-        top = max((r["q_std"] for r in rows if r["preprocessing"] == prep), default=None)
-        said = ", ".join(f"{k}: " + ("fails at the lowest level" if v is None else
-                                     f"holds at every level fitted (up to q std {v:g} rad)"
-                                     if v == top else f"holds up to q std {v:g} rad")
-                         for k, v in h.items())
+        levels = sorted(r["q_std"] for r in rows if r["preprocessing"] == prep)
+        said = ", ".join(f"{k}: " + _held(v, levels) for k, v in h.items())
         lines.append(f"- filter `{prep}`: {said}")
     lines += ["", "![noise](noise.png)", ""]
     return "\n".join(lines)
