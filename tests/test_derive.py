@@ -92,11 +92,11 @@ def test_noise_estimates_match_the_noise(clean):
     np.testing.assert_allclose(noise_std(noisy), q_std, rtol=0.1)
     assert np.all(noise_std(smooth) < 0.01 * q_std)  # a smooth motion is not noise
     out, record = savgol_derivative(noisy, RATE, 2)
-    same = savgol_derivative(smooth, RATE, 2, record["window"][0])[0]
-    if len(set(record["window"])) == 1:  # the noise part alone, same coefficients
-        part = np.concatenate([a[INNER] - b[INNER] for a, b in zip(out, same, strict=True)])
-        np.testing.assert_allclose(np.sqrt(np.mean(part**2, 0)), record["noise_std"],
-                                   rtol=0.15)
+    for j, w in enumerate(record["window"]):  # the noise part alone: same coefficients
+        same = savgol_derivative(smooth, RATE, 2, w)[0]
+        part = np.concatenate([a[INNER, j] - b[INNER, j]
+                               for a, b in zip(out, same, strict=True)])
+        assert np.sqrt(np.mean(part**2)) == pytest.approx(record["noise_std"][j], rel=0.15)
 
 
 def test_a_filtered_signal_gets_the_window_its_filtered_noise_needs(clean):
