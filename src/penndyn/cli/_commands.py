@@ -320,7 +320,7 @@ def cmd_data_import(args: argparse.Namespace) -> int:
 def _derived_line(record: Any) -> str:
     """How one derived signal was made, in a line (a list: one record per rate)."""
     if isinstance(record, list):
-        return "; ".join(f"{r.get('rate_hz', '?'):g} Hz: {_derived_line(r)}" for r in record)
+        return "; ".join(f"{r['rate_hz']:g} Hz: {_derived_line(r)}" for r in record)
     if record.get("method") != "savgol":
         return f"{record.get('method')}" + (f" of {record['from']}" if "from" in record
                                             else "")

@@ -44,15 +44,17 @@ MAX_WINDOW_SECONDS = 1.0
 STAT_ROWS = 100_000
 
 
-def noise_std(pieces: Sequence[np.ndarray]) -> np.ndarray:
+def noise_std(pieces: Sequence[np.ndarray], differences: int = 4) -> np.ndarray:
     """Per column, a robust estimate of the white-noise std of ``pieces`` (stretches of
-    one signal, samples along axis 0), in the signal's unit."""
-    d = [np.diff(p, n=4, axis=0) for p in pieces if p.shape[0] > 4]
+    one signal, samples along axis 0), in the signal's unit: 1.4826 x the median absolute
+    deviation of the ``differences``-th differences over sqrt(C(2n, n)), which a smooth
+    signal and its few jumps leave alone."""
+    d = [np.diff(p, n=differences, axis=0) for p in pieces if p.shape[0] > differences]
     if not d:
         return np.zeros(pieces[0].shape[1])
-    d4 = np.concatenate(d)
-    mad = np.median(np.abs(d4 - np.median(d4, axis=0)), axis=0)
-    return 1.4826 * mad / math.sqrt(math.comb(8, 4))
+    dn = np.concatenate(d)
+    mad = np.median(np.abs(dn - np.median(dn, axis=0)), axis=0)
+    return 1.4826 * mad / math.sqrt(math.comb(2 * differences, differences))
 
 
 def smallest_window(order: int) -> int:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from penndyn.data._dataset import Dataset
+from penndyn.data._derive import noise_std
 
 #: Factors of the static thresholds tried to find ones that give TS-PENN enough poses.
 STATIC_FACTORS = (1, 2, 5, 10, 20, 50, 100)
@@ -124,14 +125,11 @@ def qdd_noise(data: Dataset) -> np.ndarray:
     robust spread (1.4826 x median absolute deviation) of qdd's second differences over
     sqrt(6), which is the standard deviation of white noise and ignores the few jumps of
     a clean signal (a hold's start and end)."""
-    parts = [np.diff(data.qdd[data.trajectory == i], n=2, axis=0)
-             for i in data.trajectory_ids if np.sum(data.trajectory == i) > 2]
+    parts = [data.qdd[data.trajectory == i] for i in data.trajectory_ids]
     if not parts:
         return np.zeros(data.dof)
-    d2 = np.concatenate(parts)
-    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
     rms = np.sqrt(np.mean(data.qdd**2, axis=0))
-    return 1.4826 * mad / math.sqrt(6) / np.where(rms > 0, rms, 1.0)
+    return noise_std(parts, differences=2) / np.where(rms > 0, rms, 1.0)
 
 
 def _propagated_qdd_noise(data: Dataset) -> np.ndarray | None:
