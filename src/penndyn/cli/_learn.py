@@ -45,7 +45,15 @@ def add_parsers(sub) -> None:
     p.add_argument("--robot", help="the arm's kinematics (preset, real arm or URDF) for the "
                    "chain mass model; its inertial parameters are not used")
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
-    p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
+    p.add_argument("--steps", type=count(1), help="the budget in optimizer steps (default "
+                   f"{train.DEFAULT_STEPS} unless --epochs is given): it does not shrink with "
+                   "the data; --static-epochs, --refine-epochs and --patience keep their "
+                   "proportion to --epochs")
+    p.add_argument("--epochs", type=count(1), help="the budget in epochs instead of --steps")
+    p.add_argument("--validation", choices=list(train.VALIDATION_SPLITS),
+                   default="trajectories", help="how validation and test samples are cut: "
+                   "whole trajectories (unseen motion), segments of equal duration (unseen "
+                   "stretches) or random rows (interpolation between training states)")
     p.add_argument("--static-epochs", type=count(0), default=train.TrainConfig.static_epochs)
     p.add_argument("--refine-epochs", type=count(0), default=train.TrainConfig.refine_epochs,
                    help="tspenn: epochs of joint refinement after the two steps (0: the "
@@ -112,7 +120,7 @@ def add_parsers(sub) -> None:
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
     p.add_argument("what", choices=["table1", "fig1-pil", "fig5", "fig6", "fig8", "fig9",
-                                    "arms", "noise"])
+                                    "arms", "noise", "real"])
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
@@ -120,7 +128,11 @@ def add_parsers(sub) -> None:
     p.add_argument("--report-only", action="store_true", help="arms, noise: fit nothing, "
                    "report every fit journaled in --out (runs of subsets add up)")
     p.add_argument("--splits", help="arms: extrapolation splits, a subset of speed, "
-                   "workspace ('none': held-out motion only)")
+                   "workspace ('none': held-out motion only); real: a subset of given, "
+                   "segments")
+    p.add_argument("--data", type=Path, metavar="DIR", help="real: a data set folder "
+                   "(train.csv, test.csv, dataset.json, optional robot.urdf) or a folder of "
+                   "them (default: the shipped data/real)")
     p.add_argument("--friction-head", choices=list(FRICTION_HEADS),
                    help="arms: the PENNs' friction model (default: penndyn train's)")
     p.add_argument("--mass-model", choices=list(MASS_MODELS),
@@ -149,6 +161,11 @@ def _per_joint(errors: list[float]) -> str:
     worst = max(range(len(errors)), key=errors.__getitem__)
     return (" ".join(f"{e:.3g}" for e in errors)
             + f"; worst joint {worst} at {errors[worst]:.3g} %")
+
+
+def _nmse(values: list[float]) -> str:
+    """nMSE per joint on one line with their mean."""
+    return " ".join(f"{v:.3g}" for v in values) + f" (mean {sum(values) / len(values):.3g})"
 
 
 def write_json(path: Path | None, payload: Any) -> None:
@@ -233,8 +250,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     elif args.robot:
         raise PenndynError("--robot gives the chain mass model its kinematics; the network "
                            "mass model does not use it (drop --robot or --mass-model network)")
+    if args.steps is not None and args.epochs is not None:
+        raise PenndynError("give the budget as --steps or as --epochs, not both")
+    steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None
+             else args.steps)
     tc = train.TrainConfig(
-        epochs=args.epochs, static_epochs=args.static_epochs,
+        epochs=args.epochs or train.TrainConfig.epochs, steps=steps,
+        validation=args.validation, static_epochs=args.static_epochs,
         refine_epochs=args.refine_epochs, batch_size=args.batch_size,
         learning_rate=args.lr, patience=args.patience, speed_tol=args.speed_tol,
         accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
@@ -247,6 +269,14 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"validation error {m['validation_error_percent']:.3f} %, test error "
           f"{m['test_error_percent']:.3f} %, {m['train_seconds']:.1f} s")
     print("  test error per joint (%): " + _per_joint(m["test_error_percent_per_joint"]))
+    print("  test nMSE per joint: " + _nmse(m["test_nmse_per_joint"]))
+    budget = (f"{m['optimizer_steps']} optimizer steps"
+              + ("" if tc.steps is None else f" (budget {tc.steps})"))
+    state = {True: "converged", False: "NOT converged (the training loss still fell by "
+             f"{100 * m.get('last_tenth_train_loss_gain', 0):.1f} % over the last tenth: raise "
+             "--steps)", None: "convergence not judged"}[m.get("converged")]
+    print(f"  {budget}, validation by {m['validation_split']}: {state}; on its own training "
+          f"rows {m['train_error_percent']:.3f} %, nMSE {_nmse(m['train_nmse_per_joint'])}")
     if m.get("friction_law"):
         law = robots.JointFriction.make(data.dof, **m["friction_law"])
         print(f"  identified friction: {law.describe()}")
@@ -269,6 +299,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"{args.model} on {args.data} ({result['samples']} samples): torque error "
           f"{result['torque_error_percent']:.3f} %")
     print("  per joint (%): " + _per_joint(result["torque_error_percent_per_joint"]))
+    print("  nMSE per joint: " + _nmse(result["nmse_per_joint"]))
     print("  MAE (N m): " + "  ".join(f"{k} {v:.4g}" for k, v in result["mae"].items()))
     write_json(args.json, result)
     return 0
@@ -358,7 +389,8 @@ def _print_tracking(result: dict[str, Any]) -> None:
 
 #: The options of ``reproduce`` that only some of its figures take.
 REPRODUCE_OPTIONS = {"--robots": ("table1", "arms"), "--methods": ("arms",),
-                     "--splits": ("arms",), "--friction-head": ("arms",),
+                     "--splits": ("arms", "real"), "--data": ("real",),
+                     "--friction-head": ("arms",),
                      "--mass-model": ("arms",),
                      "--report-only": ("arms", "noise")}
 
@@ -371,6 +403,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         reproduce_fig6,
         reproduce_fig8,
         reproduce_noise,
+        reproduce_real,
         reproduce_table1,
     )
 
@@ -404,6 +437,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             seed=args.seed, threads=args.threads, friction_head=args.friction_head,
             mass_model=args.mass_model or "chain", progress=progress(),
             report_only=args.report_only)
+    elif args.what == "real":
+        from penndyn.reproduce.real import SPLITS as REAL_SPLITS  # noqa: PLC0415
+
+        splits = tuple(args.splits.split(",")) if args.splits else REAL_SPLITS
+        payload = reproduce_real(out, args.quick, args.data, splits, seed=args.seed,
+                                 threads=args.threads, progress=progress())
     elif args.what == "fig1-pil":
         payload = reproduce_fig1_pil(out, args.quick, seed=args.seed, progress=progress(),
                                      threads=args.threads)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import os
 from collections.abc import Mapping
@@ -115,7 +116,8 @@ def read_csv(
     metadata: Mapping | None = None,
     preprocessing: Preprocessing | None = None,
 ) -> Dataset:
-    """Import a CSV log with a header row into a ``Dataset``.
+    """Import a CSV log (``.csv``, or gzip-compressed ``.csv.gz``) with a header row
+    into a ``Dataset``.
 
     Args:
         path: the CSV file.
@@ -228,8 +230,13 @@ def write_csv(data: Dataset, path: str | os.PathLike[str]) -> Path:
 
 def _read_table(source: Path) -> tuple[list[str], np.ndarray]:
     try:
-        with source.open(newline="", encoding="utf-8-sig") as fh:
+        opened = (gzip.open(source, "rt", newline="", encoding="utf-8-sig")
+                  if source.suffix == ".gz" else
+                  source.open(newline="", encoding="utf-8-sig"))
+        with opened as fh:
             rows = list(csv.reader(fh))
+    except (OSError, EOFError) as exc:  # a damaged .gz
+        raise DataError(f"{source.name}: cannot read it ({exc})") from None
     except UnicodeDecodeError as exc:
         raise DataError(f"{source.name}: not UTF-8 text (byte {exc.start}: "
                         f"{exc.object[exc.start:exc.start + 1]!r}); save the log as UTF-8 "

@@ -17,7 +17,7 @@ import numpy as np
 
 from penndyn.data import Dataset
 from penndyn.errors import DataError
-from penndyn.metrics import mean_absolute_error, torque_error_percent
+from penndyn.metrics import mean_absolute_error, nmse_per_joint, torque_error_percent
 from penndyn.models import LagrangianModel, predict
 
 #: Latent-term names in reports -> (model output, data set field).
@@ -32,7 +32,8 @@ LATENT_PAIRS = {
 
 def evaluate(model: LagrangianModel, data: Dataset) -> dict[str, Any]:
     """Torque error (%) overall, per joint and the worst joint (each joint's error is
-    relative to that joint's own torque), and latent MAEs (N m) when known."""
+    relative to that joint's own torque), nMSE per joint (MSE / variance of the joint's
+    torque on ``data``) and latent MAEs (N m) when known."""
     if data.dof != model.config.dof:
         raise DataError(
             f"the data set has {data.dof} joints but the model has {model.config.dof}"
@@ -45,6 +46,7 @@ def evaluate(model: LagrangianModel, data: Dataset) -> dict[str, Any]:
         "torque_error_percent": torque_error_percent(pred["total"], data.tau_m),
         "torque_error_percent_per_joint": per_joint,
         "worst_joint": int(np.argmax(per_joint)),
+        "nmse_per_joint": nmse_per_joint(pred["total"], data.tau_m).tolist(),
         "rms_tau_m_per_joint": np.sqrt(np.mean(np.square(data.tau_m), axis=0)).tolist(),
         "mae": {"tau_m": mean_absolute_error(pred["total"], data.tau_m)},
     }

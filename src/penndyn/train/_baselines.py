@@ -216,9 +216,18 @@ def mlp_hidden_for(parameters: int, dof: int, depth: int = 4) -> tuple[int, ...]
 def train_mlp(train_set: Dataset, val_set: Dataset, hidden: tuple[int, ...],
               epochs: int = 300, batch_size: int = 1024, learning_rate: float = 3e-3,
               final_learning_rate: float = 3e-5, patience: int = 60, seed: int = 0,
-              threads: int = 2) -> MLPModel:
-    """Train the black-box baseline (Adam, cosine schedule, best validation weights)."""
+              threads: int = 2, steps: int | None = None) -> MLPModel:
+    """Train the black-box baseline (Adam, cosine schedule, best validation weights).
+
+    ``steps``: the budget in optimizer steps instead of ``epochs`` (as ``TrainConfig``'s);
+    the patience keeps its proportion to ``epochs``."""
     started = time.perf_counter()
+    if steps is not None:
+        if steps < 1:
+            raise DataError(f"steps must be >= 1, got {steps}")
+        scaled = max(1, math.ceil(steps / max(1, math.ceil(len(train_set) / batch_size))))
+        patience = max(1, math.ceil(scaled * patience / epochs))
+        epochs = scaled
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:

@@ -19,7 +19,7 @@ from penndyn import _folders
 from penndyn._io import append_json_line, read_json_lines
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
-from penndyn.metrics import torque_error_percent
+from penndyn.metrics import joint_scores
 from penndyn.models import (
     LagrangianModel,
     ModelConfig,
@@ -52,6 +52,18 @@ AUTO_SPREAD_TSPENN = 10.0
 AUTO_JOINT_SCALE_EXPONENT = 1.0
 
 
+#: How ``TrainConfig.validation`` may cut the validation and test parts.
+VALIDATION_SPLITS = ("trajectories", "segments", "rows")
+#: ``validation="segments"``: the number of pieces of equal duration per data set.
+SEGMENTS = 20
+#: The budget ``penndyn train`` uses unless --epochs is given (optimizer steps).
+DEFAULT_STEPS = 8000
+#: A run counts as converged when its best validation loss came at least this fraction
+#: of the budget before the end (its patience ran out or it improved no more), or when
+#: the last 10 % of the budget lowered the training loss by less than CONVERGED_GAIN.
+CONVERGED_GAIN = 0.01
+
+
 class TrainingDiverged(PenndynError):
     """The loss became NaN or inf; the last good weights were kept."""
 
@@ -75,6 +87,17 @@ class TrainConfig:
     friction head's coefficients and the chain's link inertias) is this many times the
     networks': they sit on softplus and pseudo-inertia scales where one Adam step of
     the networks' rate moves them too slowly (docs/models.md).
+    ``steps``: the budget in optimizer steps instead of epochs, so that it does not
+    shrink with the data (300 epochs of 12,000 samples are about 2,700 steps at the
+    default batch, of 60,000 about 12,600): the main phase runs ``steps`` steps (epochs =
+    steps / batches per epoch, rounded up); ``static_epochs``, ``refine_epochs`` and
+    ``patience`` keep their proportion to ``epochs``. None: the budget is ``epochs``.
+    ``validation``: how the validation and test parts are cut from the data, to match
+    what the model will be asked: ``trajectories`` (whole trajectories: unseen motion),
+    ``segments`` (every trajectory cut into ``SEGMENTS`` pieces of equal duration, split
+    by piece: unseen stretches of the same motions) or ``rows`` (random samples:
+    interpolation between training states, the setting of a log whose test rows lie
+    between its training rows).
     """
 
     epochs: int = 300
@@ -96,9 +119,17 @@ class TrainConfig:
     checkpoint_every: int = 10
     compile: bool = False
     physical_lr_gain: float = 10.0
+    steps: int | None = None
+    validation: str = "trajectories"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", tuple(float(v) for v in self.split))
+        if self.steps is not None and (isinstance(self.steps, bool)
+                                       or not isinstance(self.steps, int) or self.steps < 1):
+            raise PenndynError(f"steps must be an integer >= 1 or None, got {self.steps!r}")
+        if self.validation not in VALIDATION_SPLITS:
+            raise PenndynError(f"validation must be one of {', '.join(VALIDATION_SPLITS)}, "
+                               f"got {self.validation!r}")
         if (self.epochs < 1 or self.batch_size < 1 or self.static_epochs < 0
                 or self.refine_epochs < 0):
             raise PenndynError(
@@ -237,14 +268,35 @@ def _tensors(data: Dataset, dtype) -> tuple[torch.Tensor, ...]:
 
 
 def split_for_training(data: Dataset, config: TrainConfig) -> tuple[Dataset, Dataset, Dataset]:
-    """Train/validation/test by trajectory; a data set of fewer than 3 trajectories is
-    first cut into 10 pieces of equal duration."""
-    if data.trajectory_ids.size < 3:
+    """Train/validation/test as ``config.validation`` says: by trajectory (a data set of
+    fewer than 3 trajectories is first cut into 10 pieces of equal duration), by
+    segment (``SEGMENTS`` pieces of equal duration) or by random rows."""
+    if config.validation == "rows":
+        return _split_rows(data, config.split, _split_seed(config))
+    if config.validation == "segments":
+        span = float(np.sum([np.ptp(data.t[data.trajectory == i])
+                             for i in data.trajectory_ids]))
+        if span <= 0:
+            raise DataError("data set too short to split into segments")
+        data = data.segment(span / SEGMENTS * 1.0000001)
+    elif data.trajectory_ids.size < 3:
         span = float(np.ptp(data.t))
         if span <= 0:
             raise DataError("data set too short to split")
         data = data.segment(span / 10 * 1.0000001)
     return data.split(config.split, seed=_split_seed(config))
+
+
+def _split_rows(data: Dataset, fractions, seed: int) -> tuple[Dataset, Dataset, Dataset]:
+    """Random rows for each part, in their order in time within each part."""
+    n = len(data)
+    if n < 3:
+        raise DataError(f"splitting by rows needs >= 3 samples, the data set has {n}")
+    order = np.random.default_rng(seed).permutation(n)
+    cuts = np.round(np.cumsum(fractions)[:2] * n).astype(int)
+    cuts = np.clip(cuts, [1, 2], [n - 2, n - 1])
+    cuts[1] = max(cuts[1], cuts[0] + 1)
+    return tuple(data.select(np.sort(part)) for part in np.split(order, cuts))
 
 
 def _split_seed(config: TrainConfig) -> int:
@@ -391,12 +443,31 @@ class Phase:
     learning_rate: float | None = None
     frozen_gravity: bool = False
     anchor: Dataset | None = None
+    patience: int | None = None  # epochs without a better validation loss; None: config's
+
+
+def budget_epochs(config: TrainConfig, epochs: int, samples: int) -> tuple[int, int]:
+    """(epochs, patience) of a phase given ``epochs`` in the config's epoch units, on
+    ``samples`` training samples: as they are without ``config.steps``; with it, the
+    epochs that make ``steps * epochs / config.epochs`` optimizer steps and the patience
+    in the same proportion to them as ``config.patience`` to ``config.epochs``."""
+    if config.steps is None or epochs == 0:
+        return epochs, config.patience
+    batches = max(1, math.ceil(samples / config.batch_size))
+    scaled = max(1, math.ceil(config.steps * epochs / config.epochs / batches))
+    return scaled, max(1, math.ceil(scaled * config.patience / config.epochs))
+
+
+def _phase(name, params, train_set, val_set, epochs, config, **kw) -> Phase:
+    count, patience = budget_epochs(config, epochs, len(train_set))
+    return Phase(name, params, train_set, val_set, count, patience=patience, **kw)
 
 
 def _phases(model: LagrangianModel, train_set, val_set, config) -> list[Phase]:
     c = model.config
     if c.kind != "tspenn":
-        return [Phase("joint", list(model.parameters()), train_set, val_set, config.epochs)]
+        return [_phase("joint", list(model.parameters()), train_set, val_set, config.epochs,
+                       config)]
     static = train_set.static_mask(config.speed_tol, config.accel_tol)
     found = int(static.sum())
     if found < config.min_static:
@@ -409,12 +480,13 @@ def _phases(model: LagrangianModel, train_set, val_set, config) -> list[Phase]:
     val_static = val_set.static_mask(config.speed_tol, config.accel_tol)
     gravity_val = val_set.select(val_static) if val_static.sum() >= 10 else None
     return [
-        Phase("gravity", model.gravity_parameters(), train_set.select(static),
-              gravity_val, config.static_epochs, target="gravity"),
-        Phase("dynamics", [*model.mass_parameters(), *model.friction_parameters()],
-              train_set, val_set, config.epochs, frozen_gravity=True),
-        Phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
-              learning_rate=config.refine_learning_rate, anchor=train_set.select(static)),
+        _phase("gravity", model.gravity_parameters(), train_set.select(static),
+               gravity_val, config.static_epochs, config, target="gravity"),
+        _phase("dynamics", [*model.mass_parameters(), *model.friction_parameters()],
+               train_set, val_set, config.epochs, config, frozen_gravity=True),
+        _phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
+               config, learning_rate=config.refine_learning_rate,
+               anchor=train_set.select(static)),
     ]
 
 
@@ -453,8 +525,11 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         "alpha_source": alpha_source,
         "samples": {"train": len(train_set), "validation": len(val_set), "test": len(test_set)},
         "joint_scale": list(model_config.joint_scale) if model_config.joint_scale else None,
+        "validation_split": config.validation,
+        **_errors(model, train_set, "train"),
         **_errors(model, val_set, "validation"),
         **_errors(model, test_set, "test"),
+        **_convergence(log, phases, config),
         "train_seconds": train_seconds,
         "compile_seconds": compile_seconds,
         "epochs_run": {ph.name: sum(1 for r in log if r["phase"] == ph.name)
@@ -479,12 +554,41 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
 
 
 def _errors(model: LagrangianModel, data: Dataset, name: str) -> dict[str, Any]:
-    """The torque error (%) on ``data`` overall, per joint and the worst joint."""
+    """The torque error (%) on ``data`` overall, per joint and the worst joint; the nMSE
+    (MSE / variance of each joint's torque on ``data``), mean and per joint."""
     pred = predict(model, data.q, data.qd, data.qdd)["total"]
-    per_joint = [torque_error_percent(pred[:, j], data.tau_m[:, j]) for j in range(data.dof)]
-    return {f"{name}_error_percent": torque_error_percent(pred, data.tau_m),
+    scores = joint_scores(pred, data.tau_m)
+    per_joint = scores["error_percent_per_joint"]
+    return {f"{name}_error_percent": scores["error_percent"],
             f"{name}_error_percent_per_joint": per_joint,
-            f"{name}_worst_joint": int(np.argmax(per_joint))}
+            f"{name}_worst_joint": int(np.argmax(per_joint)),
+            f"{name}_nmse": scores["nmse"], f"{name}_nmse_per_joint": scores["nmse_per_joint"]}
+
+
+def _convergence(log: list[dict[str, Any]], phases: list[Phase], config: TrainConfig
+                 ) -> dict[str, Any]:
+    """Whether the last phase that fits the torque converged: it stopped on its patience,
+    or its last tenth of epochs lowered the training loss by less than CONVERGED_GAIN
+    (relative); and the optimizer steps of every phase."""
+    steps = 0
+    for ph in phases:
+        batches = max(1, math.ceil(len(ph.train) / config.batch_size))
+        steps += batches * sum(1 for r in log if r["phase"] == ph.name)
+    main = [ph for ph in phases if ph.target == "torque" and ph.epochs > 0]
+    if not main:
+        return {"converged": None, "optimizer_steps": steps}
+    phase = main[-1]
+    rows = [r for r in log if r["phase"] == phase.name]
+    if not rows:
+        return {"converged": None, "optimizer_steps": steps}
+    stopped = len(rows) < phase.epochs
+    tenth = max(1, len(rows) // 10)
+    before = rows[-tenth - 1]["train_loss"] if len(rows) > tenth else rows[0]["train_loss"]
+    gain = (before - rows[-1]["train_loss"]) / before if before > 0 else 0.0
+    return {"converged": bool(stopped or gain < CONVERGED_GAIN),
+            "stopped_early": stopped, "last_tenth_train_loss_gain": float(gain),
+            "epochs_budget": {ph.name: ph.epochs for ph in phases if ph.epochs > 0},
+            "optimizer_steps": steps}
 
 
 def _train_dict(config: TrainConfig) -> dict[str, Any]:
@@ -554,7 +658,7 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
             if out_dir is not None and ((epoch + 1) % config.checkpoint_every == 0):
                 _write_checkpoint(out_dir, model, optimizer, best.weights, model_config,
                                   config, p_index, epoch + 1, best.loss, best.epoch, best.bad)
-            if best.bad >= config.patience:
+            if best.bad >= (phase.patience or config.patience):
                 break
     if best.weights is not None:
         model.load_state_dict(best.weights)

@@ -1,0 +1,498 @@
+"""A benchmark of real robots: PENN against the baselines a researcher would run, per joint.
+
+``penndyn reproduce real [--data DIR]``: for every data set folder (the project ships
+``data/real/barrett-wam`` and ``data/real/sarcos``, logs that other labs recorded), side by
+side, per joint, nMSE (MSE / variance of that joint's torque on the test part, the
+metric of the inverse-dynamics literature) and error % (100 ||tau_hat - tau|| / ||tau||):
+
+* penndyn's models: PENN with the network mass model, TS-PENN where the log has static
+  samples, both with the chain mass model where the folder has a URDF, and each of them
+  plus k nearest neighbours on its residual (``train.fit_residual``);
+* the alternatives: the black-box MLP of the same size and budget, least squares on the
+  URDF's regressor, k nearest neighbours and a sparse Gaussian process.
+
+Two splits: ``given`` (the data set's own train and test files; the validation part is
+cut from train as the folder's ``given_split`` says: ``rows`` where the test rows lie
+between training rows) and ``segments`` (train cut into ``BLOCKS`` blocks of equal
+duration, ``TEST_BLOCKS`` of them held out: extrapolation to unseen stretches; the
+validation part is cut by segment). Every method fits on the same training and validation
+rows. penndyn's best model is the one of its models with the lowest validation nMSE,
+chosen before the test part is looked at.
+
+A data set folder holds ``train.csv`` and ``test.csv`` (or ``.csv.gz``), ``dataset.json``
+(``dof``; optional ``columns``, ``index_base``, ``rate`` in Hz when the CSV has no time
+column, ``given_split``, ``description``, ``savgol_window``) and optionally
+``robot.urdf`` (the arm's kinematics, its joints in the data's order). Every fit is
+journaled (``real.jsonl``): a killed run resumes with the fits it finished.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from penndyn import data as data_mod
+from penndyn import robots, train
+from penndyn._io import append_json_line, read_json_lines
+from penndyn._plotting import pyplot, save_png
+from penndyn.data import Dataset
+from penndyn.errors import DataError, PenndynError
+from penndyn.metrics import joint_scores
+from penndyn.models import ModelConfig, build
+from penndyn.progress import Progress, Task
+from penndyn.reproduce._common import write_outputs
+
+SPLITS = ("given", "segments")
+#: The segments split: train.csv in this many blocks of equal duration, this many held out.
+BLOCKS = 10
+TEST_BLOCKS = 2
+#: penndyn's models and the alternatives they are measured against.
+PHYSICS = ("penn", "tspenn", "penn-chain", "tspenn-chain")
+ALTERNATIVES = ("mlp", "least-squares", "knn", "gp")
+RESIDUAL = "+knn"
+#: Training and validation fractions of the fitting rows (the rest, a sliver, is the
+#: split's own test part, unused: every method is scored on the benchmark's test part).
+FIT_SPLIT = (0.8, 0.15, 0.05)
+#: The issue's bars: Barrett WAM mean nMSE and worst joint; SARCOS: at or below the best
+#: of k-NN, GP and MLP on every joint; everywhere: penndyn's best at or below every
+#: alternative on every joint; the chain at or below least squares on every joint.
+BARRETT_BAR = (0.006, 0.015)
+STRETCH = 300  # test rows kept per method for the plot
+DEFAULT_DATA = Path(__file__).resolve().parents[3] / "data" / "real"
+KEYS = ("dof", "columns", "index_base", "rate", "given_split", "description", "name",
+        "savgol_window", "rate_note", "urdf")
+
+
+@dataclass(frozen=True)
+class RealBudget:
+    """Training sizes; ``quick`` is for tests (far too small for the bars)."""
+
+    steps: int = train.DEFAULT_STEPS
+    gp_inducing: int = 256
+    gp_iterations: int = 150
+    max_rows: int | None = None  # every k-th row kept so that at most this many remain
+
+    @staticmethod
+    def quick() -> RealBudget:
+        return RealBudget(steps=30, gp_inducing=16, gp_iterations=4, max_rows=600)
+
+
+@dataclass
+class RealData:
+    """One data set folder, read and checked."""
+
+    name: str
+    folder: Path
+    spec: dict[str, Any]
+    train: Dataset
+    test: Dataset
+    robot: robots.Robot | None
+
+
+def _file(folder: Path, stem: str) -> Path:
+    for suffix in (".csv", ".csv.gz"):
+        if (folder / f"{stem}{suffix}").is_file():
+            return folder / f"{stem}{suffix}"
+    raise DataError(f"data set folder {folder} has no {stem}.csv (or {stem}.csv.gz)")
+
+
+def read_folder(folder: Path, max_rows: int | None = None) -> RealData:
+    """A data set folder (see the module docstring), every input checked."""
+    if not folder.is_dir():
+        raise DataError(f"data set folder not found: {folder}")
+    spec_path = folder / "dataset.json"
+    if not spec_path.is_file():
+        raise DataError(f"{folder} has no dataset.json (it needs at least {{\"dof\": N}})")
+    try:
+        spec = json.loads(spec_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"{spec_path} is not valid JSON ({exc})") from None
+    if not isinstance(spec, dict):
+        raise DataError(f"{spec_path} must hold a JSON object")
+    unknown = sorted(set(spec) - set(KEYS))
+    if unknown:
+        raise DataError(f"{spec_path}: unknown key(s) {', '.join(unknown)}; known: "
+                        f"{', '.join(KEYS)}")
+    dof = spec.get("dof")
+    if isinstance(dof, bool) or not isinstance(dof, int) or dof < 1:
+        raise DataError(f"{spec_path}: dof must be an integer >= 1, got {dof!r}")
+    given = spec.get("given_split", "rows")
+    if given not in train.VALIDATION_SPLITS:
+        raise DataError(f"{spec_path}: given_split must be one of "
+                        f"{', '.join(train.VALIDATION_SPLITS)}, got {given!r}")
+    rate = spec.get("rate")
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int | float)
+                             or not rate > 0):
+        raise DataError(f"{spec_path}: rate must be a number > 0 (Hz), got {rate!r}")
+    options = {"columns": spec.get("columns"), "index_base": spec.get("index_base", 1),
+               "rate": rate, "savgol_window": spec.get("savgol_window", "auto")}
+    parts = {}
+    for stem in ("train", "test"):
+        path = _file(folder, stem)
+        part = data_mod.read_csv(path, dof, **options)
+        if max_rows is not None and len(part) > max_rows:
+            part = part.select(np.arange(0, len(part), -(-len(part) // max_rows)))
+        parts[stem] = part
+    robot = None
+    urdf = folder / spec.get("urdf", "robot.urdf")
+    if "urdf" in spec and not urdf.is_file():
+        raise DataError(f"{spec_path}: urdf {urdf.name} not found in {folder}")
+    if urdf.is_file():
+        robot = robots.load(str(urdf))
+        if robot.dof != dof:
+            raise DataError(f"{urdf} has {robot.dof} joints, the data {dof}: its chain does "
+                            "not match the data")
+    return RealData(spec.get("name", folder.name), folder, spec, parts["train"],
+                    parts["test"], robot)
+
+
+def data_folders(root: Path) -> list[Path]:
+    """``root`` itself when it is a data set folder, else its sub-folders that are."""
+    if not root.is_dir():
+        raise DataError(f"--data {root}: folder not found")
+    if (root / "dataset.json").is_file():
+        return [root]
+    found = sorted(p for p in root.iterdir() if p.is_dir() and (p / "dataset.json").is_file())
+    if not found:
+        raise DataError(f"--data {root}: no data set folder (one with dataset.json) in it")
+    return found
+
+
+def segments_split(data: Dataset, seed: int) -> tuple[Dataset, Dataset]:
+    """(fitting rows, test rows): ``data`` in ``BLOCKS`` blocks of equal duration,
+    ``TEST_BLOCKS`` of them (chosen with ``seed``) held out."""
+    span = float(np.sum([np.ptp(data.t[data.trajectory == i]) for i in data.trajectory_ids]))
+    if span <= 0 or len(data) < 3 * BLOCKS:
+        raise DataError(f"the segments split needs >= {3 * BLOCKS} rows spanning time")
+    blocks = data.segment(span / BLOCKS * 1.0000001)
+    ids = blocks.trajectory_ids
+    held = np.random.default_rng(seed).choice(ids, size=min(TEST_BLOCKS, len(ids) - 1),
+                                              replace=False)
+    test = np.isin(blocks.trajectory, held)
+    return data.select(~test), data.select(test)
+
+
+# -- fits ---------------------------------------------------------------------------------
+def _scores(pred: np.ndarray, part: Dataset) -> dict[str, Any]:
+    s = joint_scores(pred, part.tau_m)
+    return {"nmse": s["nmse"], "nmse_per_joint": s["nmse_per_joint"],
+            "error_percent": s["error_percent"],
+            "error_percent_per_joint": s["error_percent_per_joint"]}
+
+
+def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
+         extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    fit_rows, val = parts
+    total = {name: train.base_latents(model, d.q, d.qd, d.qdd)["total"]
+             for name, d in (("train", fit_rows), ("validation", val), ("test", test))}
+    return {"method": method, "train_seconds": seconds,
+            "train": _scores(total["train"], fit_rows),
+            "validation": _scores(total["validation"], val),
+            "test": _scores(total["test"], test),
+            "stretch": np.round(total["test"][:STRETCH], 5).tolist(), **(extra or {})}
+
+
+def _physics(method: str, real: RealData, fit_data: Dataset, config: train.TrainConfig,
+             parts, test: Dataset) -> list[dict[str, Any]]:
+    """The PENN fit of ``method`` and the same plus k-NN on its residual; or one row
+    saying why it does not apply."""
+    kind = method.split("-")[0]
+    if kind == "tspenn":
+        fit_rows = parts[0]
+        found = int(fit_rows.static_mask(config.speed_tol, config.accel_tol).sum())
+        if found < config.min_static:
+            return [{"method": method, "skipped": f"{found} static samples (|qd| <= "
+                     f"{config.speed_tol:g} rad/s, |qdd| <= {config.accel_tol:g} rad/s^2) in "
+                     f"the training part, TS-PENN needs {config.min_static}"}]
+    mc = ModelConfig(kind, fit_data.dof)
+    if method.endswith("-chain"):
+        mc = train.chain_config(mc, real.robot)
+    started = time.perf_counter()
+    result = train.train(fit_data, mc, config)
+    seconds = time.perf_counter() - started
+    m = result.metrics
+    info = {"converged": m.get("converged"), "optimizer_steps": m.get("optimizer_steps"),
+            "last_tenth_train_loss_gain": m.get("last_tenth_train_loss_gain"),
+            "alpha": m.get("alpha")}
+    base = _row(method, result.model, seconds, parts, test, info)
+    started = time.perf_counter()
+    hybrid = train.fit_residual(result.model, *parts)
+    extra = {"residual_k": hybrid.k,
+             "residual_weights": None if hybrid.residual is None else hybrid.residual.weights}
+    both = _row(method + RESIDUAL, hybrid, seconds + time.perf_counter() - started, parts,
+                test, {**info, **extra})
+    return [base, both]
+
+
+def _alternative(method: str, real: RealData, config: train.TrainConfig, budget: RealBudget,
+                 parts, test: Dataset) -> list[dict[str, Any]]:
+    fit_rows, val = parts
+    started = time.perf_counter()
+    extra: dict[str, Any] = {}
+    if method == "mlp":
+        size = train.parameter_count(build(ModelConfig("penn", fit_rows.dof)))
+        model = train.train_mlp(fit_rows, val, train.mlp_hidden_for(size, fit_rows.dof),
+                                steps=budget.steps, seed=config.seed, threads=config.threads)
+    elif method == "least-squares":
+        model = train.fit_least_squares(real.robot, fit_rows, seed=config.seed)
+    elif method == "knn":
+        model = train.fit_knn(fit_rows, val)
+        extra = {"k": model.k, "weights": model.weights}
+    else:
+        model = train.fit_sparse_gp(fit_rows, val, inducing=budget.gp_inducing,
+                                    iterations=budget.gp_iterations, seed=config.seed,
+                                    threads=config.threads)
+        extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
+    return [_row(method, model, time.perf_counter() - started, parts, test, extra)]
+
+
+def _jobs(real: RealData) -> list[str]:
+    chain = real.robot is not None
+    return [m for m in (*PHYSICS, *ALTERNATIVES)
+            if chain or m not in ("penn-chain", "tspenn-chain", "least-squares")]
+
+
+def _verdicts(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """penndyn's best (by validation nMSE) and the bars it is held to."""
+    fitted = [r for r in rows if "skipped" not in r]
+    own = [r for r in fitted if r["method"].split("+")[0] in PHYSICS]
+    others = [r for r in fitted if r["method"] in ALTERNATIVES]
+    if not own:
+        return {}
+    best = min(own, key=lambda r: r["validation"]["nmse"])
+    per_joint = np.array(best["test"]["nmse_per_joint"])
+    out: dict[str, Any] = {"best": best["method"], "best_test_nmse": best["test"]["nmse"]}
+    if others:
+        floor = np.min([r["test"]["nmse_per_joint"] for r in others], axis=0)
+        out["every_alternative_every_joint"] = bool(np.all(per_joint <= floor))
+        out["joints_behind"] = [int(j) + 1 for j in np.flatnonzero(per_joint > floor)]
+    learned = [r for r in others if r["method"] in ("knn", "gp", "mlp")]
+    if "sarcos" in name.lower() and learned:
+        floor = np.min([r["test"]["nmse_per_joint"] for r in learned], axis=0)
+        out["sarcos_bar"] = bool(np.all(per_joint <= floor))
+    if "barrett" in name.lower():
+        out["barrett_bar"] = bool(best["test"]["nmse"] <= BARRETT_BAR[0]
+                                  and per_joint.max() <= BARRETT_BAR[1])
+    chain = next((r for r in fitted if r["method"] == "penn-chain"), None)
+    ls = next((r for r in fitted if r["method"] == "least-squares"), None)
+    if chain and ls:
+        out["chain_at_or_below_least_squares"] = bool(np.all(
+            np.array(chain["test"]["nmse_per_joint"]) <= np.array(ls["test"]["nmse_per_joint"])))
+    return out
+
+
+def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
+                   splits=SPLITS, seed: int = 0, threads: int = 2,
+                   progress: bool | Progress = False) -> dict[str, Any]:
+    """Run the benchmark; writes real.{md,csv,json}, real.png and real-<name>.png."""
+    for s in splits:
+        if s not in SPLITS:
+            raise PenndynError(f"unknown split {s!r}; use {', '.join(SPLITS)}")
+    budget = RealBudget.quick() if quick else RealBudget()
+    root = DEFAULT_DATA if data is None else Path(data)
+    if data is None and not root.is_dir():
+        raise DataError(f"the shipped data sets are not at {root} (penndyn installed without "
+                        "its source tree): give --data DIR")
+    sets = [read_folder(f, budget.max_rows) for f in data_folders(root)]  # all checked first
+    names = [s.name for s in sets]
+    if len(set(names)) != len(names):
+        raise DataError(f"data set names repeat: {', '.join(names)}")
+    config = train.TrainConfig(steps=budget.steps, split=FIT_SPLIT, seed=seed, threads=threads,
+                               min_static=10 if quick else 100)
+    settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
+                "fit_split": list(FIT_SPLIT), "blocks": [BLOCKS, TEST_BLOCKS]}
+    out.mkdir(parents=True, exist_ok=True)
+    journal = out / "real.jsonl"
+    done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
+        if isinstance(record, dict) and record.get("settings") == settings and \
+                isinstance(record.get("rows"), list):
+            done[(record["data"], record["split"], record["job"])] = record["rows"]
+    jobs = [(s, split, m) for s in sets for split in splits for m in _jobs(s)]
+    started = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    with Task(progress, "real", len(jobs), "fit") as task:
+        for real in sets:
+            for split in splits:
+                if split == "given":
+                    fit_data, test = real.train, real.test
+                    cfg = _replace(config, validation=real.spec.get("given_split", "rows"))
+                else:
+                    fit_data, test = segments_split(real.train, seed)
+                    cfg = _replace(config, validation="segments")
+                parts = train.split_for_training(fit_data, cfg)[:2]
+                rows: list[dict[str, Any]] = []
+                for method in _jobs(real):
+                    key = (real.name, split, method)
+                    if key not in done:
+                        fitted = (_physics(method, real, fit_data, cfg, parts, test)
+                                  if method in PHYSICS else
+                                  _alternative(method, real, cfg, budget, parts, test))
+                        append_json_line(journal, {"settings": settings, "data": real.name,
+                                                   "split": split, "job": method,
+                                                   "rows": fitted})
+                        done[key] = fitted
+                    rows += done[key]
+                    task.step(task.done + 1, fit=f"{real.name} {split} {method}")
+                results.append({
+                    "data": real.name, "split": split, "dof": real.train.dof,
+                    "validation": cfg.validation,
+                    "samples": {"train": len(parts[0]), "validation": len(parts[1]),
+                                "test": len(test)},
+                    "measured": np.round(test.tau_m[:STRETCH], 5).tolist(),
+                    "rows": rows, "verdict": _verdicts(real.name, rows)})
+    payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,
+               "data": {s.name: {"folder": str(s.folder), "urdf": s.robot is not None,
+                                 "description": s.spec.get("description", ""),
+                                 "rows": {"train": len(s.train), "test": len(s.test)}}
+                        for s in sets},
+               "results": results, "wall_seconds": time.perf_counter() - started}
+    flat = [{"data": r["data"], "split": r["split"], "method": row["method"],
+             "test_nmse": row["test"]["nmse"] if "test" in row else None,
+             "test_error_percent": row["test"]["error_percent"] if "test" in row else None,
+             **{f"nmse_{j + 1}": row["test"]["nmse_per_joint"][j] if "test" in row else None
+                for j in range(r["dof"])},
+             "validation_nmse": row["validation"]["nmse"] if "test" in row else None,
+             "train_nmse": row["train"]["nmse"] if "test" in row else None,
+             "train_seconds": row.get("train_seconds")}
+            for r in results for row in r["rows"]]
+    write_outputs(out, "real", payload, flat, _markdown(payload))
+    _plot_bars(out / "real.png", results)
+    for s in sets:
+        _plot_stretch(out / f"real-{s.name}.png", [r for r in results if r["data"] == s.name])
+    return payload
+
+
+def _replace(config: train.TrainConfig, **changes) -> train.TrainConfig:
+    from dataclasses import replace  # noqa: PLC0415
+
+    return replace(config, **changes)
+
+
+def _g(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _markdown(payload: dict[str, Any]) -> str:
+    quick = payload["quick"]
+    lines = ["# Real robots: penndyn against the baselines a researcher would run"
+             + (" (quick mode: the budget is far too small for the bars)" if quick else ""),
+             "",
+             "nMSE = MSE / variance of each joint's torque on the test part (mean over joints, "
+             "and per joint); error % = 100 ||tau_hat - tau|| / ||tau||. Every method fits on "
+             "the same training and validation rows; penndyn's best is the one of its models "
+             "with the lowest validation nMSE. `+knn`: plus k nearest neighbours on the "
+             "model's residual (k chosen on validation; k - means no residual helped there). "
+             f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
+             f"{payload['budget']['gp_inducing']} inducing points.", ""]
+    for name, info in payload["data"].items():
+        lines += [f"## {name}", "", info["description"] or "(no description)", ""]
+        for r in [r for r in payload["results"] if r["data"] == name]:
+            v = r["verdict"]
+            lines += [f"### split: {r['split']} (validation by {r['validation']}; "
+                      f"{r['samples']['train']} training, {r['samples']['validation']} "
+                      f"validation, {r['samples']['test']} test rows)", "",
+                      "| method | test nMSE | per joint | error % | train nMSE | val nMSE | "
+                      "train s | notes |", "|---|---|---|---|---|---|---|---|"]
+            for row in r["rows"]:
+                if "skipped" in row:
+                    lines.append(f"| {row['method']} | n/a | | | | | | {row['skipped']} |")
+                    continue
+                notes = []
+                if row.get("converged") is False:
+                    notes.append("NOT converged")
+                elif row.get("converged"):
+                    notes.append("converged")
+                if "residual_k" in row:
+                    notes.append(f"k={row['residual_k'] or '-'}")
+                if "k" in row:
+                    notes.append(f"k={row['k']} {row['weights']}")
+                star = "**" if row["method"] == v.get("best") else ""
+                lines.append(
+                    f"| {star}{row['method']}{star} | {_g(row['test']['nmse'])} | "
+                    + " ".join(_g(x) for x in row["test"]["nmse_per_joint"])
+                    + f" | {row['test']['error_percent']:.2f} | {_g(row['train']['nmse'])} | "
+                    f"{_g(row['validation']['nmse'])} | {row['train_seconds']:.0f} | "
+                    + ", ".join(notes) + " |")
+            lines += ["", _verdict_text(v), ""]
+    lines += ["![per-joint test nMSE](real.png)", ""]
+    lines += [f"![{name}](real-{name}.png)" for name in payload["data"]] + [""]
+    return "\n".join(lines)
+
+
+def _verdict_text(v: dict[str, Any]) -> str:
+    if not v:
+        return "No penndyn model was fitted."
+    parts = [f"penndyn's best by validation: **{v['best']}**, test nMSE "
+             f"{v['best_test_nmse']:.3g}."]
+
+    def say(key: str, text: str) -> None:
+        if key in v:
+            parts.append(f"{text}: {'meets' if v[key] else 'MISSES'}.")
+
+    if "every_alternative_every_joint" in v:
+        behind = v["joints_behind"]
+        parts.append("At or below every alternative on every joint: "
+                     + ("meets." if not behind else
+                        f"MISSES (behind on joint(s) {', '.join(map(str, behind))})."))
+    say("barrett_bar", f"Barrett bar (mean nMSE <= {BARRETT_BAR[0]}, every joint <= "
+        f"{BARRETT_BAR[1]})")
+    say("sarcos_bar", "SARCOS bar (at or below the best of k-NN, GP and MLP on every joint)")
+    say("chain_at_or_below_least_squares", "Chain at or below least squares on every joint")
+    return " ".join(parts)
+
+
+def _plot_bars(path: Path, results: list[dict[str, Any]]) -> None:
+    """Per-joint test nMSE of every method, one panel per data set and split (log)."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(results), figsize=(5.5 * len(results), 4.0), squeeze=False)
+    for ax, r in zip(axes[0], results, strict=True):
+        rows = [row for row in r["rows"] if "test" in row]
+        width = 0.85 / max(len(rows), 1)
+        for i, row in enumerate(rows):
+            x = np.arange(r["dof"]) + 1 + (i - (len(rows) - 1) / 2) * width
+            ax.bar(x, np.maximum(row["test"]["nmse_per_joint"], 1e-6), width,
+                   label=row["method"])
+        ax.set_yscale("log")
+        ax.set_title(f"{r['data']}, {r['split']}")
+        ax.set_xticks(range(1, r["dof"] + 1))
+        ax.set_xlabel("joint")
+        ax.set_ylabel("test nMSE")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].legend(fontsize="x-small", ncol=2)
+    fig.suptitle("Per-joint test nMSE on real robot logs (lower is better)")
+    fig.tight_layout()
+    save_png(fig, path)
+
+
+def _plot_stretch(path: Path, results: list[dict[str, Any]]) -> None:
+    """Measured torque and the predictions of penndyn's best and the best alternative on
+    the first test rows, per joint; one column per split."""
+    plt = pyplot()
+    dof = results[0]["dof"]
+    fig, axes = plt.subplots(dof, len(results), figsize=(6.0 * len(results), 1.6 * dof),
+                             squeeze=False, sharex="col")
+    for col, r in enumerate(results):
+        measured = np.array(r["measured"])
+        fitted = [row for row in r["rows"] if "test" in row]
+        best = next((row for row in fitted if row["method"] == r["verdict"].get("best")), None)
+        others = [row for row in fitted if row["method"] in ALTERNATIVES]
+        rival = min(others, key=lambda row: row["validation"]["nmse"]) if others else None
+        for j in range(dof):
+            ax = axes[j, col]
+            ax.plot(measured[:, j], color="black", lw=1.2, label="measured")
+            for row, style in ((best, "-"), (rival, "--")):
+                if row is not None:
+                    ax.plot(np.array(row["stretch"])[:, j], style, lw=0.9, label=row["method"])
+            ax.set_ylabel(f"tau_{j + 1} (N m)", fontsize="small")
+            ax.grid(alpha=0.3)
+        axes[0, col].set_title(f"{r['data']}, {r['split']}: first {len(measured)} test rows")
+        axes[0, col].legend(fontsize="x-small", ncol=3)
+        axes[-1, col].set_xlabel("test row")
+    fig.tight_layout()
+    save_png(fig, path)

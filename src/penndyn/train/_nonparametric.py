@@ -1,0 +1,293 @@
+"""The literature's non-parametric baselines on inverse-dynamics logs, and a physics model
+with a non-parametric residual.
+
+* ``fit_knn``: scikit-learn's ``KNeighborsRegressor`` on the standardized state
+  (q, qd, qdd); k and the weighting (uniform or by inverse distance) chosen by the mean
+  nMSE on the validation part.
+* ``fit_sparse_gp``: a sparse Gaussian process per joint (GPyTorch's SGPR, the
+  inducing-point kernel of Titsias 2009) with an ARD RBF kernel on the standardized
+  state, hyper-parameters and inducing points fitted by Adam on the exact marginal
+  likelihood; the iterate with the lowest validation nMSE is kept.
+* ``fit_residual``: a trained model (a PENN, say) plus k nearest neighbours on its
+  residual tau_m - model(q, qd, qdd): the semi-parametric model of Nguyen-Tuong and
+  Peters (2010), physics where data are sparse, the log's own detail where they are
+  dense. k is chosen on the validation part, and "no residual" is one of the choices,
+  so that the residual is used only where it helps there. The physics model's latent
+  terms (g, f) are kept as they are; the residual is reported beside them.
+
+Every model has ``latents(q, qd, qdd)`` (numpy in, N m out) like the other baselines.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from penndyn.data import Dataset
+from penndyn.errors import DataError
+from penndyn.metrics import nmse_per_joint
+from penndyn.models import LagrangianModel, predict
+
+#: The k tried by ``fit_knn`` (those above the training set's size are dropped).
+KNN_KS = (1, 2, 3, 4, 5, 7, 10, 15, 20, 30, 50)
+KNN_WEIGHTS = ("uniform", "distance")
+
+
+def _states(data: Dataset) -> np.ndarray:
+    return np.concatenate([data.q, data.qd, data.qdd], axis=1)
+
+
+@dataclass
+class _Standardizer:
+    mean: np.ndarray
+    std: np.ndarray
+
+    @staticmethod
+    def of(x: np.ndarray) -> _Standardizer:
+        std = x.std(axis=0)
+        return _Standardizer(x.mean(axis=0), np.where(std > 0, std, 1.0))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.mean) / self.std
+
+
+def base_latents(model: Any, q, qd, qdd) -> dict[str, np.ndarray]:
+    """The latent terms (N m) of a LagrangianModel or of any model with ``latents``."""
+    if isinstance(model, LagrangianModel):
+        return predict(model, q, qd, qdd)
+    return model.latents(q, qd, qdd)
+
+
+def _black_box(total: np.ndarray) -> dict[str, np.ndarray]:
+    nan = np.full_like(total, np.nan)
+    return {"inertia": nan, "coriolis": nan, "gravity": nan, "friction": nan, "total": total}
+
+
+def _check_parts(train_set: Dataset, val_set: Dataset) -> None:
+    if train_set.dof != val_set.dof:
+        raise DataError(f"training and validation parts have {train_set.dof} and "
+                        f"{val_set.dof} joints")
+    if len(train_set) < 2:
+        raise DataError(f"a non-parametric model needs >= 2 training samples, got "
+                        f"{len(train_set)}")
+
+
+# -- k nearest neighbours -------------------------------------------------------------------
+@dataclass
+class KNNModel:
+    """k nearest neighbours on the standardized (q, qd, qdd); ``total`` only."""
+
+    regressor: Any  # sklearn.neighbors.KNeighborsRegressor
+    scale: _Standardizer
+    k: int
+    weights: str
+    validation_nmse: float
+    fit_seconds: float = 0.0
+
+    def predict(self, q, qd, qdd) -> np.ndarray:
+        x = self.scale(np.concatenate([q, qd, qdd], axis=1))
+        return np.asarray(self.regressor.predict(x), np.float64).reshape(len(x), -1)
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """total (N m); the other latent terms are NaN (a black box has none)."""
+        return _black_box(self.predict(q, qd, qdd))
+
+
+def _knn_choice(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray,
+                ks=KNN_KS, weights=KNN_WEIGHTS) -> tuple[int, str, float, Any]:
+    """(k, weights, validation mean nMSE, fitted regressor) of the best choice; one
+    neighbour search for the largest k serves every k."""
+    from sklearn.neighbors import KNeighborsRegressor  # noqa: PLC0415 (optional at import)
+
+    ks = [k for k in ks if k <= len(x)] or [len(x)]
+    search = KNeighborsRegressor(n_neighbors=max(ks)).fit(x, y)
+    dist, idx = search.kneighbors(xv)
+    best = (math.inf, ks[0], weights[0])
+    for k in ks:
+        for w in weights:
+            d, i = dist[:, :k], idx[:, :k]
+            if w == "uniform":
+                pred = y[i].mean(axis=1)
+            else:
+                inv = 1.0 / np.maximum(d, 1e-12)
+                exact = d <= 1e-12  # as scikit-learn: an exact match takes all the weight
+                inv = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), inv)
+                pred = np.einsum("bk,bkj->bj", inv, y[i]) / inv.sum(axis=1, keepdims=True)
+            score = float(np.mean(nmse_per_joint(pred, yv)))
+            if score < best[0]:
+                best = (score, k, w)
+    score, k, w = best
+    return k, w, score, KNeighborsRegressor(n_neighbors=k, weights=w).fit(x, y)
+
+
+def fit_knn(train_set: Dataset, val_set: Dataset, ks=KNN_KS,
+            weights=KNN_WEIGHTS) -> KNNModel:
+    """k nearest neighbours with k and the weighting chosen on ``val_set``."""
+    _check_parts(train_set, val_set)
+    started = time.perf_counter()
+    scale = _Standardizer.of(_states(train_set))
+    k, w, score, reg = _knn_choice(scale(_states(train_set)), train_set.tau_m,
+                                   scale(_states(val_set)), val_set.tau_m, ks, weights)
+    return KNNModel(reg, scale, k, w, score, time.perf_counter() - started)
+
+
+# -- sparse Gaussian process ----------------------------------------------------------------
+@dataclass
+class SparseGPModel:
+    """One SGPR per joint on the standardized (q, qd, qdd); ``total`` only."""
+
+    joints: list[Any]  # (model, likelihood) per joint, in eval mode
+    scale: _Standardizer
+    tau_mean: np.ndarray
+    tau_std: np.ndarray
+    inducing: int
+    iterations: list[int]
+    fit_seconds: float = 0.0
+
+    def predict(self, q, qd, qdd, batch: int = 4096) -> np.ndarray:
+        import gpytorch  # noqa: PLC0415
+
+        x = torch.as_tensor(self.scale(np.concatenate([q, qd, qdd], axis=1)))
+        out = np.empty((len(x), len(self.joints)))
+        with torch.no_grad(), gpytorch.settings.fast_pred_var():
+            for j, (model, _) in enumerate(self.joints):
+                for i in range(0, len(x), batch):
+                    out[i:i + batch, j] = model(x[i:i + batch]).mean.numpy()
+        return out * self.tau_std + self.tau_mean
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """total (N m); the other latent terms are NaN (a black box has none)."""
+        return _black_box(self.predict(q, qd, qdd))
+
+
+def _sgpr(x: torch.Tensor, y: torch.Tensor, inducing: torch.Tensor):
+    import gpytorch  # noqa: PLC0415
+
+    class SGPR(gpytorch.models.ExactGP):
+        def __init__(self):
+            likelihood = gpytorch.likelihoods.GaussianLikelihood()
+            super().__init__(x, y, likelihood)
+            self.mean_module = gpytorch.means.ConstantMean()
+            base = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(ard_num_dims=x.shape[1]))
+            self.covar_module = gpytorch.kernels.InducingPointKernel(
+                base, inducing_points=inducing.clone(), likelihood=likelihood)
+
+        def forward(self, z):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(z),
+                                                             self.covar_module(z))
+
+    model = SGPR()
+    return model, model.likelihood
+
+
+def fit_sparse_gp(train_set: Dataset, val_set: Dataset, inducing: int = 256,
+                  iterations: int = 150, learning_rate: float = 0.05, check_every: int = 10,
+                  seed: int = 0, threads: int = 2, progress=None) -> SparseGPModel:
+    """A sparse GP per joint (``inducing`` points, started at random training states),
+    ``iterations`` Adam steps on the marginal likelihood; per joint the iterate with
+    the lowest validation MSE (checked every ``check_every`` steps) is kept. float64."""
+    import gpytorch  # noqa: PLC0415
+
+    _check_parts(train_set, val_set)
+    if inducing < 1 or iterations < 1:
+        raise DataError("the sparse GP needs inducing >= 1 and iterations >= 1")
+    started = time.perf_counter()
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        scale = _Standardizer.of(_states(train_set))
+        x = torch.as_tensor(scale(_states(train_set)))
+        xv = torch.as_tensor(scale(_states(val_set)))
+        tau_mean = train_set.tau_m.mean(axis=0)
+        tau_std = np.where(train_set.tau_m.std(axis=0) > 0, train_set.tau_m.std(axis=0), 1.0)
+        y = torch.as_tensor((train_set.tau_m - tau_mean) / tau_std)
+        yv = torch.as_tensor((val_set.tau_m - tau_mean) / tau_std)
+        gen = np.random.default_rng(seed)
+        start = x[gen.choice(len(x), size=min(inducing, len(x)), replace=False)]
+        joints, used = [], []
+        for j in range(train_set.dof):
+            torch.manual_seed(seed + j)
+            model, likelihood = _sgpr(x, y[:, j], start)
+            mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+            opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
+            best = (math.inf, None, 0)
+            for it in range(1, iterations + 1):
+                model.train()
+                likelihood.train()
+                opt.zero_grad()
+                loss = -mll(model(x), y[:, j])
+                loss.backward()
+                opt.step()
+                if it % check_every == 0 or it == iterations:
+                    model.eval()
+                    likelihood.eval()
+                    with torch.no_grad(), gpytorch.settings.fast_pred_var():
+                        err = float(torch.mean((model(xv).mean - yv[:, j]) ** 2))
+                    if err < best[0]:
+                        best = (err, {k: v.clone() for k, v in model.state_dict().items()}, it)
+                if progress is not None:
+                    progress(j, it)
+            model.load_state_dict(best[1])
+            model.eval()
+            likelihood.eval()
+            joints.append((model, likelihood))
+            used.append(best[2])
+        return SparseGPModel(joints, scale, tau_mean, tau_std, inducing, used,
+                             time.perf_counter() - started)
+    finally:
+        torch.set_num_threads(previous)
+
+
+# -- physics plus a non-parametric residual -------------------------------------------------
+@dataclass
+class ResidualModel:
+    """``base`` (a LagrangianModel or any model with ``latents``) plus k-NN on its
+    residual (N m); ``k`` None: the validation part chose no residual, and the model is
+    ``base`` alone."""
+
+    base: Any
+    residual: KNNModel | None
+    base_validation_nmse: float
+    validation_nmse: float
+    fit_seconds: float = 0.0
+
+    @property
+    def k(self) -> int | None:
+        return None if self.residual is None else self.residual.k
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """The base model's latent terms; ``total`` with the residual added, and
+        ``residual`` itself (N m)."""
+        out = dict(base_latents(self.base, q, qd, qdd))
+        extra = (np.zeros_like(out["total"]) if self.residual is None
+                 else self.residual.predict(q, qd, qdd))
+        out["residual"] = extra
+        out["total"] = out["total"] + extra
+        return out
+
+
+def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
+                 ks=KNN_KS, weights=KNN_WEIGHTS) -> ResidualModel:
+    """k-NN on ``base``'s residual tau_m - base(q, qd, qdd) on ``train_set``; k,
+    weighting and whether to add a residual at all chosen on ``val_set``."""
+    _check_parts(train_set, val_set)
+    started = time.perf_counter()
+    own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
+    on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
+    base_score = float(np.mean(nmse_per_joint(on_val, val_set.tau_m)))
+    scale = _Standardizer.of(_states(train_set))
+    k, w, _, reg = _knn_choice(scale(_states(train_set)), train_set.tau_m - own,
+                               scale(_states(val_set)), val_set.tau_m - on_val, ks, weights)
+    knn = KNNModel(reg, scale, k, w, math.nan)
+    with_residual = on_val + knn.predict(val_set.q, val_set.qd, val_set.qdd)
+    score = float(np.mean(nmse_per_joint(with_residual, val_set.tau_m)))
+    knn.validation_nmse = score
+    keep = score < base_score
+    return ResidualModel(base, knn if keep else None, base_score,
+                         score if keep else base_score, time.perf_counter() - started)
