@@ -10,14 +10,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from penndyn import robots, train
+import numpy as np
+
+from penndyn import _folders, robots, train
 from penndyn._io import atomic_write_text
 from penndyn.cli._args import count, output_file, positive, real
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
+from penndyn.metrics import nmse_per_joint
 from penndyn.models import FRICTION_HEADS, MASS_MODELS
 
 DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,64,64"}
+
+
+#: What ``penndyn baseline --method`` fits.
+BASELINE_METHODS = ("least-squares", "mlp", "knn", "gp")
 
 
 def add_parsers(sub) -> None:
@@ -78,17 +85,30 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_train)
 
     p = sub.add_parser("baseline", help="what a user would pick instead, on the same data and "
-                       "split as train: least-squares identification (the robot's URDF) or a "
-                       "black-box MLP")
+                       "split as train: least-squares identification (the robot's URDF), a "
+                       "black-box MLP, k nearest neighbours or a sparse Gaussian process")
     p.add_argument("data", type=Path, help="data set (.npz)")
-    p.add_argument("--method", required=True, choices=["least-squares", "mlp"])
+    p.add_argument("--method", required=True, choices=list(BASELINE_METHODS))
+    p.add_argument("--test", type=Path, metavar="TEST.npz", help="score on this data set "
+                   "(all of DATA then fits: training and validation parts only)")
+    p.add_argument("--validation", choices=list(train.VALIDATION_SPLITS),
+                   default="trajectories", help="how the validation (and test) parts are cut, "
+                   "as penndyn train's --validation")
     p.add_argument("--robot", help="least-squares: the robot (preset, real arm or URDF) whose "
                    "kinematics the regressor uses; default: the data set's robot")
     p.add_argument("--coulomb-velocity", type=positive(), default=0.01,
                    help="least-squares: the Coulomb column is tanh(qd / this) (rad/s)")
     p.add_argument("--hidden", help="mlp: hidden widths (default: as many parameters as "
                    "penndyn train's PENN)")
-    p.add_argument("--epochs", type=count(1), default=train.TrainConfig.epochs)
+    p.add_argument("--steps", type=count(1), help="mlp: the budget in optimizer steps "
+                   f"(default {train.DEFAULT_STEPS} unless --epochs is given)")
+    p.add_argument("--epochs", type=count(1), help="mlp: the budget in epochs instead")
+    p.add_argument("--inducing", type=count(1), default=256, help="gp: inducing points")
+    p.add_argument("--gp-iterations", type=count(1), default=100,
+                   help="gp: Adam steps on the marginal likelihood per joint")
+    p.add_argument("--save", type=Path, metavar="DIR", help="write the fitted model to DIR "
+                   "(penndyn evaluate DIR DATA scores it)")
+    p.add_argument("--force", action="store_true", help="replace a baseline --save holds")
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--threads", type=count(1, 1024), default=2)
     p.add_argument("--json", type=output_file, metavar="FILE")
@@ -180,42 +200,87 @@ def progress() -> bool:
 
 
 def cmd_baseline(args: argparse.Namespace) -> int:
+    from penndyn.data import join  # noqa: PLC0415
     from penndyn.models import ModelConfig, build  # noqa: PLC0415
 
+    options = {"--hidden": ("mlp",), "--steps": ("mlp",), "--epochs": ("mlp",),
+               "--inducing": ("gp",), "--gp-iterations": ("gp",),
+               "--robot": ("least-squares",)}
+    for flag, methods in options.items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        default = {"--inducing": 256, "--gp-iterations": 100}.get(flag)
+        if value is not None and value != default and args.method not in methods:
+            raise PenndynError(f"{flag} applies to --method {' or '.join(methods)}, not "
+                               f"{args.method}")
+    if args.steps is not None and args.epochs is not None:
+        raise PenndynError("give the budget as --steps or as --epochs, not both")
+    if args.save is not None:
+        _folders.ownership(args.save, "baseline")  # refused before any work
     data = Dataset.load(args.data)
-    tc = train.TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads)
+    test_data = Dataset.load(args.test) if args.test else None
+    if test_data is not None and test_data.dof != data.dof:
+        raise PenndynError(f"--test {args.test} has {test_data.dof} joints, {args.data} "
+                           f"{data.dof}")
+    tc = train.TrainConfig(seed=args.seed, threads=args.threads, validation=args.validation,
+                           split=(0.8, 0.15, 0.05) if test_data is not None else (0.7, 0.15,
+                                                                                   0.15))
     train_set, val_set, test_set = train.split_for_training(data, tc)
+    if test_data is not None:  # all of DATA fits; the sliver split off joins training
+        train_set, test_set = join([train_set, test_set]), test_data
     info: dict[str, Any] = {"method": args.method, "train_samples": len(train_set),
-                            "test_samples": len(test_set)}
+                            "validation_samples": len(val_set),
+                            "test_samples": len(test_set), "validation_split": args.validation,
+                            "test": str(args.test) if args.test else "split off DATA"}
+    robot_name = None
     if args.method == "least-squares":
-        name = args.robot or data.metadata.get("robot")
-        if not name:
+        robot_name = args.robot or data.metadata.get("robot")
+        if not robot_name:
             raise PenndynError("least squares needs the robot's kinematics: --robot NAME|URDF")
-        model = train.fit_least_squares(robots.load(name), train_set, args.coulomb_velocity,
-                                        seed=args.seed)
+        model = train.fit_least_squares(robots.load(robot_name), train_set,
+                                        args.coulomb_velocity, seed=args.seed)
         info["base_parameters"] = model.parameters
-        info["fit_seconds"] = model.fit_seconds
-    else:
+    elif args.method == "mlp":
         widths = _widths(args.hidden)
         if widths is None:
             penn = build(ModelConfig("penn", data.dof, _widths(DEFAULT_HIDDEN["penn"])))
             widths = train.mlp_hidden_for(train.parameter_count(penn), data.dof)
         if any(w < 1 for w in widths) or not widths:
             raise PenndynError(f"--hidden widths must be >= 1, got {args.hidden!r}")
-        model = train.train_mlp(train_set, val_set, widths, epochs=args.epochs, seed=args.seed,
-                                threads=args.threads)
-        info.update(hidden=list(widths), parameters=train.parameter_count(model),
-                    fit_seconds=model.fit_seconds)
+        steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None
+                 else args.steps)
+        model = train.train_mlp(train_set, val_set, widths,
+                                epochs=args.epochs or train.TrainConfig.epochs, steps=steps,
+                                seed=args.seed, threads=args.threads)
+        info.update(hidden=list(widths), parameters=train.parameter_count(model))
+    elif args.method == "knn":
+        model = train.fit_knn(train_set, val_set)
+        info.update(k=model.k, weights=model.weights)
+    else:
+        model = train.fit_sparse_gp(train_set, val_set, inducing=args.inducing,
+                                    iterations=args.gp_iterations, seed=args.seed,
+                                    threads=args.threads)
+        info.update(inducing=model.inducing, iterations_kept=model.iterations)
+    info["fit_seconds"] = model.fit_seconds
     scores = train.baseline_errors(model, test_set)
-    scores.pop("predictions")
+    pred = scores.pop("predictions")
     info.update(scores)
+    info["nmse_per_joint"] = nmse_per_joint(pred["total"], test_set.tau_m).tolist()
+    info["nmse"] = float(np.mean(info["nmse_per_joint"]))
+    chosen = {"knn": lambda: f" (k = {model.k}, {model.weights} weights, chosen on "
+                             "validation)"}.get(args.method, lambda: "")()
     print(f"{args.method} on {args.data} (fitted on {len(train_set)} samples in "
-          f"{info['fit_seconds']:.1f} s): test torque error {info['torque_error_percent']:.3f} %")
+          f"{info['fit_seconds']:.1f} s){chosen}: test torque error "
+          f"{info['torque_error_percent']:.3f} %")
     print("  per joint (%): " + _per_joint(info["torque_error_percent_per_joint"]))
+    print("  nMSE per joint: " + _nmse(info["nmse_per_joint"]))
     if args.method == "least-squares":
         friction = {k: v for k, v in model.parameters.items()
                     if k.endswith((".viscous", ".coulomb"))}
         print("  friction: " + ", ".join(f"{k} {v:.4g}" for k, v in friction.items()))
+    if args.save is not None:
+        train.save_baseline(model, args.save, robot_name, force=args.force,
+                            extra={"trained_on": str(args.data)})
+        print(f"  saved to {args.save}")
     write_json(args.json, info)
     return 0
 
@@ -223,6 +288,8 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from penndyn.models import ModelConfig  # noqa: PLC0415
 
+    if args.steps is not None and args.epochs is not None:
+        raise PenndynError("give the budget as --steps or as --epochs, not both")
     data = Dataset.load(args.data)
     alpha: float | str = args.alpha
     if alpha not in ("auto", "scalar", "per-joint"):
@@ -250,8 +317,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     elif args.robot:
         raise PenndynError("--robot gives the chain mass model its kinematics; the network "
                            "mass model does not use it (drop --robot or --mass-model network)")
-    if args.steps is not None and args.epochs is not None:
-        raise PenndynError("give the budget as --steps or as --epochs, not both")
     steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None
              else args.steps)
     tc = train.TrainConfig(
@@ -293,14 +358,35 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from penndyn.eval import evaluate  # noqa: PLC0415
 
-    model = train.load_model(args.model)
     data = Dataset.load(args.data)
+    if train.is_baseline(args.model):
+        return _evaluate_baseline(args, train.load_baseline(args.model), data)
+    model = train.load_model(args.model)
     result = evaluate(model, data)
     print(f"{args.model} on {args.data} ({result['samples']} samples): torque error "
           f"{result['torque_error_percent']:.3f} %")
     print("  per joint (%): " + _per_joint(result["torque_error_percent_per_joint"]))
     print("  nMSE per joint: " + _nmse(result["nmse_per_joint"]))
     print("  MAE (N m): " + "  ".join(f"{k} {v:.4g}" for k, v in result["mae"].items()))
+    write_json(args.json, result)
+    return 0
+
+
+def _evaluate_baseline(args: argparse.Namespace, model: Any, data: Dataset) -> int:
+    """``evaluate`` of a baseline folder: the torque only (a black box has no latents;
+    least squares' are not scored here)."""
+    if model.latents(data.q[:1], data.qd[:1], data.qdd[:1])["total"].shape[1] != data.dof:
+        raise PenndynError(f"{args.model} was fitted for another number of joints than "
+                           f"{args.data}'s {data.dof}")
+    scores = train.baseline_errors(model, data)
+    pred = scores.pop("predictions")
+    per_joint = nmse_per_joint(pred["total"], data.tau_m).tolist()
+    result = {"samples": len(data), **scores, "nmse_per_joint": per_joint,
+              "nmse": float(np.mean(per_joint))}
+    print(f"{args.model} (a baseline) on {args.data} ({len(data)} samples): torque error "
+          f"{result['torque_error_percent']:.3f} %")
+    print("  per joint (%): " + _per_joint(result["torque_error_percent_per_joint"]))
+    print("  nMSE per joint: " + _nmse(per_joint))
     write_json(args.json, result)
     return 0
 

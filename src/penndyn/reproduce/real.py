@@ -74,7 +74,7 @@ class RealBudget:
 
     steps: int = train.DEFAULT_STEPS
     gp_inducing: int = 256
-    gp_iterations: int = 150
+    gp_iterations: int = 100
     max_rows: int | None = None  # every k-th row kept so that at most this many remain
 
     @staticmethod
@@ -190,9 +190,13 @@ def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
     fit_rows, val = parts
     total = {name: train.base_latents(model, d.q, d.qd, d.qdd)["total"]
              for name, d in (("train", fit_rows), ("validation", val), ("test", test))}
+    validation = _scores(total["validation"], val)
+    # the nMSE a model was chosen by: k-NN and the residual score their choice on the
+    # validation rows before they join the neighbours
+    chosen = getattr(model, "validation_nmse", validation["nmse"])
     return {"method": method, "train_seconds": seconds,
             "train": _scores(total["train"], fit_rows),
-            "validation": _scores(total["validation"], val),
+            "validation": validation, "selection_nmse": chosen,
             "test": _scores(total["test"], test),
             "stretch": np.round(total["test"][:STRETCH], 5).tolist(), **(extra or {})}
 
@@ -222,8 +226,8 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
     base = _row(method, result.model, seconds, parts, test, info)
     started = time.perf_counter()
     hybrid = train.fit_residual(result.model, *parts)
-    extra = {"residual_k": hybrid.k,
-             "residual_weights": None if hybrid.residual is None else hybrid.residual.weights}
+    extra = {"residual_k": hybrid.k, "residual_weights": hybrid.weights,
+             "blend": hybrid.blend}
     both = _row(method + RESIDUAL, hybrid, seconds + time.perf_counter() - started, parts,
                 test, {**info, **extra})
     return [base, both]
@@ -264,7 +268,7 @@ def _verdicts(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
     others = [r for r in fitted if r["method"] in ALTERNATIVES]
     if not own:
         return {}
-    best = min(own, key=lambda r: r["validation"]["nmse"])
+    best = min(own, key=lambda r: r["selection_nmse"])
     per_joint = np.array(best["test"]["nmse_per_joint"])
     out: dict[str, Any] = {"best": best["method"], "best_test_nmse": best["test"]["nmse"]}
     if others:
@@ -305,7 +309,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     config = train.TrainConfig(steps=budget.steps, split=FIT_SPLIT, seed=seed, threads=threads,
                                min_static=10 if quick else 100)
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-                "fit_split": list(FIT_SPLIT), "blocks": [BLOCKS, TEST_BLOCKS]}
+                "fit_split": list(FIT_SPLIT), "blocks": [BLOCKS, TEST_BLOCKS],
+                "neighbours": "training and validation rows", "residual": "blend"}
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "real.jsonl"
     done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
@@ -357,7 +362,7 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
              "test_error_percent": row["test"]["error_percent"] if "test" in row else None,
              **{f"nmse_{j + 1}": row["test"]["nmse_per_joint"][j] if "test" in row else None
                 for j in range(r["dof"])},
-             "validation_nmse": row["validation"]["nmse"] if "test" in row else None,
+             "validation_nmse": row["selection_nmse"] if "test" in row else None,
              "train_nmse": row["train"]["nmse"] if "test" in row else None,
              "train_seconds": row.get("train_seconds")}
             for r in results for row in r["rows"]]
@@ -387,7 +392,12 @@ def _markdown(payload: dict[str, Any]) -> str:
              "and per joint); error % = 100 ||tau_hat - tau|| / ||tau||. Every method fits on "
              "the same training and validation rows; penndyn's best is the one of its models "
              "with the lowest validation nMSE. `+knn`: plus k nearest neighbours on the "
-             "model's residual (k chosen on validation; k - means no residual helped there). "
+             "model's residual: per joint j, tau_j = knn(tau)_j + b_j (model_j - "
+             "knn(model)_j), the neighbours' torque corrected by the physics' change from "
+             "them to the query state (b = 1: model plus k-NN on its residual; b = 0: plain "
+             "k-NN); k, weighting and b chosen on validation. k-NN and the residual draw "
+             "their neighbours from the training and validation rows once chosen, and are "
+             "ranked by their validation nMSE before that. "
              f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
              f"{payload['budget']['gp_inducing']} inducing points.", ""]
     for name, info in payload["data"].items():
@@ -409,7 +419,9 @@ def _markdown(payload: dict[str, Any]) -> str:
                 elif row.get("converged"):
                     notes.append("converged")
                 if "residual_k" in row:
-                    notes.append(f"k={row['residual_k'] or '-'}")
+                    notes.append("no residual" if row["residual_k"] is None else
+                                 f"k={row['residual_k']} {row['residual_weights']}, physics "
+                                 "blend " + " ".join(f"{b:.2f}" for b in row["blend"]))
                 if "k" in row:
                     notes.append(f"k={row['k']} {row['weights']}")
                 star = "**" if row["method"] == v.get("best") else ""
@@ -417,7 +429,7 @@ def _markdown(payload: dict[str, Any]) -> str:
                     f"| {star}{row['method']}{star} | {_g(row['test']['nmse'])} | "
                     + " ".join(_g(x) for x in row["test"]["nmse_per_joint"])
                     + f" | {row['test']['error_percent']:.2f} | {_g(row['train']['nmse'])} | "
-                    f"{_g(row['validation']['nmse'])} | {row['train_seconds']:.0f} | "
+                    f"{_g(row['selection_nmse'])} | {row['train_seconds']:.0f} | "
                     + ", ".join(notes) + " |")
             lines += ["", _verdict_text(v), ""]
     lines += ["![per-joint test nMSE](real.png)", ""]
@@ -482,7 +494,7 @@ def _plot_stretch(path: Path, results: list[dict[str, Any]]) -> None:
         fitted = [row for row in r["rows"] if "test" in row]
         best = next((row for row in fitted if row["method"] == r["verdict"].get("best")), None)
         others = [row for row in fitted if row["method"] in ALTERNATIVES]
-        rival = min(others, key=lambda row: row["validation"]["nmse"]) if others else None
+        rival = min(others, key=lambda row: row["selection_nmse"]) if others else None
         for j in range(dof):
             ax = axes[j, col]
             ax.plot(measured[:, j], color="black", lw=1.2, label="measured")

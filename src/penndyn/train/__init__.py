@@ -6,6 +6,7 @@
 >>> model = train.load_model("model/")                                     # doctest: +SKIP
 """
 
+from penndyn.train._baseline_folder import is_baseline, load_baseline, save_baseline
 from penndyn.train._baselines import (
     LeastSquaresModel,
     MLPModel,
@@ -76,6 +77,9 @@ __all__ = [
     "choose_alpha",
     "choose_joint_scaling",
     "fit_knn",
+    "is_baseline",
+    "load_baseline",
+    "save_baseline",
     "fit_least_squares",
     "fit_residual",
     "fit_sparse_gp",

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -88,6 +89,8 @@ class KNNModel:
     weights: str
     validation_nmse: float
     fit_seconds: float = 0.0
+    rows: np.ndarray | None = None  # the scaled states the neighbours are drawn from
+    targets: np.ndarray | None = None  # their torques (N m)
 
     def predict(self, q, qd, qdd) -> np.ndarray:
         x = self.scale(np.concatenate([q, qd, qdd], axis=1))
@@ -98,42 +101,55 @@ class KNNModel:
         return _black_box(self.predict(q, qd, qdd))
 
 
-def _knn_choice(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray,
-                ks=KNN_KS, weights=KNN_WEIGHTS) -> tuple[int, str, float, Any]:
-    """(k, weights, validation mean nMSE, fitted regressor) of the best choice; one
-    neighbour search for the largest k serves every k."""
-    from sklearn.neighbors import KNeighborsRegressor  # noqa: PLC0415 (optional at import)
+def _neighbour_mean(dist: np.ndarray, idx: np.ndarray, y: np.ndarray, k: int,
+                    weights: str) -> np.ndarray:
+    """The prediction of k-NN from the ``k`` nearest of precomputed neighbours, as
+    scikit-learn's ``KNeighborsRegressor`` makes it."""
+    d, i = dist[:, :k], idx[:, :k]
+    if weights == "uniform":
+        return y[i].mean(axis=1)
+    inv = 1.0 / np.maximum(d, 1e-12)
+    exact = d <= 1e-12  # as scikit-learn: an exact match takes all the weight
+    inv = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), inv)
+    return np.einsum("bk,bkj->bj", inv, y[i]) / inv.sum(axis=1, keepdims=True)
+
+
+def _neighbours(x: np.ndarray, xv: np.ndarray, ks) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The k to try and one neighbour search for the largest of them."""
+    from sklearn.neighbors import NearestNeighbors  # noqa: PLC0415
 
     ks = [k for k in ks if k <= len(x)] or [len(x)]
-    search = KNeighborsRegressor(n_neighbors=max(ks)).fit(x, y)
-    dist, idx = search.kneighbors(xv)
-    best = (math.inf, ks[0], weights[0])
-    for k in ks:
-        for w in weights:
-            d, i = dist[:, :k], idx[:, :k]
-            if w == "uniform":
-                pred = y[i].mean(axis=1)
-            else:
-                inv = 1.0 / np.maximum(d, 1e-12)
-                exact = d <= 1e-12  # as scikit-learn: an exact match takes all the weight
-                inv = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), inv)
-                pred = np.einsum("bk,bkj->bj", inv, y[i]) / inv.sum(axis=1, keepdims=True)
-            score = float(np.mean(nmse_per_joint(pred, yv)))
-            if score < best[0]:
-                best = (score, k, w)
-    score, k, w = best
-    return k, w, score, KNeighborsRegressor(n_neighbors=k, weights=w).fit(x, y)
+    dist, idx = NearestNeighbors(n_neighbors=max(ks)).fit(x).kneighbors(xv)
+    return ks, dist, idx
+
+
+def _regressor(x: np.ndarray, y: np.ndarray, k: int, weights: str):
+    from sklearn.neighbors import KNeighborsRegressor  # noqa: PLC0415
+
+    return KNeighborsRegressor(n_neighbors=min(k, len(x)), weights=weights).fit(x, y)
 
 
 def fit_knn(train_set: Dataset, val_set: Dataset, ks=KNN_KS,
             weights=KNN_WEIGHTS) -> KNNModel:
-    """k nearest neighbours with k and the weighting chosen on ``val_set``."""
+    """k nearest neighbours with k and the weighting chosen on ``val_set``, then fitted
+    on the training and validation rows together (what a user of k-NN would do: the
+    validation rows are data too)."""
     _check_parts(train_set, val_set)
     started = time.perf_counter()
     scale = _Standardizer.of(_states(train_set))
-    k, w, score, reg = _knn_choice(scale(_states(train_set)), train_set.tau_m,
-                                   scale(_states(val_set)), val_set.tau_m, ks, weights)
-    return KNNModel(reg, scale, k, w, score, time.perf_counter() - started)
+    y, yv = train_set.tau_m, val_set.tau_m
+    ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
+    best = (math.inf, ks[0], weights[0])
+    for k in ks:
+        for w in weights:
+            score = float(np.mean(nmse_per_joint(_neighbour_mean(dist, idx, y, k, w), yv)))
+            if score < best[0]:
+                best = (score, k, w)
+    score, k, w = best
+    rows, targets = scale(np.concatenate([_states(train_set), _states(val_set)])), \
+        np.concatenate([y, yv])
+    return KNNModel(_regressor(rows, targets, k, w), scale, k, w, score,
+                    time.perf_counter() - started, rows, targets)
 
 
 # -- sparse Gaussian process ----------------------------------------------------------------
@@ -154,7 +170,9 @@ class SparseGPModel:
 
         x = torch.as_tensor(self.scale(np.concatenate([q, qd, qdd], axis=1)))
         out = np.empty((len(x), len(self.joints)))
-        with torch.no_grad(), gpytorch.settings.fast_pred_var():
+        with torch.no_grad(), gpytorch.settings.fast_pred_var(), warnings.catch_warnings():
+            # predicting at the training states themselves is fine (training-row errors)
+            warnings.simplefilter("ignore", gpytorch.utils.warnings.GPInputWarning)
             for j, (model, _) in enumerate(self.joints):
                 for i in range(0, len(x), batch):
                     out[i:i + batch, j] = model(x[i:i + batch]).mean.numpy()
@@ -248,46 +266,77 @@ def fit_sparse_gp(train_set: Dataset, val_set: Dataset, inducing: int = 256,
 @dataclass
 class ResidualModel:
     """``base`` (a LagrangianModel or any model with ``latents``) plus k-NN on its
-    residual (N m); ``k`` None: the validation part chose no residual, and the model is
-    ``base`` alone."""
+    residual, per joint j: tau_j = knn(tau)_j + blend_j (base_j - knn(base)_j) (N m), the
+    neighbours' torque corrected by the physics' change from them to the query state;
+    blend 1 is the plain residual model base + knn(tau - base), 0 plain k-NN. ``residual``
+    None: the validation part chose no residual, and the model is ``base`` alone."""
 
     base: Any
-    residual: KNNModel | None
+    residual: Any | None  # KNeighborsRegressor of (tau_m, base total) on scaled states
+    scale: _Standardizer | None
+    k: int | None
+    weights: str | None
+    blend: list[float] | None
     base_validation_nmse: float
     validation_nmse: float
     fit_seconds: float = 0.0
-
-    @property
-    def k(self) -> int | None:
-        return None if self.residual is None else self.residual.k
 
     def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
         """The base model's latent terms; ``total`` with the residual added, and
         ``residual`` itself (N m)."""
         out = dict(base_latents(self.base, q, qd, qdd))
-        extra = (np.zeros_like(out["total"]) if self.residual is None
-                 else self.residual.predict(q, qd, qdd))
-        out["residual"] = extra
-        out["total"] = out["total"] + extra
+        total = out["total"]
+        if self.residual is None:
+            out["residual"] = np.zeros_like(total)
+            return out
+        x = self.scale(np.concatenate([q, qd, qdd], axis=1))
+        both = np.asarray(self.residual.predict(x), np.float64).reshape(len(x), -1)
+        dof = total.shape[1]
+        new = both[:, :dof] + np.asarray(self.blend) * (total - both[:, dof:])
+        out["residual"] = new - total
+        out["total"] = new
         return out
+
+
+def _blend(target: np.ndarray, neighbours: np.ndarray, base: np.ndarray,
+           base_neighbours: np.ndarray) -> np.ndarray:
+    """Per joint the weight in [0, 1] of the physics' correction that fits ``target``
+    best in least squares."""
+    r, d = target - neighbours, base - base_neighbours
+    den = np.sum(d * d, axis=0)
+    return np.clip(np.sum(r * d, axis=0) / np.where(den > 0, den, 1.0), 0.0, 1.0)
 
 
 def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
                  ks=KNN_KS, weights=KNN_WEIGHTS) -> ResidualModel:
-    """k-NN on ``base``'s residual tau_m - base(q, qd, qdd) on ``train_set``; k,
-    weighting and whether to add a residual at all chosen on ``val_set``."""
+    """k-NN of the torque corrected by ``base`` (see ``ResidualModel``); k, the
+    weighting, the blend per joint and whether to correct ``base`` at all chosen on
+    ``val_set``; the neighbours then drawn from the training and validation rows."""
     _check_parts(train_set, val_set)
     started = time.perf_counter()
     own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
     on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
-    base_score = float(np.mean(nmse_per_joint(on_val, val_set.tau_m)))
+    yv = val_set.tau_m
+    base_score = float(np.mean(nmse_per_joint(on_val, yv)))
     scale = _Standardizer.of(_states(train_set))
-    k, w, _, reg = _knn_choice(scale(_states(train_set)), train_set.tau_m - own,
-                               scale(_states(val_set)), val_set.tau_m - on_val, ks, weights)
-    knn = KNNModel(reg, scale, k, w, math.nan)
-    with_residual = on_val + knn.predict(val_set.q, val_set.qd, val_set.qdd)
-    score = float(np.mean(nmse_per_joint(with_residual, val_set.tau_m)))
-    knn.validation_nmse = score
-    keep = score < base_score
-    return ResidualModel(base, knn if keep else None, base_score,
-                         score if keep else base_score, time.perf_counter() - started)
+    ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
+    targets = np.concatenate([train_set.tau_m, own], axis=1)
+    dof = train_set.dof
+    best = (math.inf, ks[0], weights[0], None)
+    for k in ks:
+        for w in weights:
+            both = _neighbour_mean(dist, idx, targets, k, w)
+            blend = _blend(yv, both[:, :dof], on_val, both[:, dof:])
+            pred = both[:, :dof] + blend * (on_val - both[:, dof:])
+            score = float(np.mean(nmse_per_joint(pred, yv)))
+            if score < best[0]:
+                best = (score, k, w, blend)
+    score, k, w, blend = best
+    if not score < base_score:
+        return ResidualModel(base, None, None, None, None, None, base_score, base_score,
+                             time.perf_counter() - started)
+    rows = np.concatenate([_states(train_set), _states(val_set)])
+    reg = _regressor(scale(rows), np.concatenate([targets, np.concatenate([yv, on_val], 1)]),
+                     k, w)
+    return ResidualModel(base, reg, scale, k, w, [float(b) for b in blend], base_score, score,
+                         time.perf_counter() - started)

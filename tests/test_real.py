@@ -1,0 +1,367 @@
+"""Real-robot logs: nMSE, the training budget in steps, validation splits, the
+non-parametric baselines and the residual model, and ``reproduce real`` on a small
+folder written here (the tests do not read the shipped logs or ../shared)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import arm_urdf
+
+from penndyn import robots, sim, train
+from penndyn.cli import main
+from penndyn.data import Dataset, read_csv, write_csv
+from penndyn.errors import DataError, PenndynError
+from penndyn.metrics import joint_scores, nmse_per_joint
+from penndyn.models import ModelConfig
+
+
+def _table(rows: int, dof: int, seed: int = 0, noise: float = 0.0,
+           fn=lambda s: np.sin(s)) -> Dataset:
+    """A log of ``rows`` samples whose torque is ``fn`` of q (plus noise)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(rows) / 50.0
+    q = np.stack([np.sin(0.7 * (j + 1) * t + j) for j in range(dof)], axis=1)
+    qd = np.gradient(q, t, axis=0)
+    qdd = np.gradient(qd, t, axis=0)
+    tau = fn(q) * (1 + np.arange(dof)) + noise * rng.normal(size=q.shape)
+    return Dataset(t=t, q=q, qd=qd, qdd=qdd, tau_m=tau)
+
+
+# -- metric -----------------------------------------------------------------------------------
+def test_nmse_is_mse_over_each_joints_variance():
+    rng = np.random.default_rng(1)
+    actual = rng.normal(size=(200, 3)) * [1.0, 10.0, 0.01]
+    pred = actual + rng.normal(size=(200, 3)) * [0.1, 1.0, 0.001]
+    expected = np.mean((pred - actual) ** 2, axis=0) / np.var(actual, axis=0)
+    np.testing.assert_allclose(nmse_per_joint(pred, actual), expected, rtol=1e-12)
+    scores = joint_scores(pred, actual)
+    assert scores["nmse"] == pytest.approx(expected.mean())
+    assert len(scores["error_percent_per_joint"]) == 3
+    # predicting each joint's mean scores 1 on every joint
+    np.testing.assert_allclose(nmse_per_joint(np.broadcast_to(actual.mean(0), actual.shape),
+                                              actual), 1.0, rtol=1e-12)
+
+
+def test_nmse_of_a_constant_joint():
+    actual = np.ones((10, 2))
+    actual[:, 1] = np.arange(10)
+    exact = nmse_per_joint(actual.copy(), actual)
+    assert exact[0] == 0.0 and exact[1] == 0.0
+    off = actual.copy()
+    off[:, 0] += 1
+    assert math.isinf(nmse_per_joint(off, actual)[0])
+
+
+# -- budget and splits ------------------------------------------------------------------------
+def test_budget_in_steps_does_not_shrink_with_the_data():
+    config = train.TrainConfig(epochs=300, steps=1000, batch_size=100, patience=60)
+    assert train.budget_epochs(config, 300, 1000) == (100, 20)  # 10 batches an epoch
+    assert train.budget_epochs(config, 300, 10000) == (10, 2)  # 100 batches an epoch
+    assert train.budget_epochs(config, 150, 1000) == (50, 10)  # a phase of half the epochs
+    assert train.budget_epochs(config, 0, 1000)[0] == 0
+    plain = train.TrainConfig(epochs=300, patience=60)
+    assert train.budget_epochs(plain, 300, 10000) == (300, 60)
+    with pytest.raises(PenndynError, match="steps"):
+        train.TrainConfig(steps=0)
+    with pytest.raises(PenndynError, match="validation"):
+        train.TrainConfig(validation="shuffle")
+
+
+def test_training_counts_steps_and_reports_convergence():
+    data = _table(400, 2)
+    config = train.TrainConfig(steps=24, batch_size=64, validation="rows", threads=1,
+                               patience=1000)
+    m = train.train(data, ModelConfig("penn", 2, hidden=(16,)), config).metrics
+    batches = math.ceil(m["samples"]["train"] / 64)
+    assert m["optimizer_steps"] == batches * math.ceil(24 / batches)
+    assert m["validation_split"] == "rows"
+    assert isinstance(m["converged"], bool)
+    assert len(m["train_nmse_per_joint"]) == 2 and m["train_error_percent"] > 0
+    assert len(m["test_nmse_per_joint"]) == 2
+
+
+def test_validation_by_rows_and_by_segments():
+    data = _table(1000, 2)
+    parts = train.split_for_training(data, train.TrainConfig(validation="rows"))
+    rows = np.concatenate([p.t for p in parts])
+    assert sorted(rows.tolist()) == sorted(data.t.tolist())  # a partition of the rows
+    assert [len(p) for p in parts] == [700, 150, 150]
+    assert all(np.all(np.diff(p.t) > 0) for p in parts)
+    # rows are interleaved: test rows lie between training rows
+    assert parts[0].t.min() < parts[2].t.min() < parts[2].t.max() < parts[0].t.max()
+    pieces = train.split_for_training(data, train.TrainConfig(validation="segments"))
+    assert sum(len(p) for p in pieces) == len(data)
+    # by segment: each part is made of whole pieces of 1/20 of the duration (50 rows)
+    for p in pieces:
+        index = np.rint(p.t * 50).astype(int)
+        assert set(np.unique(index // 50)) == {i // 50 for i in index}
+        assert len(p) % 50 == 0
+
+
+def test_mlp_budget_in_steps():
+    data = _table(300, 2)
+    tr, val, _ = train.split_for_training(data, train.TrainConfig(validation="rows"))
+    with pytest.raises(DataError, match="steps"):
+        train.train_mlp(tr, val, (8,), steps=0)
+    model = train.train_mlp(tr, val, (8,), steps=5, batch_size=64, threads=1)
+    assert model.latents(val.q, val.qd, val.qdd)["total"].shape == (len(val), 2)
+
+
+# -- non-parametric baselines -----------------------------------------------------------------
+def test_knn_chooses_k_on_the_validation_part():
+    from sklearn.neighbors import KNeighborsRegressor
+
+    smooth = _table(1500, 2)
+    tr, val, _ = train.split_for_training(smooth, train.TrainConfig(validation="rows"))
+    model = train.fit_knn(tr, val)
+    x = np.concatenate([tr.q, tr.qd, tr.qdd], axis=1)
+    xv = np.concatenate([val.q, val.qd, val.qdd], axis=1)
+    mean, std = x.mean(0), x.std(0)
+    scores = {(k, w): np.mean(nmse_per_joint(
+        KNeighborsRegressor(n_neighbors=k, weights=w).fit((x - mean) / std, tr.tau_m)
+        .predict((xv - mean) / std), val.tau_m)) for k in train.KNN_KS
+        for w in ("uniform", "distance")}
+    assert min(scores, key=scores.get) == (model.k, model.weights)  # scikit-learn agrees
+    assert model.validation_nmse == pytest.approx(min(scores.values()), rel=1e-9)
+    rng = np.random.default_rng(0)
+    noise = _table(1500, 2)
+    noise = Dataset(t=noise.t, q=noise.q, qd=noise.qd, qdd=noise.qdd,
+                    tau_m=rng.normal(size=noise.tau_m.shape))
+    parts = train.split_for_training(noise, train.TrainConfig(validation="rows"))
+    model = train.fit_knn(parts[0], parts[1])
+    assert model.k >= 20  # pure noise: average as many as possible
+    assert np.isnan(model.latents(noise.q, noise.qd, noise.qdd)["gravity"]).all()
+
+
+def test_residual_helps_a_wrong_model_and_leaves_a_right_one():
+    data = _table(1500, 2)
+    tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
+
+    class Model:
+        def __init__(self, gain):
+            self.gain = gain
+
+        def latents(self, q, qd, qdd):
+            total = self.gain * np.sin(q) * np.array([1.0, 2.0])
+            return {"total": total, "gravity": total, "friction": 0 * total}
+
+    hybrid = train.fit_residual(Model(0.5), tr, val)  # half the torque is missing
+    assert hybrid.k is not None and hybrid.validation_nmse < hybrid.base_validation_nmse
+    pred = hybrid.latents(test.q, test.qd, test.qdd)
+    assert np.mean(nmse_per_joint(pred["total"], test.tau_m)) < 0.01
+    np.testing.assert_allclose(pred["gravity"], 0.5 * np.sin(test.q) * [1.0, 2.0])
+    assert len(hybrid.blend) == 2 and all(0 <= b <= 1 for b in hybrid.blend)
+    # sparse rows, a nearly right model: the physics' correction between neighbours
+    # carries most of the weight, and the hybrid beats k-NN alone
+    sparse = [p.select(np.arange(0, len(p), 15)) for p in (tr, val)]
+    near = train.fit_residual(Model(0.9), *sparse)
+    knn = train.fit_knn(*sparse)
+    assert min(near.blend) > 0.5
+    own = near.latents(test.q, test.qd, test.qdd)["total"]
+    alone = knn.latents(test.q, test.qd, test.qdd)["total"]
+    assert np.mean(nmse_per_joint(own, test.tau_m)) < 0.5 * np.mean(
+        nmse_per_joint(alone, test.tau_m))
+    exact = train.fit_residual(Model(1.0), tr, val)  # nothing to add
+    assert exact.k is None and exact.validation_nmse == exact.base_validation_nmse
+    np.testing.assert_array_equal(exact.latents(test.q, test.qd, test.qdd)["residual"], 0.0)
+
+
+def test_sparse_gp_fits_a_smooth_function():
+    data = _table(600, 2, noise=0.01)
+    tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
+    model = train.fit_sparse_gp(tr, val, inducing=32, iterations=60, threads=1)
+    pred = model.latents(test.q, test.qd, test.qdd)["total"]
+    assert np.max(nmse_per_joint(pred, test.tau_m)) < 0.02
+    assert all(1 <= i <= 60 for i in model.iterations)
+    with pytest.raises(DataError, match="inducing"):
+        train.fit_sparse_gp(tr, val, inducing=0)
+
+
+def test_gzip_csv_reads_like_the_csv(tmp_path):
+    data = _table(50, 2)
+    plain = write_csv(data, tmp_path / "log.csv")
+    packed = tmp_path / "log.csv.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    a, b = read_csv(plain, 2), read_csv(packed, 2)
+    np.testing.assert_array_equal(a.tau_m, b.tau_m)
+    np.testing.assert_array_equal(a.q, b.q)
+    broken = tmp_path / "broken.csv.gz"
+    broken.write_bytes(gzip.compress(plain.read_bytes())[:40])
+    with pytest.raises(DataError):
+        read_csv(broken, 2)
+
+
+# -- the benchmark ----------------------------------------------------------------------------
+def _folder(root: Path, name: str, urdf: bool) -> Path:
+    """A data set folder like the shipped ones: a simulated two-link arm's log as CSV with
+    the shipped files' columns (no time column, a rate in dataset.json)."""
+    folder = root / name
+    folder.mkdir(parents=True)
+    text = arm_urdf("arm", (0.2, 0.2), (1.0, 0.5), 0.02, "zy", (-3, -2), (3, 2), (0.1, 0.1))
+    (root / "arm.urdf").write_text(text)
+    robot = robots.load(str(root / "arm.urdf"))
+    if urdf:
+        (folder / "robot.urdf").write_text(text)
+    for stem, seed in (("train", 0), ("test", 1)):
+        refs = sim.random_trajectories(robot, 1, 8.0, "mixed", seed)
+        log = sim.simulate(robot, refs, 8.0, 50.0, seed=seed)
+        cols = {f"q_{j + 1}": log.q[:, j] for j in range(2)}
+        cols |= {f"qd_{j + 1}": log.qd[:, j] for j in range(2)}
+        cols |= {f"qdd_{j + 1}": log.qdd[:, j] for j in range(2)}
+        cols |= {f"tau_{j + 1}": log.tau_m[:, j] for j in range(2)}
+        lines = [",".join(cols)] + [",".join(f"{v:.9g}" for v in row)
+                                    for row in np.stack(list(cols.values()), axis=1)]
+        (folder / f"{stem}.csv").write_text("\n".join(lines) + "\n")
+    spec = {"dof": 2, "rate": 50.0, "given_split": "rows", "description": "a test arm",
+            "columns": {"q": "q_{i}", "qd": "qd_{i}", "qdd": "qdd_{i}", "tau_m": "tau_{i}"}}
+    (folder / "dataset.json").write_text(json.dumps(spec))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def real_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("real")
+    _folder(root / "sets", "arm-urdf", urdf=True)
+    return root
+
+
+def test_reproduce_real_quick(capsys, real_root):
+    out = real_root / "report"
+    argv = ["reproduce", "real", "--quick", "--data", str(real_root / "sets"), "--threads",
+            "1", "--out", str(out)]
+    assert main(argv) == 0
+    payload = json.loads((out / "real.json").read_text())
+    assert [r["split"] for r in payload["results"]] == ["given", "segments"]
+    given = payload["results"][0]
+    methods = [row["method"] for row in given["rows"]]
+    for m in ("penn", "penn+knn", "penn-chain", "penn-chain+knn", "mlp", "least-squares",
+              "knn", "gp"):
+        assert m in methods
+    tspenn = next(row for row in given["rows"] if row["method"] == "tspenn")
+    assert "skipped" in tspenn or "test" in tspenn
+    for row in given["rows"]:
+        if "test" in row:
+            assert len(row["test"]["nmse_per_joint"]) == 2
+            assert len(row["stretch"][0]) == 2
+    v = given["verdict"]
+    assert v["best"] in methods and "every_alternative_every_joint" in v
+    assert "chain_at_or_below_least_squares" in v
+    # the scores are those of the predictions: least squares on a log whose model class
+    # it contains is exact up to the noise
+    ls = next(row for row in given["rows"] if row["method"] == "least-squares")
+    assert ls["test"]["nmse"] < 0.05
+    assert "quick mode" in (out / "real.md").read_text()
+    for name in ("real.png", "real-arm-urdf.png", "real.csv", "real.jsonl"):
+        assert (out / name).stat().st_size > 0
+    # resumed from the journal: the same report, nothing refitted
+    lines = (out / "real.jsonl").read_text().count("\n")
+    assert main(argv) == 0
+    assert (out / "real.jsonl").read_text().count("\n") == lines
+    again = json.loads((out / "real.json").read_text())
+    assert again["results"][0]["rows"] == payload["results"][0]["rows"]
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("no test", "has no test.csv"),
+    ("dof", "more joints than dof"),
+    ("columns", "tau"),
+    ("urdf", "its chain does not match the data"),
+    ("spec", "unknown key"),
+])
+def test_reproduce_real_bad_folder_is_one_line(capsys, tmp_path, real_root, damage, message):
+    import shutil
+
+    folder = tmp_path / "sets" / "arm"
+    shutil.copytree(real_root / "sets" / "arm-urdf", folder)
+    spec = json.loads((folder / "dataset.json").read_text())
+    if damage == "no test":
+        (folder / "test.csv").unlink()
+    elif damage == "dof":
+        spec["dof"] = 1
+    elif damage == "columns":
+        text = (folder / "train.csv").read_text().replace("tau_2", "torque_2", 1)
+        (folder / "train.csv").write_text(text)
+    elif damage == "urdf":
+        text = arm_urdf("one", (0.2,), (1.0,), 0.02, "z", (-3,), (3,), (0,))
+        (folder / "robot.urdf").write_text(text)
+    else:
+        spec["rte"] = 50
+    (folder / "dataset.json").write_text(json.dumps(spec))
+    out = tmp_path / "report"
+    status = main(["reproduce", "real", "--quick", "--data", str(tmp_path / "sets"),
+                   "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()  # nothing written
+
+
+def test_reproduce_real_options_are_checked(capsys, tmp_path):
+    assert main(["reproduce", "real", "--quick", "--splits", "speed", "--data",
+                 str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert main(["reproduce", "arms", "--quick", "--data", str(tmp_path)]) == 2
+    assert main(["reproduce", "real", "--quick", "--data", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown split" in err and "--data applies to reproduce real" in err
+    assert "folder not found" in err
+    assert main(["train", "x.npz", "--model", "penn", "--out", str(tmp_path / "m"),
+                 "--steps", "10", "--epochs", "3"]) == 2
+    assert "--steps or as --epochs, not both" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["knn", "mlp", "gp", "least-squares"])
+def test_baseline_test_file_save_and_evaluate(capsys, tmp_path, friction_robot, method):
+    refs = sim.random_trajectories(friction_robot, 3, 4.0, "mixed", seed=5)
+    data = sim.simulate(friction_robot, refs, 4.0, rate=50.0, seed=5)
+    held = sim.simulate(friction_robot, sim.random_trajectories(friction_robot, 1, 4.0,
+                                                                "mixed", seed=6),
+                        4.0, rate=50.0, seed=6)
+    data.save(tmp_path / "d.npz")
+    held.save(tmp_path / "held.npz")
+    extra = {"knn": [], "mlp": ["--steps", "20", "--hidden", "8"],
+             "gp": ["--inducing", "8", "--gp-iterations", "3"], "least-squares": []}[method]
+    out = tmp_path / "model"
+    argv = ["baseline", str(tmp_path / "d.npz"), "--method", method, "--test",
+            str(tmp_path / "held.npz"), "--save", str(out), "--threads", "1",
+            "--json", str(tmp_path / "b.json"), *extra]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "nMSE per joint" in text and "saved to" in text
+    info = json.loads((tmp_path / "b.json").read_text())
+    assert info["test_samples"] == len(held)  # scored on the given file
+    assert info["train_samples"] + info["validation_samples"] == len(data)
+    assert len(info["nmse_per_joint"]) == 3
+    # the saved model predicts what the fitted one did
+    assert main(["evaluate", str(out), str(tmp_path / "held.npz"), "--json",
+                 str(tmp_path / "e.json")]) == 0
+    again = json.loads((tmp_path / "e.json").read_text())
+    np.testing.assert_allclose(again["nmse_per_joint"], info["nmse_per_joint"], rtol=1e-5,
+                               atol=1e-9)
+    if method == "least-squares":
+        assert info["nmse"] < 1e-6  # its model class holds the truth
+    capsys.readouterr()
+    assert main(argv) == 2  # a baseline is there: not replaced without --force
+    assert "--force" in capsys.readouterr().err
+    assert main([*argv, "--force"]) == 0
+    # a folder penndyn did not write is refused before any work, and left as it was
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main([*argv, "--save", str(mine)]) == 2  # the last --save counts
+    assert "did not write" in capsys.readouterr().err
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+def test_baseline_options_that_do_not_apply(capsys, tmp_path, friction_data):
+    friction_data.save(tmp_path / "d.npz")
+    assert main(["baseline", str(tmp_path / "d.npz"), "--method", "knn", "--steps", "3"]) == 2
+    assert "--steps applies to --method mlp" in capsys.readouterr().err
+    assert main(["baseline", str(tmp_path / "d.npz"), "--method", "knn", "--test",
+                 str(tmp_path / "missing.npz")]) == 2
