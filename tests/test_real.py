@@ -365,3 +365,33 @@ def test_baseline_options_that_do_not_apply(capsys, tmp_path, friction_data):
     assert "--steps applies to --method mlp" in capsys.readouterr().err
     assert main(["baseline", str(tmp_path / "d.npz"), "--method", "knn", "--test",
                  str(tmp_path / "missing.npz")]) == 2
+
+
+def test_static_tolerances_follow_the_logs_noise(capsys, tmp_path, friction_robot):
+    from penndyn.data import static_tolerances
+
+    refs = sim.random_trajectories(friction_robot, 2, 10.0, "via", seed=2, hold=0.8)
+    clean = sim.simulate(friction_robot, refs, 10.0, rate=200.0, seed=2)
+    chosen = static_tolerances(clean)
+    assert (chosen["speed_tol"], chosen["accel_tol"]) == (1e-3, 1e-2)  # the floor
+    assert not chosen["from_noise"]
+    noisy = sim.simulate(friction_robot, refs, 10.0, rate=200.0, seed=2,
+                         noise=sim.Noise(qd=0.003, qdd=0.03))
+    chosen = static_tolerances(noisy)
+    # 4 sigma of the noise, estimated from the log alone (within 20 %)
+    assert chosen["from_noise"]
+    assert chosen["speed_tol"] == pytest.approx(4 * 0.003, rel=0.2)
+    assert chosen["accel_tol"] == pytest.approx(4 * 0.03, rel=0.2)
+    fixed = int(noisy.static_mask(1e-3, 1e-2).sum())
+    found = int(noisy.static_mask(chosen["speed_tol"], chosen["accel_tol"]).sum())
+    truth = int(clean.static_mask(1e-3, 1e-2).sum())
+    assert fixed < 0.01 * truth and found > 0.5 * truth  # the holds are found again
+    # penndyn train's default says what it chose, and TS-PENN trains on the noisy log
+    noisy.save(tmp_path / "n.npz")
+    assert main(["train", str(tmp_path / "n.npz"), "--model", "tspenn", "--epochs", "1",
+                 "--static-epochs", "1", "--refine-epochs", "0", "--threads", "1",
+                 "--out", str(tmp_path / "m")]) == 0
+    out = capsys.readouterr().out
+    assert f"|qd| <= {chosen['speed_tol']:g} rad/s" in out and "noise std" in out
+    assert main(["data", "info", str(tmp_path / "n.npz")]) == 0
+    assert f"|qd| <= {chosen['speed_tol']:g} rad/s" in capsys.readouterr().out

@@ -46,6 +46,17 @@ def real(low: float | None = None, high: float | None = None, low_open: bool = F
     return _parser(float, False, low=low, high=high, low_open=low_open)
 
 
+def real_or_auto(low: float | None = None) -> Callable[[str], float | str]:
+    """``auto`` or a finite float >= low."""
+    number = real(low)
+
+    def parse(text: str) -> float | str:
+        return "auto" if text == "auto" else number(text)
+
+    parse.__name__ = number.__name__
+    return parse
+
+
 def positive(high: float | None = None) -> Callable[[str], float]:
     """A finite float > 0."""
     return real(0.0, high, low_open=True)

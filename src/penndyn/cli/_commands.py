@@ -11,7 +11,7 @@ import numpy as np
 
 from penndyn import robots, sim
 from penndyn.cli import _embedded, _learn, _search
-from penndyn.cli._args import Parser, count, output_file, positive, real
+from penndyn.cli._args import Parser, count, output_file, positive, real, real_or_auto
 from penndyn.data import (
     DEFAULT_CUTOFF_FRACTION,
     DEFAULT_GAP_STEPS,
@@ -20,12 +20,14 @@ from penndyn.data import (
     STAMPS,
     Dataset,
     Preprocessing,
+    describe_tolerances,
     diagnose,
     parse_scale,
     plot_diagnosis,
     preprocess,
     read_bag,
     read_csv,
+    static_tolerances,
 )
 from penndyn.errors import DataError, PenndynError
 
@@ -72,10 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", help="preset, real arm or URDF: compare the range covered with "
                    "its joint limits (default: the data set's robot, if known)")
     p.add_argument("--plot", type=Path, metavar="PNG", help="write the diagnostics as a PNG")
-    p.add_argument("--speed-tol", type=real(0), default=1e-3,
-                   help="static threshold on |qd| (rad/s)")
-    p.add_argument("--accel-tol", type=real(0), default=1e-2,
-                   help="static threshold on |qdd| (rad/s^2)")
+    p.add_argument("--speed-tol", type=real_or_auto(0), default="auto",
+                   help="static threshold on |qd| (rad/s); auto (as penndyn train): from the "
+                   "log's noise, at least 0.001")
+    p.add_argument("--accel-tol", type=real_or_auto(0), default="auto",
+                   help="static threshold on |qdd| (rad/s^2); auto: from the log's noise, at "
+                   "least 0.01")
     p.add_argument("--min-static", type=count(1), default=100,
                    help="static samples TS-PENN needs in its training split")
     p.set_defaults(handler=cmd_data_info)
@@ -258,8 +262,13 @@ def cmd_data_info(args: argparse.Namespace) -> int:
             if robot.dof != data.dof:
                 raise DataError(f"{name} has {robot.dof} joints, the data set {data.dof}")
             lower, upper = robot.lower_limits, robot.upper_limits
-    report = diagnose(data, lower, upper, args.speed_tol, args.accel_tol, args.min_static)
-    summary = {**data.summary(args.speed_tol, args.accel_tol), "metadata": data.metadata,
+    chosen = static_tolerances(data)
+    speed_tol = chosen["speed_tol"] if args.speed_tol == "auto" else args.speed_tol
+    accel_tol = chosen["accel_tol"] if args.accel_tol == "auto" else args.accel_tol
+    report = diagnose(data, lower, upper, speed_tol, accel_tol, args.min_static)
+    report["static"]["chosen"] = (describe_tolerances(chosen)
+                                  if "auto" in (args.speed_tol, args.accel_tol) else "given")
+    summary = {**data.summary(speed_tol, accel_tol), "metadata": data.metadata,
                "diagnosis": report}
     if args.plot:
         plot_diagnosis(data, report, args.plot)
@@ -294,6 +303,8 @@ def _print_diagnosis(report: dict[str, Any]) -> None:
     static = report["static"]
     print(f"  static samples {static['samples']} at {static['poses']} distinct poses (to 0.01 "
           f"rad; g is learnt from the poses), TS-PENN needs about {static['needed']} samples")
+    if static.get("chosen") not in (None, "given"):
+        print(f"    {static['chosen']}")
     for warning in report["warnings"]:
         print(f"  warning: {warning}")
     if not report["warnings"]:

@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 
 from penndyn import _folders, robots, train
+from penndyn import data as data_mod
 from penndyn._io import atomic_write_text
-from penndyn.cli._args import count, output_file, positive, real
+from penndyn.cli._args import count, output_file, positive, real_or_auto
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.metrics import nmse_per_joint
@@ -68,10 +69,14 @@ def add_parsers(sub) -> None:
     p.add_argument("--batch-size", type=count(1), default=train.TrainConfig.batch_size)
     p.add_argument("--lr", type=positive(), default=train.TrainConfig.learning_rate)
     p.add_argument("--patience", type=count(1), default=train.TrainConfig.patience)
-    p.add_argument("--speed-tol", type=real(0), default=train.TrainConfig.speed_tol,
-                   help="static samples: |qd| <= this (rad/s)")
-    p.add_argument("--accel-tol", type=real(0), default=train.TrainConfig.accel_tol,
-                   help="static samples: |qdd| <= this (rad/s^2)")
+    p.add_argument("--speed-tol", type=real_or_auto(0), default="auto",
+                   help="tspenn: static samples have |qd| <= this (rad/s); auto: "
+                   f"{data_mod.STATIC_NOISE_FACTOR:g} x the log's noise std of qd, at least "
+                   f"{train.TrainConfig.speed_tol:g}")
+    p.add_argument("--accel-tol", type=real_or_auto(0), default="auto",
+                   help="tspenn: static samples have |qdd| <= this (rad/s^2); auto: "
+                   f"{data_mod.STATIC_NOISE_FACTOR:g} x the log's noise std of qdd, at least "
+                   f"{train.TrainConfig.accel_tol:g}")
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--threads", type=count(1, 1024), default=2)
     p.add_argument("--compile", action="store_true", help="torch.compile the torque (faster "
@@ -319,12 +324,20 @@ def cmd_train(args: argparse.Namespace) -> int:
                            "mass model does not use it (drop --robot or --mass-model network)")
     steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None
              else args.steps)
+    speed_tol, accel_tol = args.speed_tol, args.accel_tol
+    if "auto" in (speed_tol, accel_tol):
+        chosen = data_mod.static_tolerances(data)
+        if args.model == "tspenn":
+            print(f"penndyn train: {data_mod.describe_tolerances(chosen)}"
+                  + ("" if speed_tol == accel_tol == "auto" else " (where auto)"), flush=True)
+        speed_tol = chosen["speed_tol"] if speed_tol == "auto" else speed_tol
+        accel_tol = chosen["accel_tol"] if accel_tol == "auto" else accel_tol
     tc = train.TrainConfig(
         epochs=args.epochs or train.TrainConfig.epochs, steps=steps,
         validation=args.validation, static_epochs=args.static_epochs,
         refine_epochs=args.refine_epochs, batch_size=args.batch_size,
-        learning_rate=args.lr, patience=args.patience, speed_tol=args.speed_tol,
-        accel_tol=args.accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
+        learning_rate=args.lr, patience=args.patience, speed_tol=speed_tol,
+        accel_tol=accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
     )
     result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
                          progress=progress(), force=args.force)

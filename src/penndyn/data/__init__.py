@@ -12,7 +12,14 @@ from penndyn.data._bag import STAMPS, JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
 from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
 from penndyn.data._derive import DEFAULT_ORDER, savgol_derivative
-from penndyn.data._diagnose import diagnose, plot_diagnosis, qdd_noise
+from penndyn.data._diagnose import (
+    STATIC_NOISE_FACTOR,
+    describe_tolerances,
+    diagnose,
+    plot_diagnosis,
+    qdd_noise,
+    static_tolerances,
+)
 from penndyn.data._plot import plot_dataset
 from penndyn.data._prep import (
     DEFAULT_CUTOFF_FRACTION,
@@ -30,6 +37,7 @@ __all__ = [
     "DEFAULT_GAP_STEPS",
     "DERIVATIVES",
     "STAMPS",
+    "STATIC_NOISE_FACTOR",
     "DEFAULT_COLUMNS",
     "FORMAT",
     "LATENTS",
@@ -39,6 +47,7 @@ __all__ = [
     "JointLog",
     "Preprocessing",
     "bag_storage",
+    "describe_tolerances",
     "diagnose",
     "join",
     "plot_diagnosis",
@@ -49,5 +58,6 @@ __all__ = [
     "savgol_derivative",
     "plot_dataset",
     "read_csv",
+    "static_tolerances",
     "write_csv",
 ]

@@ -200,3 +200,47 @@ def plot_diagnosis(data: Dataset, report: dict[str, Any],
                  f"{len(report['warnings'])} warning(s)")
     fig.tight_layout()
     return save_png(fig, path)
+
+
+#: ``static_tolerances``: the thresholds are this many noise standard deviations.
+STATIC_NOISE_FACTOR = 4.0
+#: ... and never below these (rad/s, rad/s^2): TS-PENN's fixed thresholds.
+STATIC_FLOOR = (1e-3, 1e-2)
+
+
+def _signal_noise(data: Dataset, name: str) -> np.ndarray:
+    """Per joint, the white-noise std of qd or qdd (rad/s, rad/s^2): the larger of the
+    robust estimate from the signal's second differences and the noise its import
+    recorded for a derived signal (smoothing hides noise from the differences)."""
+    values = getattr(data, name)
+    parts = [values[data.trajectory == i] for i in data.trajectory_ids]
+    sigma = noise_std(parts, differences=2) if parts else np.zeros(data.dof)
+    for record in (data.metadata.get("import", {}).get("derived", {}).get(name),
+                   data.metadata.get("derived", {}).get(name)):
+        items = record if isinstance(record, list) else [record]
+        stds = [r.get("noise_std") for r in items if isinstance(r, dict)]
+        if stds and all(s is not None and len(s) == data.dof for s in stds):
+            sigma = np.maximum(sigma, np.max(stds, axis=0))
+    return np.asarray(sigma, np.float64)
+
+
+def static_tolerances(data: Dataset, factor: float = STATIC_NOISE_FACTOR) -> dict[str, Any]:
+    """TS-PENN's static thresholds chosen from the log's own noise: ``speed_tol`` (rad/s)
+    and ``accel_tol`` (rad/s^2) are ``factor`` times the largest joint's noise std of qd
+    and of qdd, and at least ``STATIC_FLOOR``: a sample whose every |qd| and |qdd| lies
+    within its noise cannot be told from rest. On a clean log they are the floor."""
+    qd_noise, qdd_noise = _signal_noise(data, "qd"), _signal_noise(data, "qdd")
+    speed = max(STATIC_FLOOR[0], factor * float(np.max(qd_noise, initial=0.0)))
+    accel = max(STATIC_FLOOR[1], factor * float(np.max(qdd_noise, initial=0.0)))
+    return {"speed_tol": float(f"{speed:.2g}"), "accel_tol": float(f"{accel:.2g}"),
+            "from_noise": bool(speed > STATIC_FLOOR[0] or accel > STATIC_FLOOR[1]),
+            "factor": factor, "qd_noise_std": qd_noise.tolist(),
+            "qdd_noise_std": qdd_noise.tolist()}
+
+
+def describe_tolerances(chosen: dict[str, Any]) -> str:
+    """One line on the thresholds ``static_tolerances`` chose."""
+    how = (f"{chosen['factor']:g} x the log's largest noise std of qd and qdd"
+           if chosen["from_noise"] else "the fixed floor: the log's noise is below it")
+    return (f"static samples: |qd| <= {chosen['speed_tol']:g} rad/s and |qdd| <= "
+            f"{chosen['accel_tol']:g} rad/s^2 ({how})")

@@ -206,13 +206,15 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
     """The PENN fit of ``method`` and the same plus k-NN on its residual; or one row
     saying why it does not apply."""
     kind = method.split("-")[0]
-    if kind == "tspenn":
-        fit_rows = parts[0]
-        found = int(fit_rows.static_mask(config.speed_tol, config.accel_tol).sum())
+    if kind == "tspenn":  # the static thresholds penndyn train chooses: from the noise
+        chosen = data_mod.static_tolerances(fit_data)
+        config = _replace(config, speed_tol=chosen["speed_tol"], accel_tol=chosen["accel_tol"])
+        found = int(parts[0].static_mask(config.speed_tol, config.accel_tol).sum())
         if found < config.min_static:
             return [{"method": method, "skipped": f"{found} static samples (|qd| <= "
-                     f"{config.speed_tol:g} rad/s, |qdd| <= {config.accel_tol:g} rad/s^2) in "
-                     f"the training part, TS-PENN needs {config.min_static}"}]
+                     f"{config.speed_tol:g} rad/s, |qdd| <= {config.accel_tol:g} rad/s^2, "
+                     f"chosen from the log's noise) in the training part, TS-PENN needs "
+                     f"{config.min_static}"}]
     mc = ModelConfig(kind, fit_data.dof)
     if method.endswith("-chain"):
         mc = train.chain_config(mc, real.robot)
@@ -315,8 +317,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     journal = out / "real.jsonl"
     done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
-        if isinstance(record, dict) and record.get("settings") == settings and \
-                isinstance(record.get("rows"), list):
+        if isinstance(record, dict) and isinstance(record.get("rows"), list) and \
+                record.get("settings") == _job_settings(settings, record.get("job")):
             done[(record["data"], record["split"], record["job"])] = record["rows"]
     jobs = [(s, split, m) for s in sets for split in splits for m in _jobs(s)]
     started = time.perf_counter()
@@ -338,7 +340,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                         fitted = (_physics(method, real, fit_data, cfg, parts, test)
                                   if method in PHYSICS else
                                   _alternative(method, real, cfg, budget, parts, test))
-                        append_json_line(journal, {"settings": settings, "data": real.name,
+                        append_json_line(journal, {"settings": _job_settings(settings, method),
+                                                   "data": real.name,
                                                    "split": split, "job": method,
                                                    "rows": fitted})
                         done[key] = fitted
@@ -371,6 +374,13 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     for s in sets:
         _plot_stretch(out / f"real-{s.name}.png", [r for r in results if r["data"] == s.name])
     return payload
+
+
+def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
+    """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise)."""
+    if method is not None and method.startswith("tspenn"):
+        return {**settings, "static": "from noise"}
+    return settings
 
 
 def _replace(config: train.TrainConfig, **changes) -> train.TrainConfig:
