@@ -9,6 +9,7 @@ import pytest
 from penndyn import robots, sim
 from penndyn.cli import main
 from penndyn.data import (
+    Dataset,
     JointLog,
     Preprocessing,
     diagnose,
@@ -184,3 +185,61 @@ def test_a_csv_without_qd_gets_chosen_windows_and_says_so(clean, tmp_path, capsy
     old = savgol_derivative([noisy[clean.trajectory == i] for i in clean.trajectory_ids],
                             RATE, 2, 15, 3)[0]
     assert np.all(_rms(parts, clean) < _rms(old, clean))  # 12-25 % lower measured
+
+
+def test_a_sampled_and_held_log_is_derived_from_its_fresh_rows(clean):
+    """A logger at 4 times the sensor's rate repeats each reading 4 times: the staircase
+    is not motion. Import takes the fresh rows at the sensor's rate and derives qdd as
+    well as from the sensor's own log; a rest and a joint that does not move are kept."""
+    one = clean.select(clean.trajectory == 0)
+    hold = 4
+    rows = np.repeat(np.arange(len(one)), hold)
+    t = one.t[0] + np.arange(rows.size) / (hold * RATE)
+    rest = 50  # the arm then rests for half a second: every row repeats the last one
+    rows = np.r_[rows, np.full(rest * hold, rows[-1])]
+    t = np.r_[t, t[-1] + np.arange(1, rest * hold + 1) / (hold * RATE)]
+    q = one.q[rows].copy()
+    held = preprocess(JointLog(("a", "b", "c"), t, q, None, one.tau_m[rows]),
+                      Preprocessing(cutoff={}))
+    own = preprocess(JointLog(("a", "b", "c"), one.t, one.q, None, one.tau_m),
+                     Preprocessing(cutoff={}))
+    assert held.metadata["rate_hz"] == RATE
+    counts = held.metadata["import"]["counts"]["held_repeats"]
+    # every repeat of the hold (the motion's own still stretches may add a few, the
+    # rest none)
+    for name in ("q", "tau"):
+        assert 0.95 * (hold - 1) * len(one) <= counts[name] <= (hold - 1) * len(one), counts
+    n = len(own)
+    np.testing.assert_allclose(held.q[:n], own.q, atol=1e-12)
+    err_held = np.sqrt(np.mean((held.qdd[:n] - one.qdd)[INNER] ** 2, axis=0))
+    err_own = np.sqrt(np.mean((own.qdd - one.qdd)[INNER] ** 2, axis=0))
+    assert np.all(err_held <= 1.5 * err_own + 1e-9), (err_held, err_own)
+    assert np.all(err_held < 0.1 * np.sqrt(np.mean(one.qdd**2, axis=0)))
+    # the rest keeps its rows: the grid runs to its end, at rest
+    assert held.t[-1] == pytest.approx(t[-1], abs=1.5 / RATE)
+    np.testing.assert_allclose(held.q[-10:], np.broadcast_to(one.q[-1], (10, 3)), atol=1e-9)
+    # one joint that stands still while the others move is not a hold
+    q[:, 2] = 0.5
+    moving = preprocess(JointLog(("a", "b", "c"), one.t, one.q * [1, 1, 0] + [0, 0, 0.5],
+                                 None, one.tau_m), Preprocessing(cutoff={}))
+    assert moving.metadata["import"]["counts"]["held_repeats"]["q"] == 0
+    assert len(moving) == len(own)
+
+
+def test_a_held_csv_is_derived_from_its_fresh_rows(clean, tmp_path, capsys):
+    one = clean.select(clean.trajectory == 0)
+    rows = np.repeat(np.arange(len(one)), 4)
+    t = one.t[0] + np.arange(rows.size) / (4 * RATE)
+    header = "t," + ",".join(f"q{j}" for j in (1, 2, 3)) + "," + ",".join(
+        f"tau{j}" for j in (1, 2, 3))
+    path = tmp_path / "held.csv"
+    np.savetxt(path, np.column_stack([t, one.q[rows], one.tau_m[rows]]), delimiter=",",
+               header=header, comments="", fmt="%.17g")
+    assert main(["data", "import", str(path), "--robot-dof", "3", "--out",
+                 str(tmp_path / "held.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "sampled and held: q " in out and f"sensor's {RATE:g} Hz" in out
+    data = Dataset.load(tmp_path / "held.npz")
+    assert len(data) == len(one)
+    err = np.sqrt(np.mean((data.qdd - one.qdd)[INNER] ** 2, axis=0))
+    assert np.all(err < 0.1 * np.sqrt(np.mean(one.qdd**2, axis=0))), err

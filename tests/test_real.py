@@ -172,6 +172,31 @@ def test_residual_helps_a_wrong_model_and_leaves_a_right_one():
     np.testing.assert_array_equal(exact.latents(test.q, test.qd, test.qdd)["residual"], 0.0)
 
 
+def test_mlp_residual_learns_what_the_physics_misses_and_only_there():
+    data = _table(1500, 2)
+    tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
+
+    class Model:  # joint 1 right, joint 0 missing half of its torque
+        def latents(self, q, qd, qdd):
+            total = np.sin(q) * np.array([0.5, 2.0])
+            return {"total": total, "gravity": total, "friction": 0 * total}
+
+    hybrid = train.fit_learned_residual(Model(), tr, val, lambda a, b: train.train_mlp(
+        a, b, (32, 32), steps=1500, threads=1))
+    assert hybrid.validation_nmse < 0.05 * hybrid.base_validation_nmse
+    assert hybrid.weights[0] > 0.8 and all(0 <= w <= 1 for w in hybrid.weights)
+    pred = hybrid.latents(test.q, test.qd, test.qdd)
+    base = Model().latents(test.q, test.qd, test.qdd)["total"]
+    before, after = (nmse_per_joint(x, test.tau_m) for x in (base, pred["total"]))
+    assert after[0] < 0.05 * before[0]
+    # the physics' latent terms are kept; the correction is reported beside them
+    np.testing.assert_allclose(pred["gravity"], base)
+    np.testing.assert_allclose(pred["total"], base + pred["residual"])
+    # on the joint the physics has right, the correction stays a small part of its torque
+    assert np.sqrt(np.mean(pred["residual"][:, 1] ** 2)) < 0.05 * np.sqrt(
+        np.mean(test.tau_m[:, 1] ** 2))
+
+
 def test_sparse_gp_fits_a_smooth_function():
     data = _table(600, 2, noise=0.01)
     tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
@@ -240,9 +265,13 @@ def test_reproduce_real_quick(capsys, real_root):
     assert [r["split"] for r in payload["results"]] == ["given", "segments"]
     given = payload["results"][0]
     methods = [row["method"] for row in given["rows"]]
-    for m in ("penn", "penn+knn", "penn-chain", "penn-chain+knn", "mlp", "least-squares",
-              "knn", "gp"):
+    for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn-chain", "penn-chain+knn",
+              "penn-chain+mlp", "penn-chain+gp", "mlp", "least-squares", "knn", "gp"):
         assert m in methods
+    for row in given["rows"]:
+        if row["method"].endswith(("+mlp", "+gp")):
+            assert len(row["residual_weights"]) == 2
+            assert all(0 <= w <= 1 for w in row["residual_weights"])
     tspenn = next(row for row in given["rows"] if row["method"] == "tspenn")
     assert "skipped" in tspenn or "test" in tspenn
     for row in given["rows"]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -175,3 +177,94 @@ def test_a_broken_urdf_is_one_line_with_the_parsers_words(tmp_path, capfd):
     assert "could not read URDF" in message and "\n" not in message
     assert "XML_ERROR" in message  # the parser's own words, kept
     assert capfd.readouterr().err == ""
+
+
+def _two_armed_urdf() -> str:
+    """A torso on a revolute waist with two 2-link arms (joints l1 l2, r1 r2)."""
+    def link(name, m, z):
+        return (f'<link name="{name}"><inertial><origin xyz="0.02 0.01 {z}" rpy="0 0 0"/>'
+                f'<mass value="{m}"/><inertia ixx="0.02" iyy="0.03" izz="0.01" ixy="0" '
+                'ixz="0" iyz="0"/></inertial></link>')
+
+    def joint(name, parent, child, xyz, axis):
+        return (f'<joint name="{name}" type="revolute"><parent link="{parent}"/>'
+                f'<child link="{child}"/><origin xyz="{xyz}" rpy="0.1 0 0"/>'
+                f'<axis xyz="{axis}"/><limit lower="-3" upper="3" effort="50" velocity="5"/>'
+                '</joint>')
+
+    parts = ['<robot name="two_arms">', '<link name="base_link"/>', link("torso", 10, 0.3),
+             joint("waist", "base_link", "torso", "0 0 0.1", "0 0 1")]
+    for side, y in (("left", 0.2), ("right", -0.2)):
+        s = side[0]
+        parts += [link(f"{side}_upper", 2, 0.15), link(f"{side}_fore", 1, 0.12),
+                  joint(f"{s}1", "torso", f"{side}_upper", f"0 {y} 0.5", "0 1 0"),
+                  joint(f"{s}2", f"{side}_upper", f"{side}_fore", "0 0 0.3", "1 0 0")]
+    return "\n".join([*parts, "</robot>"])
+
+
+def test_a_chain_is_taken_out_of_a_larger_robot(tmp_path):
+    path = tmp_path / "two_arms.urdf"
+    path.write_text(_two_armed_urdf())
+    full = robots.load(path)
+    left = robots.load(path, chain="torso:left_fore")
+    assert left.dof == 2 and list(left.model.names[1:]) == ["l1", "l2"]
+    # the arm's dynamics are the whole robot's with the other joints locked at 0: the
+    # same torques on its joints as Pinocchio's full model at rest elsewhere
+    q, qd, qdd = random_states(left, 20, seed=4)
+    idx = [full.model.getJointId(n) - 1 for n in ("l1", "l2")]
+    for k in range(20):
+        qf, vf, af = (np.zeros(full.dof) for _ in range(3))
+        qf[idx], vf[idx], af[idx] = q[k], qd[k], qdd[k]
+        tau_full = pin.rnea(full.model, full.model.createData(), qf, vf, af)[idx]
+        tau = pin.rnea(left.model, left.model.createData(), q[k], qd[k], qdd[k])
+        np.testing.assert_allclose(tau, tau_full, rtol=1e-10, atol=1e-10)
+    assert robots.load(path, chain="base_link:right_fore").model.names[1:].tolist() == [
+        "waist", "r1", "r2"]
+    assert list(robots.load(path, chain="waist, r1").model.names[1:]) == ["waist", "r1"]
+    with pytest.raises(RobotError, match="available chains: base_link:left_fore, "
+                                         "base_link:right_fore"):
+        robots.load(path, chain="torso:left_hand")
+    with pytest.raises(RobotError, match="not below"):
+        robots.load(path, chain="left_fore:torso")
+    with pytest.raises(RobotError, match="not in the order"):
+        robots.load(path, chain="l2,l1")
+    with pytest.raises(RobotError, match="not one serial chain"):
+        robots.load(path, chain="l1,r1")
+    with pytest.raises(RobotError, match="no joint named 'x1'"):
+        robots.load(path, chain="l1,x1")
+    with pytest.raises(RobotError, match="not of the robot"):
+        robots.load("robot-a", chain="a:b")
+
+
+def test_train_and_least_squares_take_an_arm_out_of_a_larger_robot(tmp_path, capsys):
+    from penndyn import sim  # noqa: PLC0415
+    from penndyn.cli import main  # noqa: PLC0415
+
+    path = tmp_path / "two_arms.urdf"
+    path.write_text(_two_armed_urdf())
+    arm = robots.load(path, chain="torso:left_fore")
+    refs = sim.random_trajectories(arm, 3, 4.0, "mixed", seed=2)
+    data = sim.simulate(arm, refs, 4.0, rate=50.0, seed=2)
+    data.save(tmp_path / "left.npz")
+    base = ["--robot", str(path), "--chain"]
+    train_left = ["train", str(tmp_path / "left.npz"), "--model", "penn"]
+    assert main(["baseline", str(tmp_path / "left.npz"), "--method", "least-squares",
+                 *base, "torso:left_fore", "--json", str(tmp_path / "ls.json")]) == 0
+    ls = json.loads((tmp_path / "ls.json").read_text())
+    assert ls["torque_error_percent"] < 1e-6, ls["torque_error_percent"]  # the exact model
+    assert main([*train_left, *base, "torso:left_fore", "--steps",
+                 "20", "--out", str(tmp_path / "m")]) == 0
+    capsys.readouterr()
+    # a link that is not there, a chain of other DoF, --chain without a URDF: one line,
+    # and nothing written
+    assert main([*train_left, *base, "torso:left_hand", "--out",
+                 str(tmp_path / "m2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "available chains" in err
+    assert not (tmp_path / "m2").exists()
+    assert main([*train_left, *base, "base_link:left_fore",
+                 "--out", str(tmp_path / "m3")]) == 2
+    assert "3 joints" in capsys.readouterr().err and not (tmp_path / "m3").exists()
+    assert main([*train_left, "--chain", "torso:left_fore",
+                 "--out", str(tmp_path / "m4")]) == 2
+    assert "--robot URDF" in capsys.readouterr().err

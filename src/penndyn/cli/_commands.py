@@ -320,8 +320,16 @@ def cmd_data_import(args: argparse.Namespace) -> int:
     _print_summary(data.summary(), args.out)
     counts = data.metadata.get("import", {}).get("counts")
     if counts:
+        plain = {k: v for k, v in counts.items() if not isinstance(v, dict)}
         print("  messages: " + ", ".join(f"{k.replace('_', ' ')} {v}"
-                                          for k, v in counts.items()))
+                                          for k, v in plain.items()))
+        held = {k: v for k, v in (counts.get("held_repeats") or {}).items() if v}
+        if held:
+            print("  sampled and held: " + ", ".join(f"{k} {v} repeated rows" for k, v in
+                                                     held.items())
+                  + " left out" + ("" if "q" not in held or getattr(args, "rate", None)
+                                   else f"; the grid at the sensor's "
+                                        f"{data.metadata['rate_hz']:g} Hz"))
     derived = data.metadata.get("import", {}).get("derived") or data.metadata.get("derived")
     for name, record in (derived or {}).items():
         print(f"  {name}: {_derived_line(record)}")

@@ -28,6 +28,12 @@ DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,
 BASELINE_METHODS = ("least-squares", "mlp", "knn", "gp")
 
 
+#: --chain's help, for train and baseline.
+CHAIN_HELP = ("with a URDF --robot: the arm to take out of a larger robot, BASE_LINK:TIP_LINK "
+              "or the joint names in the data's order (comma-separated); the other joints "
+              "are locked at their neutral position")
+
+
 def add_parsers(sub) -> None:
     p = sub.add_parser("train", help="train an LNN, PENN or TS-PENN on a data set")
     p.add_argument("data", type=Path, help="data set (.npz)")
@@ -52,6 +58,7 @@ def add_parsers(sub) -> None:
                    "no kinematics needed) or auto (chain when --robot is given)")
     p.add_argument("--robot", help="the arm's kinematics (preset, real arm or URDF) for the "
                    "chain mass model; its inertial parameters are not used")
+    p.add_argument("--chain", metavar="BASE:TIP|J1,J2,...", help=CHAIN_HELP)
     p.add_argument("--activation", default="tanh", choices=["tanh", "softplus"])
     p.add_argument("--steps", type=count(1), help="the budget in optimizer steps (default "
                    f"{train.DEFAULT_STEPS} unless --epochs is given): it does not shrink with "
@@ -101,6 +108,7 @@ def add_parsers(sub) -> None:
                    "as penndyn train's --validation")
     p.add_argument("--robot", help="least-squares: the robot (preset, real arm or URDF) whose "
                    "kinematics the regressor uses; default: the data set's robot")
+    p.add_argument("--chain", metavar="BASE:TIP|J1,J2,...", help=CHAIN_HELP)
     p.add_argument("--coulomb-velocity", type=positive(), default=0.01,
                    help="least-squares: the Coulomb column is tanh(qd / this) (rad/s)")
     p.add_argument("--hidden", help="mlp: hidden widths (default: as many parameters as "
@@ -210,7 +218,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 
     options = {"--hidden": ("mlp",), "--steps": ("mlp",), "--epochs": ("mlp",),
                "--inducing": ("gp",), "--gp-iterations": ("gp",),
-               "--robot": ("least-squares",)}
+               "--robot": ("least-squares",), "--chain": ("least-squares",)}
     for flag, methods in options.items():
         value = getattr(args, flag.lstrip("-").replace("-", "_"))
         default = {"--inducing": 256, "--gp-iterations": 100}.get(flag)
@@ -241,7 +249,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         robot_name = args.robot or data.metadata.get("robot")
         if not robot_name:
             raise PenndynError("least squares needs the robot's kinematics: --robot NAME|URDF")
-        model = train.fit_least_squares(robots.load(robot_name), train_set,
+        model = train.fit_least_squares(robots.load(robot_name, chain=args.chain), train_set,
                                         args.coulomb_velocity, seed=args.seed)
         info["base_parameters"] = model.parameters
     elif args.method == "mlp":
@@ -312,13 +320,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         friction_head=args.friction_head,
     )
     mass_model = args.mass_model
+    if args.chain and not args.robot:
+        raise PenndynError("--chain takes the arm out of a URDF: give it with --robot URDF")
     if mass_model == "auto":
         mass_model = "chain" if args.robot else "network"
     if mass_model == "chain":
         if not args.robot:
             raise PenndynError("the chain mass model needs the arm's kinematics: "
                                "--robot NAME|URDF")
-        config = train.chain_config(config, robots.load(args.robot))
+        config = train.chain_config(config, robots.load(args.robot, chain=args.chain))
     elif args.robot:
         raise PenndynError("--robot gives the chain mass model its kinematics; the network "
                            "mass model does not use it (drop --robot or --mass-model network)")

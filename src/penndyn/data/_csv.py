@@ -17,7 +17,7 @@ from penndyn._io import atomic_write_text
 from penndyn.data._bag import JointLog
 from penndyn.data._dataset import LATENTS, SIGNALS, Dataset
 from penndyn.data._derive import DEFAULT_ORDER, check_window, savgol_derivative, smallest_window
-from penndyn.data._prep import Preprocessing, join, preprocess
+from penndyn.data._prep import Preprocessing, held_repeats, join, preprocess
 from penndyn.errors import DataError
 
 #: Default column names; ``{i}`` is the joint number (1-based by default).
@@ -136,7 +136,10 @@ def read_csv(
     q and tau_m are required; qd and qdd are derived from q when absent.
     preprocessing: each trajectory of the log goes through ``preprocess`` (a uniform grid
     at its rate, gaps split, filtering, qd and qdd from q) as a bag does; then jittered
-    time stamps are fine, and logged qdd and the latents are not used.
+    time stamps are fine, and logged qdd and the latents are not used. Without it, a log
+    whose q must be differentiated and was sampled and held (the logger faster than the
+    encoders: rows repeated, see ``data._prep``) goes through ``preprocess`` unfiltered,
+    its derivatives taken from the fresh rows at the sensor's rate.
     """
     source = Path(path)
     if not source.is_file():
@@ -158,6 +161,9 @@ def read_csv(
     traj = _trajectory(tbl)
     ids = np.zeros(t.size, np.int64) if traj is None else traj
     qd, qdd = tbl.take("qd", False), tbl.take("qdd", False)
+    if preprocessing is None and (qd is None or qdd is None) and held_repeats(q).any():
+        preprocessing = Preprocessing(cutoff={}, derive="auto", savgol_window=savgol_window,
+                                      savgol_order=savgol_order)
     if preprocessing is not None:
         parts = [preprocess(log, preprocessing)
                  for log in _joint_logs(tbl, source, t, ids, q, qd, tau_m)]

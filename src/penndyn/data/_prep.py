@@ -7,7 +7,13 @@ and qdd.
    number per joint: current x torque constant x gear ratio for tau, say);
 2. **grid**: the log is cut where a step exceeds ``max_gap`` (each piece becomes a
    trajectory) and each piece is sampled at ``rate`` Hz from its first stamp by cubic
-   splines through the logged values (exact at the logged stamps);
+   splines through the logged values (exact at the logged stamps). A logger that runs
+   faster than its sensor repeats each reading for several rows (sample and hold): a
+   staircase whose steps Savitzky-Golay would take for motion. Where at least
+   ``HOLD_FRACTION`` of a signal's rows repeat the row before in every joint, the
+   repeats are left out of the spline (a rest, a run over ``REST_RUNS`` times the
+   median run, keeps its rows) and the count lands in ``counts["held_repeats"]``; the
+   default rate is then that of q's fresh rows (the sensor's, not the logger's);
 3. **filter**: a Butterworth low-pass of order ``FILTER_ORDER`` run forwards and
    backwards (``scipy.signal.sosfiltfilt``: zero phase, so torque and motion stay
    aligned), with a cut-off per signal in Hz;
@@ -52,6 +58,30 @@ SCALED = ("q", "qd", "tau")
 FILTERED = ("q", "qd", "tau")
 UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
 DERIVATIVES = ("savgol", "gradient")
+#: The share of a signal's rows that must repeat the row before, in every joint, for
+#: the signal to be taken as sampled and held.
+HOLD_FRACTION = 0.2
+#: A run of repeats over this many times the median run is a rest, not a hold.
+REST_RUNS = 3.0
+#: The fewest fresh readings a log needs to be taken as sampled and held.
+MIN_READINGS = 10
+
+
+def held_repeats(values: np.ndarray) -> np.ndarray:
+    """Rows of ``values`` (samples, joints) that repeat the row before in every joint
+    because the signal was sampled and held (see the module docstring); none unless at
+    least ``HOLD_FRACTION`` of the rows do."""
+    same = np.r_[False, np.all(values[1:] == values[:-1], axis=1)]
+    if same.mean() < HOLD_FRACTION:
+        return np.zeros(len(values), bool)
+    # runs: a fresh row and the repeats after it
+    start = np.flatnonzero(~same)
+    if start.size < MIN_READINGS:  # a log at rest, or too short to tell
+        return np.zeros(len(values), bool)
+    length = np.diff(np.r_[start, len(values)])
+    typical = float(np.median(length[length > 1]))
+    rest = np.repeat(length > REST_RUNS * typical, length)
+    return same & ~rest
 
 
 @dataclass(frozen=True)
@@ -109,6 +139,8 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
     if log.tau is None:
         raise DataError("the log has no torque (tau)")
     signals, factors = _scaled(log, prep.scale)
+    held = {name: held_repeats(np.asarray(v)) for name, v in signals.items()
+            if v is not None and not (name == "tau" and log.tau_t is not None)}
     t = np.asarray(log.t, np.float64)
     if t.size < 2:
         raise DataError(f"the log has {t.size} sample(s); it needs many more")
@@ -116,6 +148,8 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
     if not np.all(steps > 0):
         raise DataError("the log's time stamps must increase strictly")
     median = float(np.median(steps))
+    if held.get("q") is not None and held["q"].any():  # the sensor's rate, not the logger's
+        median = float(np.median(np.diff(t[~held["q"]])))
     rate = float(prep.rate) if prep.rate is not None else float(f"{1.0 / median:.3g}")
     if not (math.isfinite(rate) and rate > 0):
         raise DataError(f"the rate must be a positive number of Hz, got {prep.rate}")
@@ -143,7 +177,8 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
                         f"need; the longest has {longest}")
     grids, raw = [], []
     for start, stop, grid in pieces:
-        piece = _resampled(log, signals, t[start:stop], slice(start, stop), grid, need)
+        piece = _resampled(log, signals, t[start:stop], slice(start, stop), grid, need,
+                           held)
         if piece is None:  # the torque topic does not cover enough of it
             dropped += 1
             continue
@@ -166,7 +201,8 @@ def preprocess(log: JointLog, prep: Preprocessing = Preprocessing(),
                                             response)
     qd = made.get("qd", [v.get("qd") for v in filtered])
     record = _record(log, prep, steps, cuts, max_gap, rate, cutoff, factors,
-                     {"trajectories": len(grids), "dropped_short_stretches": dropped},
+                     {"trajectories": len(grids), "dropped_short_stretches": dropped,
+                      "held_repeats": {k: int(v.sum()) for k, v in held.items()}},
                      source, how)
     meta = {**(metadata or {}), "rate_hz": rate, "joints": list(log.joints), "import": record}
     return Dataset(t=np.concatenate(grids), q=np.concatenate([v["q"] for v in filtered]),
@@ -192,13 +228,18 @@ def _scaled(log: JointLog, scale: Mapping[str, Any]):
     return signals, factors
 
 
-def _resampled(log, signals, local_t, rows, grid, need):
-    """(t, {q, qd if logged, tau}) of one stretch between gaps on its grid; None if the
-    torque topic covers too little of it."""
-    values = {name: _resample(local_t, signals[name][rows], grid)
-              for name in ("q", "qd") if signals[name] is not None}
+def _resampled(log, signals, local_t, rows, grid, need, held):
+    """(t, {q, qd if logged, tau}) of one stretch between gaps on its grid, through its
+    fresh rows (``held``: the repeats of each signal); None if the torque topic covers
+    too little of it."""
+    def fresh(name):
+        keep = ~held[name][rows]
+        keep[0] = True
+        return _resample(local_t[keep], signals[name][rows][keep], grid)
+
+    values = {name: fresh(name) for name in ("q", "qd") if signals[name] is not None}
     if log.tau_t is None:
-        values["tau"] = _resample(local_t, signals["tau"][rows], grid)
+        values["tau"] = fresh("tau")
     else:  # the torque topic's stamps: only the part of the grid they cover
         inside = (grid >= log.tau_t[0]) & (grid <= log.tau_t[-1])
         if inside.sum() < need:

@@ -7,7 +7,9 @@ metric of the inverse-dynamics literature) and error % (100 ||tau_hat - tau|| / 
 
 * penndyn's models: PENN with the network mass model, TS-PENN where the log has static
   samples, both with the chain mass model where the folder has a URDF, and each of them
-  plus k nearest neighbours on its residual (``train.fit_residual``);
+  plus k nearest neighbours on its residual (``train.fit_residual``), and plus an MLP or
+  a sparse GP of its residual (``train.fit_learned_residual``; the same sizes and budget
+  as the alternatives', weighted per joint on validation);
 * the alternatives: the black-box MLP of the same size and budget, least squares on the
   URDF's regressor, k nearest neighbours and a sparse Gaussian process.
 
@@ -21,8 +23,9 @@ chosen before the test part is looked at.
 
 A data set folder holds ``train.csv`` and ``test.csv`` (or ``.csv.gz``), ``dataset.json``
 (``dof``; optional ``columns``, ``index_base``, ``rate`` in Hz when the CSV has no time
-column, ``given_split``, ``description``, ``savgol_window``) and optionally
-``robot.urdf`` (the arm's kinematics, its joints in the data's order). Every fit is
+column, ``given_split``, ``description``, ``savgol_window``, ``chain``: the arm in a
+larger robot's URDF, as ``penndyn train --chain``) and optionally ``robot.urdf`` (the
+arm's kinematics, its joints in the data's order). Every fit is
 journaled (``real.jsonl``): a killed run resumes with the fits it finished.
 """
 
@@ -55,6 +58,8 @@ TEST_BLOCKS = 2
 PHYSICS = ("penn", "tspenn", "penn-chain", "tspenn-chain")
 ALTERNATIVES = ("mlp", "least-squares", "knn", "gp")
 RESIDUAL = "+knn"
+#: The learned residuals each physics model is also tried with (``fit_learned_residual``).
+LEARNED_RESIDUALS = ("+mlp", "+gp")
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
 FIT_SPLIT = (0.8, 0.15, 0.05)
@@ -65,7 +70,7 @@ BARRETT_BAR = (0.006, 0.015)
 STRETCH = 300  # test rows kept per method for the plot
 DEFAULT_DATA = Path(__file__).resolve().parents[3] / "data" / "real"
 KEYS = ("dof", "columns", "index_base", "rate", "given_split", "description", "name",
-        "savgol_window", "rate_note", "urdf")
+        "savgol_window", "rate_note", "urdf", "chain")
 
 
 @dataclass(frozen=True)
@@ -143,7 +148,11 @@ def read_folder(folder: Path, max_rows: int | None = None) -> RealData:
     if "urdf" in spec and not urdf.is_file():
         raise DataError(f"{spec_path}: urdf {urdf.name} not found in {folder}")
     if urdf.is_file():
-        robot = robots.load(str(urdf))
+        chain = spec.get("chain")
+        if chain is not None and not isinstance(chain, str):
+            raise DataError(f"{spec_path}: chain must be \"BASE_LINK:TIP_LINK\" or joint "
+                            f"names, comma-separated, got {chain!r}")
+        robot = robots.load(str(urdf), chain=chain)
         if robot.dof != dof:
             raise DataError(f"{urdf} has {robot.dof} joints, the data {dof}: its chain does "
                             "not match the data")
@@ -202,7 +211,7 @@ def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
 
 
 def _physics(method: str, real: RealData, fit_data: Dataset, config: train.TrainConfig,
-             parts, test: Dataset) -> list[dict[str, Any]]:
+             budget: RealBudget, parts, test: Dataset) -> list[dict[str, Any]]:
     """The PENN fit of ``method`` and the same plus k-NN on its residual; or one row
     saying why it does not apply."""
     kind = method.split("-")[0]
@@ -232,7 +241,26 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
              "blend": hybrid.blend}
     both = _row(method + RESIDUAL, hybrid, seconds + time.perf_counter() - started, parts,
                 test, {**info, **extra})
-    return [base, both]
+    rows = [base, both]
+    for suffix in LEARNED_RESIDUALS:
+        started = time.perf_counter()
+        learned = train.fit_learned_residual(result.model, *parts,
+                                             _learner(suffix[1:], fit_data.dof, config, budget))
+        rows.append(_row(method + suffix, learned, seconds + time.perf_counter() - started,
+                         parts, test, {**info, "residual_weights": learned.weights}))
+    return rows
+
+
+def _learner(kind: str, dof: int, config: train.TrainConfig, budget: RealBudget):
+    """``learner(train, validation)`` of the alternative ``kind`` with its settings."""
+    if kind == "mlp":
+        hidden = train.mlp_hidden_for(train.parameter_count(build(ModelConfig("penn", dof))),
+                                      dof)
+        return lambda a, b: train.train_mlp(a, b, hidden, steps=budget.steps,
+                                            seed=config.seed, threads=config.threads)
+    return lambda a, b: train.fit_sparse_gp(a, b, inducing=budget.gp_inducing,
+                                            iterations=budget.gp_iterations, seed=config.seed,
+                                            threads=config.threads)
 
 
 def _alternative(method: str, real: RealData, config: train.TrainConfig, budget: RealBudget,
@@ -263,8 +291,9 @@ def _jobs(real: RealData) -> list[str]:
             if chain or m not in ("penn-chain", "tspenn-chain", "least-squares")]
 
 
-def _verdicts(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """penndyn's best (by validation nMSE) and the bars it is held to."""
+def _verdicts(name: str, split: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """penndyn's best (by validation nMSE) and the bars it is held to (the Barrett bar's
+    figure, 5-NN's, is the given split's: it is held there only)."""
     fitted = [r for r in rows if "skipped" not in r]
     own = [r for r in fitted if r["method"].split("+")[0] in PHYSICS]
     others = [r for r in fitted if r["method"] in ALTERNATIVES]
@@ -281,7 +310,7 @@ def _verdicts(name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
     if "sarcos" in name.lower() and learned:
         floor = np.min([r["test"]["nmse_per_joint"] for r in learned], axis=0)
         out["sarcos_bar"] = bool(np.all(per_joint <= floor))
-    if "barrett" in name.lower():
+    if "barrett" in name.lower() and split == "given":
         out["barrett_bar"] = bool(best["test"]["nmse"] <= BARRETT_BAR[0]
                                   and per_joint.max() <= BARRETT_BAR[1])
     chain = next((r for r in fitted if r["method"] == "penn-chain"), None)
@@ -337,7 +366,7 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                 for method in _jobs(real):
                     key = (real.name, split, method)
                     if key not in done:
-                        fitted = (_physics(method, real, fit_data, cfg, parts, test)
+                        fitted = (_physics(method, real, fit_data, cfg, budget, parts, test)
                                   if method in PHYSICS else
                                   _alternative(method, real, cfg, budget, parts, test))
                         append_json_line(journal, {"settings": _job_settings(settings, method),
@@ -353,7 +382,7 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                     "samples": {"train": len(parts[0]), "validation": len(parts[1]),
                                 "test": len(test)},
                     "measured": np.round(test.tau_m[:STRETCH], 5).tolist(),
-                    "rows": rows, "verdict": _verdicts(real.name, rows)})
+                    "rows": rows, "verdict": _verdicts(real.name, split, rows)})
     payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,
                "data": {s.name: {"folder": str(s.folder), "urdf": s.robot is not None,
                                  "description": s.spec.get("description", ""),
@@ -378,6 +407,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
 
 def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise)."""
+    if method in PHYSICS:
+        settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS)}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
     return settings
@@ -407,7 +438,9 @@ def _markdown(payload: dict[str, Any]) -> str:
              "them to the query state (b = 1: model plus k-NN on its residual; b = 0: plain "
              "k-NN); k, weighting and b chosen on validation. k-NN and the residual draw "
              "their neighbours from the training and validation rows once chosen, and are "
-             "ranked by their validation nMSE before that. "
+             "ranked by their validation nMSE before that. `+mlp`, `+gp`: plus an MLP or a "
+             "sparse GP (the alternatives' sizes and budget) fitted to the model's residual, "
+             "weighted per joint by w_j in [0, 1] chosen on validation. "
              f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
              f"{payload['budget']['gp_inducing']} inducing points.", ""]
     for name, info in payload["data"].items():
@@ -434,6 +467,9 @@ def _markdown(payload: dict[str, Any]) -> str:
                                  "blend " + " ".join(f"{b:.2f}" for b in row["blend"]))
                 if "k" in row:
                     notes.append(f"k={row['k']} {row['weights']}")
+                if row["method"].endswith(LEARNED_RESIDUALS):
+                    notes.append("residual weights " + " ".join(
+                        f"{b:.2f}" for b in row["residual_weights"]))
                 star = "**" if row["method"] == v.get("best") else ""
                 lines.append(
                     f"| {star}{row['method']}{star} | {_g(row['test']['nmse'])} | "

@@ -65,6 +65,7 @@ def known_names() -> list[str]:
 def load(
     name: str | os.PathLike[str],
     friction: float | Sequence[float] | JointFriction | str | None = None,
+    chain: str | None = None,
 ) -> Robot:
     """A robot by preset name (``robot-a`` ... ``robot-g``, ``robot-friction``,
     ``robot-coulomb``,
@@ -72,15 +73,18 @@ def load(
 
     ``friction`` overrides the robot's friction: a ``JointFriction`` law, viscous
     coefficients beta (N m s/rad), or a specification as ``JointFriction.parse`` reads
-    it (``"viscous=1 coulomb=0.3,0.3,0.1"``).
+    it (``"viscous=1 coulomb=0.3,0.3,0.1"``). ``chain`` (URDF only): the arm to take out
+    of a larger robot, ``BASE_LINK:TIP_LINK`` or joint names (see ``from_urdf``).
     """
     key = os.fspath(name)
+    if chain is not None and (key in PRESETS or key in REAL_ROBOTS):
+        raise RobotError(f"a chain is taken out of a URDF, not of the robot {key!r}")
     if key in PRESETS:
         robot = PRESETS[key]()
     elif key in REAL_ROBOTS:
         robot = load_real(key)
     elif key.lower().endswith(".urdf") or Path(key).is_file():
-        robot = from_urdf(key)
+        robot = from_urdf(key, chain=chain)
     else:
         robot = None
     if robot is not None:

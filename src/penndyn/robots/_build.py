@@ -121,6 +121,7 @@ def from_urdf(
     friction: float | Sequence[float] | JointFriction | None = None,
     locked_joints: Sequence[str] = (),
     name: str | None = None,
+    chain: str | None = None,
 ) -> Robot:
     """Load a robot from a URDF file (kinematics and inertias; meshes are not needed).
 
@@ -132,6 +133,10 @@ def from_urdf(
         locked_joints: names of joints to lock at their neutral position (for example a
             gripper's fingers), removing them from the model.
         name: the robot's name; by default the URDF's.
+        chain: the arm to take out of a larger robot (a two-armed robot, a mobile
+            manipulator): ``BASE_LINK:TIP_LINK`` (the joints between the two links) or
+            the joint names in the data's order, comma-separated; every other joint is
+            locked at its neutral position, its links carried by the link it hangs on.
     """
     file = Path(path)
     if not file.is_file():
@@ -144,7 +149,71 @@ def from_urdf(
                          + (f" (the parser: {parser[:200]})" if parser else "")) from None
     if said.strip():  # the parser's warnings on a URDF it read: shown as before
         sys.stderr.write(said)
-    return _finish(model, friction, locked_joints, name or model.name or file.stem, str(file))
+    if chain is not None:
+        keep = _chain_joints(model, chain, str(file))
+        locked_joints = [*locked_joints, *(model.names[j] for j in range(1, model.njoints)
+                                           if j not in keep and model.joints[j].nv > 0)]
+    robot = _finish(model, friction, locked_joints, name or model.name or file.stem,
+                    str(file))
+    if chain is not None and list(robot.model.parents[1:]) != list(range(robot.dof)):
+        raise RobotError(f"the joints of --chain {chain!r} are not one serial chain in {file}"
+                         "; available chains: " + (", ".join(_chains(model)) or "none"))
+    if chain is not None and "," in chain:
+        wanted = [j.strip() for j in chain.split(",")]
+        if list(robot.model.names[1:]) != wanted:
+            raise RobotError(f"the joints of --chain are not in the order of their chain in "
+                             f"{file}: {', '.join(robot.model.names[1:])}")
+    return robot
+
+
+def _chains(model: pin.Model) -> list[str]:
+    """``ROOT_LINK:TIP_LINK`` of every chain from the root to a joint without children."""
+    bodies = [f for f in model.frames if f.type == pin.FrameType.BODY]
+    if not bodies:
+        return []
+    root = bodies[0].name
+    parents = set(model.parents[1:])
+    out = []
+    for j in range(1, model.njoints):
+        if j not in parents:
+            tip = next((f.name for f in bodies if f.parentJoint == j), None)
+            if tip is not None:
+                out.append(f"{root}:{tip}")
+    return out
+
+
+def _chain_joints(model: pin.Model, spec: str, source: str) -> set[int]:
+    """The ids of the joints ``spec`` (see ``from_urdf``'s ``chain``) names in ``model``;
+    RobotError naming the available chains (or joints) otherwise."""
+    available = "; available chains: " + (", ".join(_chains(model)) or "none")
+    text = spec.strip()
+    if ":" in text:
+        base, _, tip = (part.strip() for part in text.partition(":"))
+        ids = {}
+        for link in (base, tip):
+            if not link or not model.existFrame(link, pin.FrameType.BODY):
+                raise RobotError(f"no link named {link!r} in {source}{available}")
+            ids[link] = model.frames[model.getFrameId(link, pin.FrameType.BODY)].parentJoint
+        keep, j = [], ids[tip]
+        while j != ids[base]:
+            if j == 0:
+                raise RobotError(f"link {tip!r} is not below link {base!r} in {source}"
+                                 f"{available}")
+            keep.append(j)
+            j = model.parents[j]
+        if not any(model.joints[k].nv > 0 for k in keep):
+            raise RobotError(f"no moving joint between links {base!r} and {tip!r} in "
+                             f"{source}{available}")
+        return set(keep)
+    names = [n.strip() for n in text.split(",")]
+    if not all(names) or len(set(names)) != len(names):
+        raise RobotError(f"--chain takes BASE_LINK:TIP_LINK or distinct joint names, "
+                         f"got {spec!r}")
+    for n in names:
+        if not model.existJointName(n):
+            raise RobotError(f"no joint named {n!r} in {source}; joints: "
+                             f"{', '.join(model.names[1:])}{available}")
+    return {model.getJointId(n) for n in names}
 
 
 def _capturing_fd2(call):

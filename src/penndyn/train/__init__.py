@@ -21,10 +21,12 @@ from penndyn.train._folder import load_model, save_model
 from penndyn.train._nonparametric import (
     KNN_KS,
     KNNModel,
+    LearnedResidualModel,
     ResidualModel,
     SparseGPModel,
     base_latents,
     fit_knn,
+    fit_learned_residual,
     fit_residual,
     fit_sparse_gp,
 )
@@ -62,6 +64,7 @@ __all__ = [
     "JointScaling",
     "KNN_KS",
     "KNNModel",
+    "LearnedResidualModel",
     "ResidualModel",
     "SparseGPModel",
     "LeastSquaresModel",
@@ -82,6 +85,7 @@ __all__ = [
     "save_baseline",
     "fit_least_squares",
     "fit_residual",
+    "fit_learned_residual",
     "fit_sparse_gp",
     "load_model",
     "mlp_hidden_for",

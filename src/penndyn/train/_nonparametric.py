@@ -14,6 +14,10 @@ with a non-parametric residual.
   dense. k is chosen on the validation part, and "no residual" is one of the choices,
   so that the residual is used only where it helps there. The physics model's latent
   terms (g, f) are kept as they are; the residual is reported beside them.
+* ``fit_learned_residual``: the same model plus a learned model (an MLP, a sparse GP)
+  of its residual, weighted per joint by b_j in [0, 1] chosen on the validation part
+  (b = 0: the physics alone on that joint): a smooth correction for test states away
+  from the training states (other motions), where neighbours have none near.
 
 Every model has ``latents(q, qd, qdd)`` (numpy in, N m out) like the other baselines.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -340,3 +345,50 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
                      k, w)
     return ResidualModel(base, reg, scale, k, w, [float(b) for b in blend], base_score, score,
                          time.perf_counter() - started)
+
+
+@dataclass
+class LearnedResidualModel:
+    """``base`` plus a learned model of its residual, per joint j:
+    tau_j = base_j + weight_j residual_j(q, qd, qdd) (N m), weight_j in [0, 1]."""
+
+    base: Any
+    residual: Any  # any model with latents(q, qd, qdd)["total"], fitted to tau_m - base
+    weights: list[float]
+    base_validation_nmse: float
+    validation_nmse: float
+    fit_seconds: float = 0.0
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """The base model's latent terms; ``total`` with the weighted residual added,
+        and ``residual`` itself (N m)."""
+        out = dict(base_latents(self.base, q, qd, qdd))
+        extra = self.residual.latents(q, qd, qdd)["total"] * np.asarray(self.weights)
+        out["residual"] = extra
+        out["total"] = out["total"] + extra
+        return out
+
+
+def _residual_part(data: Dataset, base_total: np.ndarray) -> Dataset:
+    return Dataset(t=data.t, q=data.q, qd=data.qd, qdd=data.qdd,
+                   tau_m=data.tau_m - base_total, trajectory=data.trajectory)
+
+
+def fit_learned_residual(base: Any, train_set: Dataset, val_set: Dataset,
+                         learner: Callable[[Dataset, Dataset], Any]) -> LearnedResidualModel:
+    """``learner(train, validation)`` (``train_mlp`` or ``fit_sparse_gp`` with their
+    settings bound, say) fitted to ``base``'s residual tau_m - base, its weight per joint
+    the least-squares one in [0, 1] on ``val_set`` (see ``LearnedResidualModel``)."""
+    _check_parts(train_set, val_set)
+    started = time.perf_counter()
+    own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
+    on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
+    yv = val_set.tau_m
+    base_score = float(np.mean(nmse_per_joint(on_val, yv)))
+    model = learner(_residual_part(train_set, own), _residual_part(val_set, on_val))
+    m = np.asarray(model.latents(val_set.q, val_set.qd, val_set.qdd)["total"], np.float64)
+    den = np.sum(m * m, axis=0)
+    w = np.clip(np.sum((yv - on_val) * m, axis=0) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    score = float(np.mean(nmse_per_joint(on_val + w * m, yv)))
+    return LearnedResidualModel(base, model, [float(x) for x in w], base_score, score,
+                                time.perf_counter() - started)
