@@ -326,7 +326,10 @@ def test_cli_imports_a_bag_with_the_urdf_order(arm, log_data, tmp_path, capsys):
                  str(model)]) == 0
     config = json.loads((model / "config.json").read_text())
     assert config["data"]["import"]["joints"] == arm.joint_names
-    assert config["data"]["import"]["filter"]["cutoff_hz"]["tau"] == 10.0
+    # no low-pass unless asked for: the record and the import say so
+    assert config["data"]["import"]["filter"]["cutoff_hz"] == {"q": None, "qd": None,
+                                                               "tau": None}
+    assert "low-pass: none (the default)" in printed
 
 
 def test_info_diagnoses_what_training_will_meet(arm, tmp_path, capsys):
@@ -360,7 +363,7 @@ def test_noise_study_quick(tmp_path, capsys):
     out = tmp_path / "noise"
     assert main(["reproduce", "noise", "--quick", "--out", str(out)]) == 0
     first = capsys.readouterr().out
-    assert "quick mode" in first and "| 0.0001 | 0.002 | default |" in first
+    assert "quick mode" in first and "| 0.0001 | 0.002 | low-pass |" in first
     import json
 
     payload = json.loads((out / "noise.json").read_text())
@@ -390,10 +393,14 @@ def test_a_jittered_csv_is_resampled_like_a_bag(arm, log_data, tmp_path, capsys)
     out = tmp_path / "d.npz"
     args = ["data", "import", str(path), "--robot-dof", "3", "--out", str(out)]
     assert main(args) == 2 and "uniform sampling" in capsys.readouterr().err
-    assert main([*args, "--resample", "--rate", "100"]) == 0
+    assert main([*args, "--resample", "--rate", "100", "--cutoff", "q=auto"]) == 0
+    assert "low-pass: q at 10 Hz" in capsys.readouterr().out
     data = Dataset.load(out)
     assert data.metadata["import"]["storage"] == "csv"
-    assert data.metadata["import"]["filter"]["cutoff_hz"]["q"] == 10.0
+    assert data.metadata["import"]["filter"]["cutoff_hz"] == {"q": 10.0, "qd": None,
+                                                              "tau": None}
+    assert main([*args, "--resample", "--no-filter", "--cutoff", "q=auto"]) == 2
+    assert "disagree" in capsys.readouterr().err
     truth = np.stack([np.interp(data.t, log_data.t, log_data.q[:, j]) for j in range(3)], 1)
     inner = slice(20, -20)
     assert np.max(np.abs(data.q[inner] - truth[inner])) < 0.02

@@ -226,7 +226,7 @@ def test_arms_benchmark_quick_reports_every_joint(tmp_path):
     assert rows[0]["joint_scale"] is None and len(rows[1]["joint_scale"]) == 5
 
 
-def test_auto_scales_per_joint_only_when_the_joints_torques_differ_100_fold(small_data):
+def test_auto_scales_per_joint_only_when_the_joints_torques_differ_25_fold(small_data):
     one = dataclasses.replace(FAST, epochs=1)
     spread = train.torque_spread(small_data.tau_m)
     assert spread < train.AUTO_SPREAD
@@ -247,9 +247,9 @@ def test_auto_scales_per_joint_only_when_the_joints_torques_differ_100_fold(smal
 def test_auto_scales_tspenn_per_joint_from_a_10_fold_spread(small_data):
     one = dataclasses.replace(FAST, epochs=1, static_epochs=1)
     rms = np.sqrt(np.mean(small_data.tau_m ** 2, axis=0))
-    assert train.torque_spread(small_data.tau_m) < 30
+    assert train.torque_spread(small_data.tau_m) < 15
     tau = small_data.tau_m.copy()
-    tau[:, 2] *= rms.max() / 30 / rms[2]  # joint 2's RMS torque 30x below the largest
+    tau[:, 2] *= rms.max() / 15 / rms[2]  # joint 2's RMS torque 15x below the largest
     apart = dataclasses.replace(small_data, tau_m=tau)
     part = train.split_for_training(apart, one)[0]
     assert train.AUTO_SPREAD_TSPENN <= train.torque_spread(part.tau_m) < train.AUTO_SPREAD

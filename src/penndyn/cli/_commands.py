@@ -106,9 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     bag.add_argument("--scale", action="append", default=[], metavar="SIGNAL=UNIT",
                      help="q=deg, qd=deg, tau=0.12 or tau=k1,k2,...: to rad, rad/s, N m")
     bag.add_argument("--cutoff", action="append", default=[], metavar="SIGNAL=HZ",
-                     help="low-pass cut-off per signal (q, qd, tau), or 'none'; default "
-                     f"{DEFAULT_CUTOFF_FRACTION:g} x rate for each")
-    bag.add_argument("--no-filter", action="store_true", help="filter no signal")
+                     help="a zero-phase low-pass on one signal (q, qd, tau): its cut-off "
+                     f"in Hz, or 'auto' for {DEFAULT_CUTOFF_FRACTION:g} x rate; signals not "
+                     "named are not filtered (the default: the derivatives' window is chosen "
+                     "from the log's noise; see docs/data.md)")
+    bag.add_argument("--no-filter", action="store_true",
+                     help="filter no signal (the default; refuses --cutoff)")
     bag.add_argument("--derive", choices=("auto", "always"), default="auto",
                      help="auto: a logged qd is kept and qdd is its derivative; always: qd "
                      "and qdd from q")
@@ -330,6 +333,10 @@ def cmd_data_import(args: argparse.Namespace) -> int:
                   + " left out" + ("" if "q" not in held or getattr(args, "rate", None)
                                    else f"; the grid at the sensor's "
                                         f"{data.metadata['rate_hz']:g} Hz"))
+    cutoffs = (data.metadata.get("import", {}).get("filter") or {}).get("cutoff_hz")
+    if cutoffs is not None:
+        chosen = [f"{k} at {v:g} Hz" for k, v in cutoffs.items() if v]
+        print("  low-pass: " + (", ".join(chosen) if chosen else "none (the default)"))
     derived = data.metadata.get("import", {}).get("derived") or data.metadata.get("derived")
     for name, record in (derived or {}).items():
         print(f"  {name}: {_derived_line(record)}")
@@ -418,13 +425,12 @@ def _preprocessing(args: argparse.Namespace, dof: int, scale: dict[str, Any]) ->
     """The grid, filter, derivatives and units the import flags ask for."""
     scale = {k: parse_scale(v, dof) if k in ("q", "qd", "tau") else v
              for k, v in scale.items()}
-    cutoff: dict[str, float | None] | str = "auto"
-    if args.no_filter:
-        cutoff = {}
-    elif args.cutoff:  # the signals not named keep the default
-        cutoff = {"q": "auto", "qd": "auto", "tau": "auto"}
-        for name, value in _pairs(args.cutoff, "--cutoff").items():
-            cutoff[name] = None if value == "none" else _hz(value, name)
+    if args.no_filter and args.cutoff:
+        raise DataError("--no-filter and --cutoff disagree: give one")
+    cutoff: dict[str, Any] = {}  # the signals not named are not filtered
+    for name, value in _pairs(args.cutoff, "--cutoff").items():
+        cutoff[name] = None if value == "none" else "auto" if value == "auto" else _hz(value,
+                                                                                       name)
     return Preprocessing(rate=args.rate, max_gap=args.max_gap, cutoff=cutoff,
                          derive=args.derive, derivative=args.derivative,
                          savgol_window=args.savgol_window, savgol_order=args.savgol_order,
@@ -449,7 +455,7 @@ def _hz(text: str, name: str) -> float:
     try:
         return float(text)
     except ValueError:
-        raise DataError(f"--cutoff {name}={text!r}: give Hz or 'none'") from None
+        raise DataError(f"--cutoff {name}={text!r}: give Hz, 'auto' or 'none'") from None
 
 
 # -- printing ---------------------------------------------------------------------------

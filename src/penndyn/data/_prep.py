@@ -50,7 +50,7 @@ from penndyn.data._derive import (
 from penndyn.errors import DataError
 
 FILTER_ORDER = 4
-#: The default cut-off of every signal, as a fraction of the rate (10 Hz at 100 Hz).
+#: The cut-off ``"auto"`` gives a signal, as a fraction of the rate (10 Hz at 100 Hz).
 DEFAULT_CUTOFF_FRACTION = 0.1
 #: The default largest step inside one trajectory, in median steps of the log.
 DEFAULT_GAP_STEPS = 5.0
@@ -91,8 +91,9 @@ class Preprocessing:
     rate: Hz of the grid; None: the log's own (1 / median step, to 3 digits).
     max_gap: s; None: ``DEFAULT_GAP_STEPS`` median steps.
     cutoff: Hz per signal (q, qd, tau), None (or left out) for no filter on it, ``"auto"``
-        for ``DEFAULT_CUTOFF_FRACTION`` x rate; ``"auto"`` alone (the default) is that for
-        every signal, ``{}`` filters nothing.
+        for ``DEFAULT_CUTOFF_FRACTION`` x rate; ``"auto"`` alone is that for every signal,
+        ``{}`` (the default) filters nothing: the derivatives' window is chosen from the
+        log's noise, and on the noise study's logs a low-pass helped TS-PENN nowhere.
     derive: ``auto`` (a logged qd is kept and qdd is its derivative; without one, qd and
         qdd from q) or ``always`` (qd and qdd from q).
     savgol_window: odd samples, or ``"auto"`` (per joint, from the log's noise);
@@ -102,7 +103,7 @@ class Preprocessing:
 
     rate: float | None = None
     max_gap: float | None = None
-    cutoff: Mapping[str, float | None] | str = "auto"
+    cutoff: Mapping[str, float | None] | str = field(default_factory=dict)
     derive: str = "auto"
     derivative: str = "savgol"
     savgol_window: int | str = "auto"

@@ -3,7 +3,7 @@
 ``penndyn reproduce noise``: robot-friction (Fig. 5's arm) is simulated as in Fig. 5, then
 measured as a real arm is: Gaussian noise of ``NOISE_LEVELS`` on q (rad) and tau_m (N m),
 qd and qdd not logged (derived from q). Each noisy log goes through ``data.preprocess``
-twice, without filtering and with the default filtering (Butterworth at 0.1 x rate, zero
+twice, without filtering (import's default) and with a low-pass (Butterworth at 0.1 x rate, zero
 phase), and PENN and TS-PENN are trained on it; both are scored on clean motion they did
 not see, against the simulator's ground truth. Fig. 5's criteria at each level: TS-PENN's
 g and f MAE >= 95 % below PENN's, TS-PENN's tau_m MAE within twice PENN's; and the noise
@@ -50,7 +50,10 @@ from penndyn.train import TrainConfig, train
 #: 2 to 7 N m, so the largest tau noise is about 1 % of them (1e-4 rad is about what a
 #: 16-bit encoder's quantization gives).
 NOISE_LEVELS = ((0.0, 0.0), (1e-4, 0.002), (1e-3, 0.02), (3e-3, 0.06))
-PREPROCESSING = {"none": Preprocessing(cutoff={}), "default": Preprocessing()}
+PREPROCESSING = {"none": Preprocessing(cutoff={}), "low-pass": Preprocessing(cutoff="auto")}
+#: Names the journal's older rows gave the filters ("default" was the 0.1 x rate low-pass
+#: before import's default became no filter).
+_OLD_NAMES = {"default": "low-pass"}
 MODELS = ("PENN", "TS-PENN")
 
 
@@ -93,9 +96,11 @@ def reproduce_noise(out: Path, quick: bool = False, seed: int = 0,
                 "savgol": [Preprocessing().savgol_window, Preprocessing().savgol_order]}
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "noise.jsonl"
-    done = {(r["row"]["q_std"], r["row"]["preprocessing"]): r["row"]
-            for r in read_json_lines(journal)[0]
-            if r.get("settings") == settings and "row" in r}
+    done = {}
+    for r in read_json_lines(journal)[0]:
+        if r.get("settings") == settings and "row" in r:
+            name = _OLD_NAMES.get(r["row"]["preprocessing"], r["row"]["preprocessing"])
+            done[(r["row"]["q_std"], name)] = {**r["row"], "preprocessing": name}
     rows = []
     jobs = [(lv, p) for lv in levels for p in PREPROCESSING]
     if report_only:
@@ -224,7 +229,8 @@ def _markdown(rows, holds, quick: bool, missing: list[str]) -> str:
              f"{ROBOT}; q and tau_m measured with Gaussian noise, qd and qdd derived from q "
              f"(Savitzky-Golay of order {DEFAULT_ORDER}, the window chosen per joint from the "
              "log's noise: `window` is the median over the trajectories, for qd / qdd, of "
-             "joint 1); `none`: no filter, `default`: Butterworth order 4 at 0.1 x rate, "
+             "joint 1); `none`: no filter (import's default), `low-pass`: Butterworth order 4 at "
+             "0.1 x rate, "
              "zero phase. MAE (N m) on clean unseen motion against the ground truth. Fig. "
              "5's criteria: g and f MAE >= 95 % below PENN's, tau_m MAE <= 2 x PENN's.", "",
              "| q std (rad) | tau std (N m) | filter | window | static tol | PENN tau / g / f"
@@ -257,7 +263,7 @@ def _plot(path: Path, rows) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, term in zip(axes, ("tau_m", "g", "f"), strict=True):
-        for prep, style in (("none", "--"), ("default", "-")):
+        for prep, style in (("none", "--"), ("low-pass", "-")):
             for name, color in (("PENN", "C0"), ("TS-PENN", "C1")):
                 pts = [(max(r["q_std"], 3e-5), r["models"][name]["mae"][term]) for r in rows
                        if r["preprocessing"] == prep and "mae" in r["models"].get(name, {})]

@@ -408,7 +408,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
 def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise)."""
     if method in PHYSICS:
-        settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS)}
+        settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS),
+                    "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
     return settings

@@ -312,6 +312,14 @@ def _blend(target: np.ndarray, neighbours: np.ndarray, base: np.ndarray,
     return np.clip(np.sum(r * d, axis=0) / np.where(den > 0, den, 1.0), 0.0, 1.0)
 
 
+def _base_on_parts(base: Any, train_set: Dataset, val_set: Dataset):
+    """``base``'s torque on the training and validation rows (N m), and its mean
+    validation nMSE."""
+    own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
+    on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
+    return own, on_val, float(np.mean(nmse_per_joint(on_val, val_set.tau_m)))
+
+
 def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
                  ks=KNN_KS, weights=KNN_WEIGHTS) -> ResidualModel:
     """k-NN of the torque corrected by ``base`` (see ``ResidualModel``); k, the
@@ -319,10 +327,8 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
     ``val_set``; the neighbours then drawn from the training and validation rows."""
     _check_parts(train_set, val_set)
     started = time.perf_counter()
-    own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
-    on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
+    own, on_val, base_score = _base_on_parts(base, train_set, val_set)
     yv = val_set.tau_m
-    base_score = float(np.mean(nmse_per_joint(on_val, yv)))
     scale = _Standardizer.of(_states(train_set))
     ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
     targets = np.concatenate([train_set.tau_m, own], axis=1)
@@ -381,14 +387,11 @@ def fit_learned_residual(base: Any, train_set: Dataset, val_set: Dataset,
     the least-squares one in [0, 1] on ``val_set`` (see ``LearnedResidualModel``)."""
     _check_parts(train_set, val_set)
     started = time.perf_counter()
-    own = base_latents(base, train_set.q, train_set.qd, train_set.qdd)["total"]
-    on_val = base_latents(base, val_set.q, val_set.qd, val_set.qdd)["total"]
+    own, on_val, base_score = _base_on_parts(base, train_set, val_set)
     yv = val_set.tau_m
-    base_score = float(np.mean(nmse_per_joint(on_val, yv)))
     model = learner(_residual_part(train_set, own), _residual_part(val_set, on_val))
     m = np.asarray(model.latents(val_set.q, val_set.qd, val_set.qdd)["total"], np.float64)
-    den = np.sum(m * m, axis=0)
-    w = np.clip(np.sum((yv - on_val) * m, axis=0) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    w = _blend(yv, on_val, on_val + m, on_val)
     score = float(np.mean(nmse_per_joint(on_val + w * m, yv)))
     return LearnedResidualModel(base, model, [float(x) for x in w], base_score, score,
                                 time.perf_counter() - started)
