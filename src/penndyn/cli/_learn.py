@@ -40,7 +40,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", required=True, choices=["lnn", "penn", "tspenn"])
     p.add_argument("--alpha", default="auto",
                    help="torque scaling: auto (per joint when the joints' RMS torques differ "
-                   "100-fold or more, 10-fold for tspenn, else scalar), scalar (the paper's "
+                   "25-fold or more, 10-fold for tspenn, else scalar), scalar (the paper's "
                    "one alpha, chosen from the data), per-joint (a scale per joint and input "
                    "normalization, chosen from the data) or a number (that scalar alpha)")
     p.add_argument("--hidden", help="hidden widths of the mass network, e.g. 64,64,64,64")
