@@ -384,7 +384,7 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                     "measured": np.round(test.tau_m[:STRETCH], 5).tolist(),
                     "rows": rows, "verdict": _verdicts(real.name, split, rows)})
     payload = {"quick": quick, "budget": budget.__dict__, "seed": seed,
-               "data": {s.name: {"folder": str(s.folder), "urdf": s.robot is not None,
+               "data": {s.name: {"folder": _shown(s.folder), "urdf": s.robot is not None,
                                  "description": s.spec.get("description", ""),
                                  "rows": {"train": len(s.train), "test": len(s.test)}}
                         for s in sets},
@@ -413,6 +413,14 @@ def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
     return settings
+
+
+def _shown(folder: Path) -> str:
+    """``folder`` relative to the working directory where it lies below it."""
+    try:
+        return str(folder.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(folder)
 
 
 def _replace(config: train.TrainConfig, **changes) -> train.TrainConfig:

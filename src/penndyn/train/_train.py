@@ -42,7 +42,7 @@ JOINT_SCALE_EXPONENT = 0.5
 #: ("scalar"). Measured in docs/models.md: PENN on the arms benchmark's 3-DoF arms (spread
 #: 3.7 and 20) fits better with the scalar, on its 6- and 7-DoF arms (205 to 973) and on
 #: the real SARCOS log (29: test nMSE 0.023 against the scalar's 0.148, its wrist joints
-#: 10 times better) with the per-joint scale.
+#: 10-24 times better) with the per-joint scale.
 AUTO_SPREAD = 25.0
 #: TS-PENN's threshold: its step 1 fits g on static samples with one MSE over the joints,
 #: which under one scalar leaves the joints with small static torques (a yaw joint's g is
