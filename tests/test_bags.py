@@ -223,6 +223,7 @@ def _bag_and_npz(arm, tmp_path):
     return data, from_bag, held
 
 
+@pytest.mark.slow
 def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
     """PENN trained from ROS 2 bags (shuffled joints, no filter) and from the simulator's
     npz, same budget: the same held-out torque error within 20 %."""
@@ -237,6 +238,7 @@ def test_a_model_from_the_bag_is_as_good_as_from_the_npz(arm, tmp_path):
     assert errors[1] <= 1.2 * errors[0] + 0.2, errors
 
 
+@pytest.mark.slow
 def test_a_tspenn_from_the_bag_is_as_good_as_from_the_npz(tmp_path):
     """TS-PENN with the arm's URDF (the chain mass model), from the bags and from the
     npz, same budget: torque, g and f errors on held-out motion alike (measured: torque

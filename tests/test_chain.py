@@ -65,6 +65,7 @@ def test_chain_torque_is_euler_lagrange_of_its_own_mass_matrix():
     assert torch.linalg.eigvalsh(h).min() > 0
 
 
+@pytest.mark.slow
 def test_chain_learns_what_the_network_cannot(tmp_path):
     """On a 3-DoF arm, a chain PENN trained on 18 s of motion fits held-out motion to
     < 1.5 % on every joint (measured 0.86, 0.07, 0.63 %); its folder saves and loads the

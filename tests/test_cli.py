@@ -219,6 +219,7 @@ def test_reproduce_fig6_quick(toolchain, tmp_path, capsys):
     assert (out / "fig6.png").stat().st_size > 10_000 and "eq. 16" in (out / "fig6.md").read_text()
 
 
+@pytest.mark.slow
 def test_reproduce_fig8_quick_and_fig9_reuses_the_runs(tmp_path, capsys):
     out = tmp_path / "fig8"
     assert main(["reproduce", "fig8", "--quick", "--out", str(out)]) == 0

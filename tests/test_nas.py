@@ -270,6 +270,7 @@ def test_over_deadline_trials_are_counted_not_trained(search_data, tmp_path):
     assert all(t["latency_ms"] <= 1.2 for t in journal if t["trained"])
 
 
+@pytest.mark.slow
 def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkeypatch):
     monkeypatch.setenv("PENNDYN_TEST_CRASH", "16")
     monkeypatch.setenv("PENNDYN_TEST_CRASH_MARKER", str(tmp_path / "crashed"))
@@ -307,6 +308,7 @@ def test_a_pool_broken_between_trials_is_rebuilt(search_data, tmp_path, monkeypa
     assert len(calls) > 8  # the refused trial was submitted again
 
 
+@pytest.mark.slow
 def test_search_resumes_after_a_kill(search_data, tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "30",
@@ -332,6 +334,7 @@ def test_search_resumes_after_a_kill(search_data, tmp_path):
     assert (out / "controller.safetensors").exists()
 
 
+@pytest.mark.slow
 def test_controller_state_restores_exactly(search_data, tmp_path):
     """Resuming from the journaled controller state continues as if never stopped."""
     c = Constraint("stm32f4", 3, 5e-3)
@@ -368,6 +371,7 @@ def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
         build_table(out, child_fn=fake_child, **kw)
 
 
+@pytest.mark.slow
 def test_a_table_build_skips_the_deadline_and_reuses_a_smaller_table(tmp_path):
     kw = dict(robot="robot-a", workers=1, repeats=1, deadline_ms=0.115, child_fn=fake_child)
     small = SearchSpace(widths=(0, 8), max_layers=2, alphas=(1.0, 10.0))
@@ -474,6 +478,7 @@ def ray_cluster(tmp_path):
         shutil.rmtree(short, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
     address, env = ray_cluster
     out = tmp_path / "ray-run"
@@ -629,6 +634,7 @@ def test_force_replaces_penndyns_search_only_and_only_after_it_ended(search_data
     assert json.loads((out / "search.json").read_text())["seed"] == 2
 
 
+@pytest.mark.slow
 def test_a_full_disk_at_every_write_of_a_search_then_resume(search_data, tmp_path,
                                                             monkeypatch):
     """ENOSPC at each fsync of the search's own process (journal lines, manifests,
