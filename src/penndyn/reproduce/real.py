@@ -268,20 +268,15 @@ def _alternative(method: str, real: RealData, config: train.TrainConfig, budget:
     fit_rows, val = parts
     started = time.perf_counter()
     extra: dict[str, Any] = {}
-    if method == "mlp":
-        size = train.parameter_count(build(ModelConfig("penn", fit_rows.dof)))
-        model = train.train_mlp(fit_rows, val, train.mlp_hidden_for(size, fit_rows.dof),
-                                steps=budget.steps, seed=config.seed, threads=config.threads)
-    elif method == "least-squares":
+    if method == "least-squares":
         model = train.fit_least_squares(real.robot, fit_rows, seed=config.seed)
     elif method == "knn":
         model = train.fit_knn(fit_rows, val)
         extra = {"k": model.k, "weights": model.weights}
-    else:
-        model = train.fit_sparse_gp(fit_rows, val, inducing=budget.gp_inducing,
-                                    iterations=budget.gp_iterations, seed=config.seed,
-                                    threads=config.threads)
-        extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
+    else:  # mlp, gp: the same learners the physics models' residuals get
+        model = _learner(method, fit_rows.dof, config, budget)(fit_rows, val)
+        if method == "gp":
+            extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
     return [_row(method, model, time.perf_counter() - started, parts, test, extra)]
 
 
