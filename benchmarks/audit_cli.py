@@ -13,6 +13,13 @@ A case behaves when it ends with the expected exit status (2 for bad input, 1 fo
 environment), at most one line on stderr, no traceback, and its guarded files unchanged;
 a fuzz run behaves when it raises nothing out of ``main``.
 
+* ``cases_two``: part two's cases (damaged bags of every storage, a joint named twice,
+  NaN and inf in bags, URDFs the parser half reads, exports with ``--force`` onto a
+  user's file or an edited export, ``--out FILE/sub``, a full disk on a 2 MiB tmpfs
+  where the audit may mount one, a 3-row data set);
+* ``bag_fuzz`` and ``urdf_fuzz``: damage at many places of a bag of each storage, and
+  odd values in every numeric attribute of a URDF.
+
     python benchmarks/audit_cli.py [--json FILE] [--skip-fuzz]
 """
 
@@ -232,6 +239,254 @@ def fuzz(root: Path, values=("nan", "abc", "-1", "1e308"), seconds: int = 6) -> 
     return rows
 
 
+def _tests_helpers():
+    """The tests' bag writer (rosbags' writers) and CRC re-encoder (the mcap library)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_bags import with_crcs, write_bag  # noqa: PLC0415
+
+    return write_bag, with_crcs
+
+
+def _arm_urdf() -> str:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from conftest import arm_urdf  # noqa: PLC0415
+
+    return arm_urdf("arm", (0.3, 0.25, 0.2), (1.2, 0.9, 0.5), 0.03, "zyy", (-3, -2, -2),
+                    (3, 2, 2), (0.4, 0.3, 0.2))
+
+
+def _bag_storages(root: Path, data) -> dict[str, Path]:
+    """One bag of ``data`` per storage (and an MCAP with CRCs) under ``root``."""
+    write_bag, with_crcs = _tests_helpers()
+    names = ["joint1", "joint2", "joint3"]
+    out = {}
+    for storage in ("ros2-mcap", "ros2-mcap-crc", "ros2-sqlite3", "ros1"):
+        kind = storage.removesuffix("-crc")
+        path = root / (f"{storage}.bag" if kind == "ros1" else storage)
+        write_bag(path, kind, data, names)
+        if storage.endswith("-crc"):
+            with_crcs(path)
+        out[storage] = path
+    return out
+
+
+def _copy(source: Path, target: Path) -> Path:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if source.is_dir():
+        shutil.copytree(source, target)
+    else:
+        shutil.copy(source, target)
+    return target
+
+
+def _bag_file(path: Path) -> Path:
+    return path if path.is_file() else next(p for p in path.iterdir()
+                                            if p.suffix in (".mcap", ".db3"))
+
+
+def cases_two(root: Path) -> list[dict]:
+    """Part two's cases (issue "Nothing lost, part two"): bags, URDFs, exports, a full
+    disk, paths through a file, data too small to learn from."""
+    import numpy as np  # noqa: PLC0415
+
+    from penndyn import robots as robots_mod  # noqa: PLC0415
+    from penndyn import sim  # noqa: PLC0415
+
+    rows = []
+    os.chdir(root)
+
+    def case(name, argv, want, guard=(), expect_in=None, warnings=0):
+        before = {str(g): _hashes(Path(g)) for g in guard}
+        code, err = _penndyn(*argv)
+        after = {str(g): _hashes(Path(g)) if Path(g).exists() else None for g in guard}
+        lines = [x for x in err.strip().splitlines() if x.strip() and "%|" not in x]
+        warned = [x for x in lines if x.startswith("penndyn: warning: ")]
+        errors = [x for x in lines if not x.startswith("penndyn: warning: ")]
+        ok = (code == want and "Traceback" not in err and len(errors) <= 1
+              and len(warned) >= warnings and before == after
+              and (expect_in is None or expect_in in err))
+        rows.append({"case": name, "exit": code, "expected": want, "files_unchanged":
+                     before == after, "stderr": lines[-1][:200] if lines else "", "ok": ok})
+        shown = (errors or warned or [""])[-1][:140]
+        print(("ok   " if ok else "BAD  ") + name + (f": {shown}" if shown else ""))
+
+    arm = robots_mod.load("robot-a")
+    refs = sim.random_trajectories(arm, 1, 3.0, "mixed", seed=4)
+    data = sim.simulate(arm, refs, 3.0, rate=100.0, seed=4)
+    bags = _bag_storages(root / "bags", data)
+    imp = ["--topic", "/joint_states", "--joints", "joint1,joint2,joint3"]
+    for storage, path in bags.items():
+        target = _bag_file(path)
+        raw = bytearray(target.read_bytes())
+        middle = len(raw) // 2
+        raw[middle:middle + 500] = np.random.default_rng(0).integers(0, 256, 500,
+                                                                      np.uint8).tobytes()
+        damaged = _copy(path, root / "damaged" / path.name)
+        _bag_file(damaged).write_bytes(bytes(raw))
+        case(f"{storage}: 500 bytes overwritten mid-bag", ["data", "import", str(damaged),
+             *imp, "--out", "dmg.npz"], 2, [damaged], "damaged")
+    write_bag, _ = _tests_helpers()
+    twice = write_bag(root / "twice", "ros2-mcap", data, ["joint1", "joint2", "joint3"],
+                      extra_joint="joint2")
+    case("a JointState naming a joint twice", ["data", "import", str(twice), *imp, "--out",
+         "twice.npz"], 2, [twice], "twice")
+    for storage in ("ros2-mcap", "ros2-sqlite3", "ros1"):
+        for field, value in (("position", float("nan")), ("effort", float("inf"))):
+            path = root / "nonfinite" / (f"{storage}-{field}.bag" if storage == "ros1"
+                                         else f"{storage}-{field}")
+            write_bag(path, storage, data, ["joint1", "joint2", "joint3"],
+                      overrides={(40, field, 1): value})
+            case(f"{storage}: {value} in {field}", ["data", "import", str(path), *imp,
+                 "--out", "nf.npz"], 2, [path], "joint joint2")
+            case(f"{storage}: {value} in {field}, --drop-nonfinite", ["data", "import",
+                 str(path), *imp, "--drop-nonfinite", "--out", f"nf-{storage}-{field}.npz"],
+                 0, [path])
+    urdf = _arm_urdf()
+    (root / "latin.urdf").write_bytes(urdf.replace('name="arm"', 'name="bras-m\u00e9canique"'
+                                                   ).encode("latin-1"))
+    (root / "nanmass.urdf").write_text(urdf.replace('<mass value="1.2"/>',
+                                                    '<mass value="nan"/>'))
+    for name, message in (("latin.urdf", "not UTF-8"), ("nanmass.urdf", "mass [nan]")):
+        case(f"URDF {name}", ["train", "d.npz", "--model", "penn", "--mass-model", "chain",
+             "--robot", name, "--epochs", "1", "--out", f"u-{name}"], 2, [root / name],
+             message)
+    # exports: a user's file and a penndyn folder the user edited, --force or not
+    (root / "user.onnx").write_bytes(b"the user's network\n")
+    case("export --format onnx --force onto a user's .onnx", ["export", "m", "--format",
+         "onnx", "--out", "user.onnx", "--force"], 2, [root / "user.onnx"], "penndyn wrote")
+    _penndyn("export", "m", "--format", "arduino", "--out", "ard")
+    listed = json.loads((root / "ard" / "penndyn.json").read_text())["files"]
+    edited = root / "ard" / sorted(listed)[0]
+    edited.write_bytes(edited.read_bytes() + b"// the user's change\n")
+    case("export --format arduino --force onto an edited export", ["export", "m",
+         "--format", "arduino", "--out", "ard", "--force"], 2, [root / "ard"],
+         "changed since")
+    case("export --force onto its own unchanged folder", ["export", "m", "--format",
+         "arduino", "--out", "ard2"], 0)
+    case("export --force onto its own unchanged folder (again)", ["export", "m", "--format",
+         "arduino", "--out", "ard2", "--force"], 0)
+    (root / "plain").write_text("a file\n")
+    case("--out FILE/sub", ["train", "d.npz", "--model", "penn", "--epochs", "1", "--out",
+         "plain/sub"], 1, [root / "plain"], "it is a file")
+    (root / "tiny.csv").write_text("q1,qd1,qdd1,tau1\n" + "".join(
+        f"{0.1 * i},0.2,0,{1 + i}\n" for i in range(3)))
+    _penndyn("data", "import", "tiny.csv", "--robot-dof", "1", "--rate", "100", "--out",
+             "tiny.npz")
+    case("a 3-row CSV trained", ["train", "tiny.npz", "--model", "penn", "--epochs", "1",
+         "--out", "tinym"], 0, warnings=1)
+    disk = _full_disk(root)
+    if disk is not None:
+        case("a full disk (2 MiB tmpfs)", ["simulate", "--robot", "robot-a", "--seconds",
+             "20", "--trajectories", "10", "--out", str(disk / "x.npz")], 1, [],
+             f"cannot use {disk / 'x.npz'}")
+        subprocess.run(["umount", str(disk)], capture_output=True)
+    else:
+        print("skip a full disk: mounting a tmpfs needs root")
+    return rows
+
+
+def _full_disk(root: Path) -> Path | None:
+    disk = root / "tmpfs"
+    disk.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)],
+                       capture_output=True)
+    return disk if p.returncode == 0 else None
+
+
+def bag_fuzz(root: Path, trials: int = 12) -> list[dict]:
+    """Damage at ``trials`` places of each bag (500 random bytes, 4 random bytes, one
+    flipped bit), imported in process: a traceback, or exit 0 with data other than the
+    clean bag's, is what this looks for. Where the storage has no checksum over message
+    data (ROS 1, sqlite3, MCAP without CRCs), a change inside a value cannot be seen by
+    any reader: those are counted apart as ``undetectable``."""
+    import numpy as np  # noqa: PLC0415
+
+    from penndyn import robots as robots_mod  # noqa: PLC0415
+    from penndyn import sim  # noqa: PLC0415
+    from penndyn.cli import main as cli  # noqa: PLC0415
+    from penndyn.data import Dataset  # noqa: PLC0415
+
+    arm = robots_mod.load("robot-a")
+    refs = sim.random_trajectories(arm, 1, 3.0, "mixed", seed=4)
+    data = sim.simulate(arm, refs, 3.0, rate=100.0, seed=4)
+    imp = ["--topic", "/joint_states", "--joints", "joint1,joint2,joint3"]
+
+    def run(path, out):
+        try:
+            with contextlib.redirect_stderr(io.StringIO()), \
+                    contextlib.redirect_stdout(io.StringIO()):
+                code = cli(["data", "import", str(path), *imp, "--out", str(out)])
+        except BaseException as exc:  # noqa: BLE001 (what the fuzz looks for)
+            return "traceback: " + type(exc).__name__, None
+        return code, Dataset.load(out) if code == 0 else None
+
+    rows = []
+    for storage, clean in _bag_storages(root / "fuzzbags", data).items():
+        _, reference = run(clean, root / "fuzz-ref.npz")
+        for kind, width in (("500 bytes", 500), ("4 bytes", 4), ("1 bit", 0)):
+            for trial in range(trials):
+                work = root / "fuzzwork"
+                shutil.rmtree(work, ignore_errors=True)
+                work.mkdir()
+                path = _copy(clean, work / clean.name)
+                target = _bag_file(path)
+                raw = bytearray(target.read_bytes())
+                rng = np.random.default_rng(trial)
+                at = int(len(raw) * (0.05 + 0.9 * trial / max(trials - 1, 1)))
+                if width:
+                    raw[at:at + width] = rng.integers(0, 256, len(raw[at:at + width]),
+                                                      np.uint8).tobytes()
+                else:
+                    raw[at] ^= 1 << int(rng.integers(8))
+                target.write_bytes(bytes(raw))
+                (root / "fuzz.npz").unlink(missing_ok=True)
+                code, got = run(path, root / "fuzz.npz")
+                if got is not None:
+                    same = (len(got) == len(reference) and np.array_equal(got.q, reference.q)
+                            and np.array_equal(got.tau_m, reference.tau_m))
+                    verdict = ("same" if same else "silently wrong" if storage ==
+                               "ros2-mcap-crc" else "undetectable")
+                else:
+                    verdict = code if isinstance(code, str) else f"exit {code}"
+                rows.append({"storage": storage, "damage": kind, "at": at,
+                             "result": verdict})
+    return rows
+
+
+def urdf_fuzz(root: Path) -> list[dict]:
+    """Every numeric attribute of a 3-link URDF set to nan, inf, -1, 1e308, abc and
+    empty, loaded in process: a traceback, or a robot loaded with a mass or inertia that
+    is not finite or a negative mass, is what this looks for."""
+    import re  # noqa: PLC0415
+
+    import numpy as np  # noqa: PLC0415
+
+    from penndyn import robots as robots_mod  # noqa: PLC0415
+    from penndyn.errors import PenndynError  # noqa: PLC0415
+
+    text = _arm_urdf()
+    spots = [m for m in re.finditer(r'(\w+)="([-0-9. e]+)"', text)]
+    rows = []
+    for k, spot in enumerate(spots):
+        for value in ("nan", "inf", "-1", "1e308", "abc", ""):
+            path = root / "fuzz.urdf"
+            path.write_text(text[:spot.start(2)] + value + text[spot.end(2):])
+            try:
+                with contextlib.redirect_stderr(io.StringIO()):
+                    robot = robots_mod.from_urdf(path)
+                inertias = [robot.model.inertias[j] for j in range(1, robot.model.njoints)]
+                sane = all(np.all(np.isfinite([i.mass, *i.lever, *i.inertia.ravel()]))
+                           and i.mass >= 0 for i in inertias)
+                result = "loaded" if sane else "silently wrong"
+            except PenndynError:
+                result = "refused"
+            except BaseException as exc:  # noqa: BLE001 (what the fuzz looks for)
+                result = "traceback: " + type(exc).__name__
+            rows.append({"attribute": spot.group(1), "at": k, "value": value,
+                         "result": result})
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", type=Path)
@@ -247,17 +502,32 @@ def main() -> int:
                  "--rate", "50", "--out", "d.npz")
         _penndyn("train", "d.npz", "--model", "penn", "--hidden", "8,8", "--epochs", "2",
                  "--out", "m")
-        listed = cases(root)
+        listed = cases(root) + cases_two(root)
         fuzzed = [] if args.skip_fuzz else fuzz(root)
+        bags = [] if args.skip_fuzz else bag_fuzz(root)
+        urdfs = [] if args.skip_fuzz else urdf_fuzz(root)
     good = sum(r["ok"] for r in listed)
-    tracebacks = sum(str(r["result"]).startswith("traceback") for r in fuzzed)
+    tracebacks = sum(str(r["result"]).startswith("traceback") for r in fuzzed + bags + urdfs)
+    wrong = sum(r["result"] == "silently wrong" for r in bags + urdfs)
     print(f"cases: {good} of {len(listed)} behave")
     if fuzzed:
         print(f"fuzz: {len(fuzzed)} runs, {tracebacks} tracebacks")
+        for storage in sorted({r["storage"] for r in bags}):
+            mine = [r["result"] for r in bags if r["storage"] == storage]
+            tally = {v: mine.count(v) for v in sorted(set(mine))}
+            print(f"bag fuzz {storage}: {len(mine)} damaged bags: {tally}")
+        tally = {v: [r["result"] for r in urdfs].count(v)
+                 for v in sorted({r["result"] for r in urdfs})}
+        print(f"URDF fuzz: {len(urdfs)} URDFs: {tally}")
+        print(f"silently wrong: {wrong}")
+    for r in bags + urdfs:
+        if r["result"] == "silently wrong" or str(r["result"]).startswith("traceback"):
+            print("BAD  " + json.dumps(r))
     print(f"{time.time() - started:.0f} s")
     if args.json:
-        args.json.write_text(json.dumps({"cases": listed, "fuzz": fuzzed}, indent=1) + "\n")
-    return 0 if good == len(listed) and tracebacks == 0 else 1
+        args.json.write_text(json.dumps({"cases": listed, "fuzz": fuzzed, "bags": bags,
+                                         "urdfs": urdfs}, indent=1) + "\n")
+    return 0 if good == len(listed) and tracebacks == 0 and wrong == 0 else 1
 
 
 if __name__ == "__main__":

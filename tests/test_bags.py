@@ -20,14 +20,16 @@ STORAGES = ("ros2-sqlite3", "ros2-mcap", "ros1")
 
 def write_bag(path: Path, storage: str, data: Dataset, names: list[str], *,
               order=None, jitter=0.0, drop=(), duplicate=(), swap=(), effort=True,
-              velocity=True, torque_topic=None, extra_joint=None, t0=100.0, seed=0) -> Path:
+              velocity=True, torque_topic=None, extra_joint=None, t0=100.0, seed=0,
+              overrides=None) -> Path:
     """A bag of ``data``'s samples as JointState messages on /joint_states.
 
     order: the joints' order in the messages (indices into names); jitter: uniform
     +-jitter s on the header stamps; drop: sample indices left out (a gap); duplicate:
     sample indices sent twice; swap: sample indices sent after their successor;
     effort=False: empty effort (the torque then goes to ``torque_topic`` as a
-    Float64MultiArray when named)."""
+    Float64MultiArray when named); overrides: {(sample, field, joint): value} written
+    in place of the logged value (NaN, say)."""
     from rosbags.rosbag1 import Writer as Writer1
     from rosbags.rosbag2 import StoragePlugin
     from rosbags.rosbag2 import Writer as Writer2
@@ -67,13 +69,16 @@ def write_bag(path: Path, storage: str, data: Dataset, names: list[str], *,
                     header(stamp=stamp(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=""))
             msg_names = [names[j] for j in order] + ([extra_joint] if extra_joint else [])
             pad = [0.0] if extra_joint else []
+            fields = {"position": data.q, "velocity": data.qd, "effort": data.tau_m}
+            arrays = {f: np.array([v[i, j] for j in order] + pad, np.float64)
+                      for f, v in fields.items()}
+            for (sample, f, j), value in (overrides or {}).items():
+                if sample == i:
+                    arrays[f][order.index(j)] = value
             msg = state_type(
-                header=head, name=msg_names,
-                position=np.array([data.q[i, j] for j in order] + pad),
-                velocity=np.array([data.qd[i, j] for j in order] + pad if velocity else [],
-                                  np.float64),
-                effort=np.array([data.tau_m[i, j] for j in order] + pad if effort else [],
-                                np.float64))
+                header=head, name=msg_names, position=arrays["position"],
+                velocity=arrays["velocity"] if velocity else np.array([], np.float64),
+                effort=arrays["effort"] if effort else np.array([], np.float64))
             bag_ns = round((t0 + data.t[0] + k * step) * 1e9) + 500_000
             writer.write(joints, bag_ns, serialize(msg, state_type.__msgtype__))
             if torque is not None:
@@ -306,6 +311,121 @@ def test_damaged_or_unknown_bags_are_one_line(damage, arm, log_data, tmp_path, c
     assert err.count("\n") == 1 and ("damaged" in err or "known storage" in err
                                     or "cannot read" in err), err
     assert not out.exists()
+
+
+def with_crcs(folder: Path) -> Path:
+    """The MCAP bag re-encoded by the mcap library, which stores chunk and data-section
+    CRCs as rosbag2's MCAP plugin does (rosbags' writer stores none)."""
+    import io
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    path = next(folder.glob("*.mcap"))
+    reader = make_reader(io.BytesIO(path.read_bytes()))
+    out = io.BytesIO()
+    writer = Writer(out)
+    header, summary = reader.get_header(), reader.get_summary()
+    writer.start(profile=header.profile, library=header.library)
+    schemas = {sid: writer.register_schema(sc.name, sc.encoding, sc.data)
+               for sid, sc in summary.schemas.items()}
+    channels = {cid: writer.register_channel(ch.topic, ch.message_encoding,
+                                             schemas[ch.schema_id], ch.metadata)
+                for cid, ch in summary.channels.items()}
+    for _, channel, msg in reader.iter_messages(log_time_order=False):
+        writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time,
+                           msg.sequence)
+    writer.finish()
+    path.write_bytes(out.getvalue())
+    return folder
+
+
+def _storage_file(path: Path) -> Path:
+    return path if path.is_file() else next(p for p in path.iterdir()
+                                            if p.suffix in (".mcap", ".db3"))
+
+
+def _import(path: Path, out: Path, *extra: str) -> int:
+    return main(["data", "import", str(path), "--topic", "/joint_states", "--joints",
+                 "joint1,joint2,joint3", "--out", str(out), *extra])
+
+
+@pytest.mark.parametrize("storage", [*STORAGES, "ros2-mcap-crc"])
+def test_a_damaged_bag_is_refused_whatever_the_storage(storage, arm, log_data, tmp_path,
+                                                      capsys):
+    """500 bytes overwritten in the middle of the bag (the issue's case: a 58 kB MCAP
+    imported with exit 0, its last 11 of 300 messages gone). Refused, in one line, by
+    the storage's own checks or by the messages read against the bag's count."""
+    kind = storage.removesuffix("-crc")
+    path = write_bag(bag_path(tmp_path, kind), kind, log_data, arm.joint_names)
+    if storage.endswith("-crc"):
+        with_crcs(path)
+    assert _import(path, tmp_path / "clean.npz") == 0
+    capsys.readouterr()
+    target = _storage_file(path)
+    raw = bytearray(target.read_bytes())
+    middle = len(raw) // 2
+    raw[middle:middle + 500] = np.random.default_rng(0).integers(0, 256, 500,
+                                                                  np.uint8).tobytes()
+    target.write_bytes(bytes(raw))
+    out = tmp_path / "d.npz"
+    assert _import(path, out) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "damaged" in err, err
+    assert not out.exists()
+
+
+def test_a_bag_short_of_its_own_count_is_refused(arm, log_data, tmp_path, capsys):
+    """Messages the index no longer reaches: the metadata's count says so."""
+    path = write_bag(bag_path(tmp_path, "ros2-mcap"), "ros2-mcap", log_data, arm.joint_names)
+    meta = path / "metadata.yaml"
+    meta.write_text(meta.read_text().replace(f"message_count: {len(log_data)}",
+                                             f"message_count: {len(log_data) + 7}"))
+    assert _import(path, tmp_path / "d.npz") == 2
+    err = capsys.readouterr().err
+    assert f"{len(log_data)} messages read on /joint_states, the bag lists " \
+        f"{len(log_data) + 7}" in err and err.count("\n") == 1, err
+
+
+def test_a_joint_named_twice_is_refused(arm, log_data, tmp_path, capsys):
+    """The messages list joint2 a second time, with 0 (was: exit 0, joint2's q the 0)."""
+    names = arm.joint_names
+    path = write_bag(bag_path(tmp_path, "ros2-sqlite3"), "ros2-sqlite3", log_data, names,
+                     extra_joint=names[1])
+    out = tmp_path / "d.npz"
+    assert _import(path, out) == 2
+    err = capsys.readouterr().err
+    assert f"names joint {names[1]} twice" in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_nonfinite_values_in_a_bag_are_refused_or_dropped(storage, arm, log_data, tmp_path,
+                                                          capsys):
+    """NaN in a position, inf in an effort: refused naming the topic, the message's time
+    and the joint (was scipy's 30-line traceback); --drop-nonfinite leaves those two
+    messages out and counts them. A velocity that is NaN in every message is not logged:
+    qd then comes from q."""
+    bad = {(40, "position", 1): np.nan, (90, "effort", 2): np.inf}
+    path = write_bag(bag_path(tmp_path, storage), storage, log_data, arm.joint_names,
+                     overrides=bad)
+    out = tmp_path / "d.npz"
+    assert _import(path, out) == 2
+    err = capsys.readouterr().err
+    stamp = 100.0 + log_data.t[40]
+    assert (f"nan in position of joint {arm.joint_names[1]} in the message on /joint_states "
+            f"at {stamp:.3f}") in err and err.count("\n") == 1, err
+    assert not out.exists()
+    assert _import(path, out, "--drop-nonfinite") == 0
+    dropped = Dataset.load(out)
+    assert dropped.metadata["import"]["counts"]["nonfinite"] == 2
+    assert np.all(np.isfinite(dropped.q)) and np.all(np.isfinite(dropped.tau_m))
+
+    no_qd = {(i, "velocity", j): np.nan for i in range(len(log_data)) for j in range(3)}
+    path = write_bag(bag_path(tmp_path, storage, "noqd"), storage, log_data,
+                     arm.joint_names, overrides=no_qd)
+    log = read_bag(path, "/joint_states", arm.joint_names)
+    assert log.qd is None and log.q.shape == (len(log_data), 3)
 
 
 def test_cli_imports_a_bag_with_the_urdf_order(arm, log_data, tmp_path, capsys):

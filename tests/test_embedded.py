@@ -437,6 +437,24 @@ def test_onnx_export_cli_and_its_refusals(tmp_path, capsys):
         assert message in err and err.count("\n") == 1, err
     assert out.read_bytes() == first
     assert not (tmp_path / "x.onnx").exists() and not (tmp_path / "m.txt").exists()
+    # --force replaces penndyn's own file, and never a user's, nor one changed since
+    assert main(["export", str(folder), "--format", "onnx", "--out", str(out), "--force"]) == 0
+    capsys.readouterr()
+    import onnx
+
+    edited = onnx.load(str(out))
+    edited.graph.name = "the user's"
+    changed = tmp_path / "changed.onnx"
+    changed.write_bytes(edited.SerializeToString())
+    user = tmp_path / "user.onnx"
+    user.write_bytes(b"the user's own network")
+    for target in (user, changed):
+        before = target.read_bytes()
+        assert main(["export", str(folder), "--format", "onnx", "--out", str(target),
+                     "--force"]) == 2
+        err = capsys.readouterr().err
+        assert "not an ONNX file penndyn wrote" in err and err.count("\n") == 1, err
+        assert target.read_bytes() == before
 
 
 # -- deployable projects -----------------------------------------------------------------------

@@ -232,10 +232,11 @@ def test_a_full_disk_is_one_line_exit_1_from_the_cli(data, tmp_path, monkeypatch
     _failing_fsync(monkeypatch, 3)
     code = main(["train", str(tmp_path / "d.npz"), "--model", "tspenn", "--hidden", "8,8",
                  "--epochs", "2", "--out", str(tmp_path / "m")])
-    err = capsys.readouterr().err
+    err = "".join(line + "\n" for line in capsys.readouterr().err.splitlines()
+                  if not line.startswith("penndyn: warning: "))  # the small data's
     assert code == 1, err
     assert err.startswith("penndyn: cannot ") and err.count("\n") == 1
-    assert "No space left on device" in err
+    assert "No space left on device" in err and str(tmp_path / "m") in err, err
 
 
 def _cli(argv, capsys):

@@ -117,6 +117,31 @@ def test_environment_errors_are_one_line(tmp_path, capsys):
                    "--out", str(blocker / "sub" / "d.npz")])
     err = capsys.readouterr().err.strip()
     assert status == 1 and err.startswith("penndyn: cannot use") and len(err.splitlines()) == 1
+    assert "a part of this path is a file, not a folder" in err, err
+    # a folder to be made where a file stands: said so (was "File exists")
+    status = main(["simulate", "--robot", "robot-a", "--seconds", "1", "--rate", "20",
+                   "--out", str(blocker / "d.npz")])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and len(err.splitlines()) == 1, err
+
+
+def test_a_full_disk_names_the_file(tmp_path, capsys, monkeypatch):
+    """A full disk's write raises ENOSPC without a file name; the line names the file
+    (was "penndyn: cannot use: No space left on device"), and nothing is left behind."""
+    import errno
+
+    from penndyn import _io
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(_io.os, "fsync", full)
+    out = tmp_path / "d.npz"
+    status = main(["simulate", "--robot", "robot-a", "--seconds", "1", "--rate", "20",
+                   "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and err == f"penndyn: cannot use {out}: No space left on device", err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_journal_skips_bad_lines_anywhere_and_is_only_appended(tmp_path):
@@ -173,6 +198,18 @@ def test_replacing_never_removes_a_neighbour_and_export_follows_the_rules(tmp_pa
         export(model, "host", ours)
     export(model, "host", ours, force=True)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".c2.old")]
+    # a listed file the user edited since stops --force, naming the file (was: replaced)
+    edited = ours / "penndyn_model.c"
+    edited.write_text(edited.read_text() + "/* the user's tuning */\n")
+    before = snapshot(ours)
+    with pytest.raises(_folders.FolderError, match="penndyn_model.c changed since"):
+        export(model, "host", ours, force=True)
+    assert snapshot(ours) == before
+    # the same for a model folder whose config the user edited
+    config = out / "config.json"
+    config.write_text(config.read_text().replace("{", "{ ", 1))
+    with pytest.raises(_folders.FolderError, match="config.json changed since"):
+        train(data, ModelConfig("penn", 3, (8,)), TINY, out=out, force=True)
 
 
 def test_search_refuses_a_folder_it_did_not_write(tmp_path, data, capsys):

@@ -179,6 +179,29 @@ def test_a_broken_urdf_is_one_line_with_the_parsers_words(tmp_path, capfd):
     assert capfd.readouterr().err == ""
 
 
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda u: u.replace('<mass value="1.2"/>', '<mass value="nan"/>').encode(),
+     "mass [nan] is not a float"),
+    (lambda u: u.replace('<mass value="1.2"/>', '<mass value="-1.2"/>').encode(),
+     "mass -1.2 kg"),
+    (lambda u: u.replace('ixx="', 'ixx="inf" data-ixx="', 1).encode(), "not a valid double"),
+    (lambda u: u.replace('name="arm"', 'name="bras-m\u00e9canique"').encode("latin-1"),
+     "not UTF-8 text (byte 0xe9"),
+])
+def test_a_urdf_the_parser_half_reads_is_refused_in_one_line(edit, message, tmp_path,
+                                                             capfd):
+    """urdfdom skips an inertial it cannot parse and builds the link massless (was: exit
+    0, a wrong robot, its errors on stderr); a non-UTF-8 file was a UnicodeDecodeError."""
+    lengths, masses, radius = (0.3, 0.25, 0.2), (1.2, 0.9, 0.5), 0.03
+    path = tmp_path / "arm.urdf"
+    path.write_bytes(edit(arm_urdf("arm", lengths, masses, radius, "zyy", (-3, -2, -2),
+                                   (3, 2, 2), (0.4, 0.3, 0.2))))
+    with pytest.raises(RobotError) as info:
+        robots.from_urdf(path)
+    assert message in str(info.value) and "\n" not in str(info.value), info.value
+    assert capfd.readouterr().err == ""
+
+
 def _two_armed_urdf() -> str:
     """A torso on a revolute waist with two 2-link arms (joints l1 l2, r1 r2)."""
     def link(name, m, z):

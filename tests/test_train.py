@@ -277,3 +277,35 @@ def test_a_checkpoint_from_before_the_physical_gain_resumes_at_gain_one():
     assert train.TrainConfig.from_dict(recorded).physical_lr_gain == 10.0
     recorded.pop("physical_lr_gain")
     assert train.TrainConfig.from_dict(recorded).physical_lr_gain == 1.0
+
+
+def test_too_little_or_degenerate_data_is_warned_of_before_training(small_data, tmp_path,
+                                                                    capsys):
+    """A 3-row CSV trained with exit 0 and no word (validation error 98.6 %); now one
+    warning line each for far too few equations and a joint that does not move, and
+    none on the tests' ordinary data."""
+    from penndyn.cli import main
+
+    csv = tmp_path / "tiny.csv"
+    csv.write_text("q1,qd1,qdd1,tau1\n" + "".join(f"{0.1 * i},0.2,0,{1 + i}\n"
+                                                  for i in range(3)))
+    assert main(["data", "import", str(csv), "--robot-dof", "1", "--rate", "100",
+                 "--out", str(tmp_path / "tiny.npz")]) == 0
+    capsys.readouterr()
+    assert main(["train", str(tmp_path / "tiny.npz"), "--model", "penn", "--hidden", "8",
+                 "--epochs", "1", "--out", str(tmp_path / "m")]) == 0
+    warned = [line for line in capsys.readouterr().err.splitlines()
+              if line.startswith("penndyn: warning: ")]
+    assert any("1 torque equations for a model of" in w and "far too few" in w
+               for w in warned), warned
+    assert any("joint(s) 1 do not move" in w for w in warned), warned
+
+    q = small_data.q.copy()
+    q[:, 1] = 0.3
+    still = dataclasses.replace(small_data, q=q)
+    lines = train_impl.data_warnings(still, 100)
+    assert lines == ["joint(s) 2 do not move in the training split (range < 0.001 rad): "
+                     "their inertia and friction are not learnt"]
+    pose = dataclasses.replace(small_data, q=np.tile(small_data.q[:1], (len(small_data), 1)))
+    assert "at one pose" in train_impl.data_warnings(pose, 100)[0]
+    assert train_impl.data_warnings(small_data, 100) == []

@@ -5,7 +5,9 @@ settings, the SHA-256 of each file). The rules, shared by the CLI and the Python
 
 * a folder that does not exist or is empty is penndyn's to write;
 * a folder with penndyn's manifest of the same kind is replaced only when asked
-  (``force``), and only if it holds nothing but the files its manifest lists;
+  (``force``), and only if it holds nothing but the files its manifest lists, each
+  unchanged since (its SHA-256 the manifest's; a folder still being written, status
+  ``running``, is not compared);
   the new content is written beside it and swapped in by rename after the work
   succeeded, so a failure leaves the old folder as it was;
 * any other folder (no manifest, another kind, or files the manifest does not list) is
@@ -107,9 +109,11 @@ def _legacy(folder: Path, kind: str) -> bool:
         return False
 
 
-def ownership(folder: Path, kind: str) -> str:
+def ownership(folder: Path, kind: str, compare: bool = True) -> str:
     """``new`` (absent or empty), ``ours`` (penndyn's folder of this kind, nothing else in
-    it) or raises ``FolderError`` naming why penndyn may not write it."""
+    it, and with ``compare`` none of its files changed since) or raises ``FolderError``
+    naming why penndyn may not write it. ``compare=False``: for a caller that adds to
+    the folder (a resumed search) and replaces none of it."""
     folder = Path(folder)
     if not folder.exists():
         return "new"
@@ -134,7 +138,25 @@ def ownership(folder: Path, kind: str) -> str:
         shown = ", ".join(extra[:5]) + (" ..." if len(extra) > 5 else "")
         raise FolderError(f"{folder} holds files penndyn did not write ({shown}); "
                           "move them away or choose another --out")
+    if compare and manifest.get("status") != "running":
+        changed = _changed(folder, manifest.get("files") or {})
+        if changed:
+            shown = ", ".join(changed[:5]) + (" ..." if len(changed) > 5 else "")
+            raise FolderError(f"{folder}: {shown} changed since penndyn wrote it; penndyn "
+                              "replaces only what nobody changed: move the folder away or "
+                              "choose another --out")
     return "ours"
+
+
+def _changed(folder: Path, listed: dict[str, Any]) -> list[str]:
+    """The listed files that are there and whose SHA-256 is not the manifest's (a file
+    the user deleted is no loss)."""
+    changed = []
+    for name, digest in sorted(listed.items()):
+        path = folder / name
+        if path.is_file() and (not isinstance(digest, str) or sha256(path) != digest):
+            changed.append(name)
+    return changed
 
 
 def _absolute(folder: Path) -> Path:

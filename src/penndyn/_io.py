@@ -31,6 +31,10 @@ def atomic_open(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
+    except OSError as exc:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise _naming(exc, target) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -47,6 +51,14 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` with ``path`` as its file name where it had none (a full disk's write
+    says only "No space left on device")."""
+    if exc.filename is not None or exc.errno is None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror, str(path))
 
 
 def _umask() -> int:
@@ -77,15 +89,18 @@ def append_json_line(path: str | os.PathLike[str], record: dict) -> None:
     appended to; a torn last line (a kill mid-write) is closed with a newline first so
     that the new record starts on a line of its own."""
     target = Path(path)
-    with open(target, "ab") as fh:
-        if fh.tell() > 0:
-            with open(target, "rb") as check:
-                check.seek(-1, os.SEEK_END)
-                if check.read(1) != b"\n":
-                    fh.write(b"\n")
-        fh.write((json.dumps(record) + "\n").encode("utf-8"))
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with open(target, "ab") as fh:
+            if fh.tell() > 0:
+                with open(target, "rb") as check:
+                    check.seek(-1, os.SEEK_END)
+                    if check.read(1) != b"\n":
+                        fh.write(b"\n")
+            fh.write((json.dumps(record) + "\n").encode("utf-8"))
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        raise _naming(exc, target) from None
 
 
 def read_json_lines(path: str | os.PathLike[str]) -> tuple[list[dict], list[int]]:

@@ -11,6 +11,12 @@ class PenndynError(Exception):
     """Base class of every error penndyn raises on purpose."""
 
 
+class PenndynWarning(UserWarning):
+    """Input that penndyn uses but that will likely give a poor result (far too little
+    data, a joint that never moves, a URDF its parser half read); the command line
+    prints each as one line, ``penndyn: warning: ...``."""
+
+
 class RobotError(PenndynError):
     """An unknown robot name, a bad URDF, or robot parameters that make no sense."""
 

@@ -9,15 +9,18 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 
 from penndyn.cli._commands import build_parser
-from penndyn.errors import PenndynError
+from penndyn.errors import PenndynError, PenndynWarning
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
+    previous = warnings.showwarning
+    warnings.showwarning = _one_line_warning
     try:
         args = parser.parse_args(argv)
         if not hasattr(args, "handler"):
@@ -35,11 +38,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     except OSError as exc:
         where = f" {exc.filename}" if exc.filename else ""
-        print(f"penndyn: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"penndyn: cannot use{where}: {_reason(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("penndyn: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = previous
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    """penndyn's own warnings as one line each; others as Python shows them."""
+    if issubclass(category, PenndynWarning):
+        print(f"penndyn: warning: {' '.join(str(message).split())}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
+def _reason(exc: OSError) -> str:
+    """Why: a folder to be made where a file of that name stands says so (mkdir's own
+    reason, "File exists", hides it)."""
+    if (isinstance(exc, FileExistsError) and exc.filename
+            and os.path.lexists(exc.filename) and not os.path.isdir(exc.filename)):
+        return "it is a file, and a folder is needed there"
+    if isinstance(exc, NotADirectoryError):
+        return "a part of this path is a file, not a folder"
+    return str(exc.strerror or exc)
 
 
 __all__ = ["main"]

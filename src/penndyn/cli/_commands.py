@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="time from the message header or from the bag's record time")
     bag.add_argument("--torque-topic", help="torques from this topic instead of the "
                      "messages' effort: a JointState or a Float64MultiArray in --joints order")
+    bag.add_argument("--drop-nonfinite", action="store_true",
+                     help="leave out (and count) the messages with NaN or inf in a value "
+                     "used; by default such a bag is refused")
     bag.add_argument("--torque-scale", metavar="FACTOR",
                      help="factor (or one per joint) from the torque topic's values to N m")
     bag.add_argument("--max-gap", type=positive(1e6), metavar="S",
@@ -411,7 +414,8 @@ def _import_bag(args: argparse.Namespace) -> Dataset:
         meta["robot"] = robot.name
     else:
         raise DataError("name the joints (--joints j1,j2,...) or give the URDF (--urdf)")
-    log = read_bag(args.file, args.topic, joints, args.stamps, args.torque_topic)
+    log = read_bag(args.file, args.topic, joints, args.stamps, args.torque_topic,
+                   nonfinite="drop" if args.drop_nonfinite else "refuse")
     scale: dict[str, Any] = _pairs(args.scale, "--scale")
     if args.torque_scale is not None:
         if args.torque_topic is None:

@@ -55,8 +55,13 @@ def export_onnx(model: LagrangianModel, path: str | os.PathLike[str], states: in
         raise PenndynError(f"an ONNX file is named *.onnx, got {target.name}")
     if target.is_dir():
         raise PenndynError(f"{target} is a folder; give the path of the .onnx file")
-    if target.exists() and not force:
-        raise PenndynError(f"{target} exists; use --force (force=True) to replace it")
+    if target.exists():
+        if not _ours(target):
+            raise PenndynError(f"{target} exists and is not an ONNX file penndyn wrote (or "
+                               "it was changed since); penndyn never replaces it: choose "
+                               "another --out")
+        if not force:
+            raise PenndynError(f"{target} exists; use --force (force=True) to replace it")
     n = model.config.dof
     graph = _Torque(model.float().eval())
     example = tuple(torch.zeros(2, n) for _ in INPUTS)
@@ -79,6 +84,8 @@ def export_onnx(model: LagrangianModel, path: str | os.PathLike[str], states: in
     finally:
         quiet.setLevel(level)
     proto = onnx.load_from_string(data)
+    _sign(proto)
+    data = proto.SerializeToString()
     onnx.checker.check_model(proto)
     session = onnxruntime.InferenceSession(data, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(seed)
@@ -96,3 +103,34 @@ def export_onnx(model: LagrangianModel, path: str | os.PathLike[str], states: in
             "operators": sorted({node.op_type for node in proto.graph.node}),
             "checked_states": states, "max_relative_error": error,
             "inputs": {name: ["batch", n] for name in INPUTS}, "output": {"tau": ["batch", n]}}
+
+
+#: The key of the graph's SHA-256 in the file's metadata: the mark of a file penndyn
+#: wrote and nobody changed, the only kind of file ``force`` replaces.
+SIGNATURE = "penndyn.graph_sha256"
+
+
+def _graph_digest(proto) -> str:
+    import hashlib  # noqa: PLC0415
+
+    return hashlib.sha256(proto.graph.SerializeToString()).hexdigest()
+
+
+def _sign(proto) -> None:
+    from penndyn import __version__  # noqa: PLC0415
+
+    proto.producer_name, proto.producer_version = "penndyn", __version__
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = SIGNATURE, _graph_digest(proto)
+
+
+def _ours(path: Path) -> bool:
+    """An ONNX file that penndyn wrote, its graph unchanged since."""
+    import onnx  # noqa: PLC0415
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 (not ONNX at all, or damaged: not ours)
+        return False
+    marks = {p.key: p.value for p in proto.metadata_props}
+    return proto.producer_name == "penndyn" and marks.get(SIGNATURE) == _graph_digest(proto)

@@ -343,7 +343,7 @@ def _open_folder(out: Path, settings: dict, resume: bool) -> None:
     """Check that ``out`` may hold this search (penndyn's own search folder with the same
     settings on resume, or a new one; anything else is refused, never changed), then mark
     it running and write the settings."""
-    _folders.ownership(out, "search")
+    _folders.ownership(out, "search", compare=False)  # adds to it; replaces nothing
     if out.exists() and (out / SETTINGS).exists():
         if not resume:
             raise SearchError(f"{out} holds a search; use --resume to continue it, --force "

@@ -7,13 +7,14 @@ import math
 import os
 import sys
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-from penndyn.errors import RobotError
+from penndyn.errors import PenndynWarning, RobotError
 from penndyn.robots._friction import JointFriction
 from penndyn.robots._robot import Robot
 
@@ -141,14 +142,20 @@ def from_urdf(
     file = Path(path)
     if not file.is_file():
         raise RobotError(f"URDF file not found: {file}")
+    try:
+        file.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RobotError(f"could not read URDF {file}: it is not UTF-8 text (byte "
+                         f"0x{exc.object[exc.start]:02x} at offset {exc.start}); the URDF "
+                         "parser reads UTF-8 only: save the file as UTF-8") from None
     model, error, said = _capturing_fd2(lambda: pin.buildModelFromUrdf(str(file)))
     if error is not None:
         first = (str(error).strip().splitlines() or [type(error).__name__])[0]
         parser = " ".join(said.split())
         raise RobotError(f"could not read URDF {file}: {first}"
                          + (f" (the parser: {parser[:200]})" if parser else "")) from None
-    if said.strip():  # the parser's warnings on a URDF it read: shown as before
-        sys.stderr.write(said)
+    _check_parser_output(said, file)
+    _check_inertias(model, file)
     if chain is not None:
         keep = _chain_joints(model, chain, str(file))
         locked_joints = [*locked_joints, *(model.names[j] for j in range(1, model.njoints)
@@ -164,6 +171,33 @@ def from_urdf(
             raise RobotError(f"the joints of --chain are not in the order of their chain in "
                              f"{file}: {', '.join(robot.model.names[1:])}")
     return robot
+
+
+def _check_parser_output(said: str, file: Path) -> None:
+    """urdfdom prints what it skipped on fd 2 and builds the model without it (a link
+    whose ``<mass value="nan"/>`` it cannot parse comes out massless): its errors refuse
+    the URDF in one line; its warnings are one warning line."""
+    lines = [" ".join(line.split()) for line in said.splitlines() if line.strip()]
+    messages = [line for line in lines if not line.startswith("at line ")]
+    errors = [line.removeprefix("Error:").strip() for line in messages
+              if line.startswith("Error:")]
+    if errors:
+        raise RobotError(f"could not read URDF {file}: the parser: {'; '.join(errors)[:300]}")
+    if messages:
+        warnings.warn(f"URDF {file}: the parser: {'; '.join(messages)[:300]}",
+                      PenndynWarning, stacklevel=3)
+
+
+def _check_inertias(model: pin.Model, file: Path) -> None:
+    """Every link's mass, centre of mass and inertia finite, and no mass negative."""
+    for j in range(1, model.njoints):
+        inertia = model.inertias[j]
+        values = np.concatenate([[inertia.mass], inertia.lever, inertia.inertia.ravel()])
+        if not np.all(np.isfinite(values)) or inertia.mass < 0:
+            raise RobotError(f"could not use URDF {file}: the links on joint "
+                             f"{model.names[j]} have mass {inertia.mass:g} kg and inertia "
+                             f"{np.round(inertia.inertia.ravel(), 6).tolist()} kg m^2; give "
+                             "each link a finite mass >= 0 and a finite inertia")
 
 
 def _chains(model: pin.Model) -> list[str]:

@@ -8,6 +8,7 @@ import math
 import os
 import shutil
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ import torch
 from penndyn import _folders
 from penndyn._io import append_json_line, read_json_lines
 from penndyn.data import Dataset
-from penndyn.errors import DataError, PenndynError
+from penndyn.errors import DataError, PenndynError, PenndynWarning
 from penndyn.metrics import joint_scores
 from penndyn.models import (
     LagrangianModel,
@@ -288,6 +289,33 @@ def split_for_training(data: Dataset, config: TrainConfig) -> tuple[Dataset, Dat
     return data.split(config.split, seed=_split_seed(config))
 
 
+#: Below this range (rad) a joint has not moved: H's column and f of it are not learnt.
+STILL_RANGE = 1e-3
+
+
+def data_warnings(train_set: Dataset, parameters: int) -> list[str]:
+    """What makes a training split too small or too degenerate to learn from: fewer
+    torque equations (samples x joints) than the model has parameters, every sample at
+    one pose, a joint that does not move. One line each; empty when none applies."""
+    out = []
+    n, dof = len(train_set), train_set.dof
+    if n * dof < parameters:
+        out.append(f"{n} training samples give {n * dof} torque equations for a model of "
+                   f"{parameters} parameters: {'far ' if n * dof * 10 < parameters else ''}"
+                   "too few to pin it down, it can fit the noise; record more motion (or "
+                   "use a smaller model, --hidden)")
+    if n > 1 and len(np.unique(np.round(train_set.q / STILL_RANGE), axis=0)) == 1:
+        out.append("every training sample is at one pose: nothing about how H and g vary "
+                   "with q can be learnt")
+    else:
+        still = [j + 1 for j in range(dof) if np.ptp(train_set.q[:, j]) < STILL_RANGE]
+        if still:
+            out.append(f"joint(s) {', '.join(map(str, still))} do not move in the training "
+                       f"split (range < {STILL_RANGE:g} rad): their inertia and friction are "
+                       "not learnt")
+    return out
+
+
 def _split_rows(data: Dataset, fractions, seed: int) -> tuple[Dataset, Dataset, Dataset]:
     """Random rows for each part, in their order in time within each part."""
     n = len(data)
@@ -495,6 +523,9 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
          alpha_source):
     torch.manual_seed(config.seed)
     model = build(model_config)
+    if state is None:
+        for line in data_warnings(train_set, sum(p.numel() for p in model.parameters())):
+            warnings.warn(line, PenndynWarning, stacklevel=2)
     phases = _phases(model, train_set, val_set, config)
     if out_dir is not None and _folders.read_manifest(out_dir) is None:
         out_dir.mkdir(parents=True, exist_ok=True)  # penndyn's before its first file
