@@ -20,7 +20,7 @@ a fuzz run behaves when it raises nothing out of ``main``.
 * ``bag_fuzz`` and ``urdf_fuzz``: damage at many places of a bag of each storage, and
   odd values in every numeric attribute of a URDF.
 
-    python benchmarks/audit_cli.py [--json FILE] [--skip-fuzz]
+    python benchmarks/audit_cli.py [--json FILE] [--skip-fuzz] [--part-two]
 """
 
 from __future__ import annotations
@@ -354,17 +354,17 @@ def cases_two(root: Path) -> list[dict]:
     (root / "user.onnx").write_bytes(b"the user's network\n")
     case("export --format onnx --force onto a user's .onnx", ["export", "m", "--format",
          "onnx", "--out", "user.onnx", "--force"], 2, [root / "user.onnx"], "penndyn wrote")
-    _penndyn("export", "m", "--format", "arduino", "--out", "ard")
+    _penndyn("export", "m", "--format", "arduino", "--target", "arduino-mega", "--out", "ard")
     listed = json.loads((root / "ard" / "penndyn.json").read_text())["files"]
     edited = root / "ard" / sorted(listed)[0]
     edited.write_bytes(edited.read_bytes() + b"// the user's change\n")
-    case("export --format arduino --force onto an edited export", ["export", "m",
-         "--format", "arduino", "--out", "ard", "--force"], 2, [root / "ard"],
-         "changed since")
-    case("export --force onto its own unchanged folder", ["export", "m", "--format",
-         "arduino", "--out", "ard2"], 0)
-    case("export --force onto its own unchanged folder (again)", ["export", "m", "--format",
-         "arduino", "--out", "ard2", "--force"], 0)
+    board = ["--format", "arduino", "--target", "arduino-mega"]
+    case("export --format arduino --force onto an edited export", ["export", "m", *board,
+         "--out", "ard", "--force"], 2, [root / "ard"], "changed since")
+    case("export --format arduino onto a new folder", ["export", "m", *board, "--out",
+         "ard2"], 0)
+    case("export --force onto its own unchanged folder", ["export", "m", *board, "--out",
+         "ard2", "--force"], 0)
     (root / "plain").write_text("a file\n")
     case("--out FILE/sub", ["train", "d.npz", "--model", "penn", "--epochs", "1", "--out",
          "plain/sub"], 1, [root / "plain"], "it is a file")
@@ -453,13 +453,29 @@ def bag_fuzz(root: Path, trials: int = 12) -> list[dict]:
     return rows
 
 
+def _sane(model) -> bool:
+    """A robot that could exist: inertias finite, masses >= 0, inertia matrices
+    positive semidefinite, friction >= 0, lower limits <= upper, nothing over 1e9."""
+    import numpy as np  # noqa: PLC0415
+
+    for j in range(1, model.njoints):
+        i = model.inertias[j]
+        values = np.array([i.mass, *i.lever, *np.ravel(i.inertia)])
+        if (not np.all(np.isfinite(values)) or i.mass < 0 or np.abs(values).max() > 1e9
+                or np.linalg.eigvalsh(i.inertia)[0] < -1e-9):
+            return False
+    friction = np.concatenate([model.damping, model.friction])
+    lo, hi = np.asarray(model.lowerPositionLimit), np.asarray(model.upperPositionLimit)
+    return bool(np.all(np.isfinite(friction)) and friction.min() >= 0
+                and friction.max() <= 1e9 and np.all(lo <= hi)
+                and np.abs(np.concatenate([lo, hi])).max() <= 1e9)
+
+
 def urdf_fuzz(root: Path) -> list[dict]:
     """Every numeric attribute of a 3-link URDF set to nan, inf, -1, 1e308, abc and
-    empty, loaded in process: a traceback, or a robot loaded with a mass or inertia that
-    is not finite or a negative mass, is what this looks for."""
+    empty, loaded in process: a traceback, or a robot loaded that could not exist
+    (``_sane``), is what this looks for."""
     import re  # noqa: PLC0415
-
-    import numpy as np  # noqa: PLC0415
 
     from penndyn import robots as robots_mod  # noqa: PLC0415
     from penndyn.errors import PenndynError  # noqa: PLC0415
@@ -474,10 +490,7 @@ def urdf_fuzz(root: Path) -> list[dict]:
             try:
                 with contextlib.redirect_stderr(io.StringIO()):
                     robot = robots_mod.from_urdf(path)
-                inertias = [robot.model.inertias[j] for j in range(1, robot.model.njoints)]
-                sane = all(np.all(np.isfinite([i.mass, *i.lever, *i.inertia.ravel()]))
-                           and i.mass >= 0 for i in inertias)
-                result = "loaded" if sane else "silently wrong"
+                result = "loaded" if _sane(robot.model) else "silently wrong"
             except PenndynError:
                 result = "refused"
             except BaseException as exc:  # noqa: BLE001 (what the fuzz looks for)
@@ -491,6 +504,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", type=Path)
     parser.add_argument("--skip-fuzz", action="store_true")
+    parser.add_argument("--part-two", action="store_true",
+                        help="only part two's cases and the bag and URDF fuzz")
     args = parser.parse_args()
     if args.json:
         args.json = args.json.resolve()  # the audit runs in a scratch folder
@@ -502,16 +517,16 @@ def main() -> int:
                  "--rate", "50", "--out", "d.npz")
         _penndyn("train", "d.npz", "--model", "penn", "--hidden", "8,8", "--epochs", "2",
                  "--out", "m")
-        listed = cases(root) + cases_two(root)
-        fuzzed = [] if args.skip_fuzz else fuzz(root)
+        listed = ([] if args.part_two else cases(root)) + cases_two(root)
+        fuzzed = [] if args.skip_fuzz or args.part_two else fuzz(root)
         bags = [] if args.skip_fuzz else bag_fuzz(root)
         urdfs = [] if args.skip_fuzz else urdf_fuzz(root)
     good = sum(r["ok"] for r in listed)
     tracebacks = sum(str(r["result"]).startswith("traceback") for r in fuzzed + bags + urdfs)
     wrong = sum(r["result"] == "silently wrong" for r in bags + urdfs)
     print(f"cases: {good} of {len(listed)} behave")
-    if fuzzed:
-        print(f"fuzz: {len(fuzzed)} runs, {tracebacks} tracebacks")
+    if fuzzed or bags:
+        print(f"fuzz: {len(fuzzed) + len(bags) + len(urdfs)} runs, {tracebacks} tracebacks")
         for storage in sorted({r["storage"] for r in bags}):
             mine = [r["result"] for r in bags if r["storage"] == storage]
             tally = {v: mine.count(v) for v in sorted(set(mine))}

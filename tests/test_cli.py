@@ -69,7 +69,8 @@ def test_run_writes_a_report(capsys, tmp_path):
     assert summary["training"]["kind"] == "tspenn"
     assert set(summary["evaluation"]["mae"]) == {"tau_m", "H_qdd", "c", "g", "f"}
     per_joint = summary["evaluation"]["torque_error_percent_per_joint"]
-    assert len(per_joint) == 3 and summary["evaluation"]["worst_joint"] in (0, 1, 2)
+    assert len(per_joint) == 3
+    assert summary["evaluation"]["worst_joint"] == int(np.argmax(per_joint)), per_joint
     assert "| joint | torque error % |" in report and "worst joint" in out
 
 

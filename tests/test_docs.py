@@ -28,3 +28,40 @@ def test_documented_training_defaults_match_train_config():
 
 def test_documented_alpha_target_matches_the_code():
     assert f"alpha = {train.ALPHA_TARGET_RMS:g} N m / RMS(tau_m)" in DOC
+
+
+README = (Path(__file__).parents[1] / "README.md").read_text()
+ARCHITECTURE = (Path(__file__).parents[1] / "docs" / "architecture.md").read_text()
+
+
+def test_documented_auto_alpha_spreads_match_the_code():
+    """README and docs/models.md state the spreads ``alpha="auto"`` goes per joint at
+    (they said 100-fold once the code said 10 for TS-PENN)."""
+    rule = (f"differ {train.auto_spread('penn'):g}-fold or more (TS-PENN: "
+            f"{train.auto_spread('tspenn'):g}-fold")
+    assert rule in " ".join(DOC.split()), rule
+    assert rule in " ".join(README.split()), rule
+
+
+def test_documented_checkpoint_is_the_one_file_training_writes():
+    from penndyn.train import _folder
+
+    assert f"one file, `{_folder.CHECKPOINT}`" in " ".join(DOC.split())
+    assert "checkpoint.json" not in DOC
+
+
+def test_architecture_names_the_exporters_that_refuse_the_chain():
+    """Every caller of ``require_network`` is named as refusing the chain, and the
+    chain's float C generator is named as taking it."""
+    import re
+
+    source = Path(__file__).parents[1] / "src" / "penndyn"
+    callers = {p.relative_to(source).as_posix() for p in source.rglob("*.py")
+               if re.search(r"require_network\(model, \"", p.read_text())}
+    assert callers == {"models/_numpy.py", "quant/_int8.py"}, callers
+    text = " ".join(ARCHITECTURE.split())
+    assert ("the numpy torque (`models/_numpy.py`) and int8 quantization "
+            "(`quant/_int8.py`) call `require_network`") in text
+    assert "_generate_chain_float" in (source / "embedded" / "_codegen.py").read_text()
+    assert "(`embedded/_codegen.py`, `_generate_chain_float`) and the ONNX export take " \
+        "the chain" in text

@@ -484,7 +484,7 @@ def test_cmake_project_builds_and_runs_in_qemu(toolchain, tmp_path, capsys):
         proc = run_tool(["qemu-system-arm", "-M", "netduinoplus2", "-nographic", "-monitor",
                          "none", "-serial", "stdio", "-semihosting-config",
                          "enable=on,target=native", "-kernel", str(build / "penndyn_demo")],
-                        "QEMU", timeout=120)
+                        "QEMU", timeout=1800)
         words = [line.split() for line in proc.stdout.splitlines() if line.startswith("tau ")]
         tau = np.array([np.frombuffer(int(w[2], 16).to_bytes(4, "little"), np.float32)[0]
                         for w in words])

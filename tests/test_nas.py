@@ -316,7 +316,7 @@ def test_search_resumes_after_a_kill(search_data, tmp_path):
            "--alphas", "1,10,100", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-    deadline = time.time() + 120
+    deadline = time.time() + 1200  # a bound for a hang only: a loaded machine is slow
     while time.time() < deadline and len(read_journal(out)) < 2:
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
@@ -324,7 +324,7 @@ def test_search_resumes_after_a_kill(search_data, tmp_path):
     before = read_journal(out)
     assert 2 <= len(before) < 30
     resume = [sys.executable, "-m", "penndyn", "search", "--resume", str(out)]
-    assert subprocess.run(resume, capture_output=True, timeout=300).returncode == 0
+    assert subprocess.run(resume, capture_output=True, timeout=1800).returncode == 0
     after = read_journal(out)
     assert after[:len(before)] == before  # nothing finished is lost or rewritten
     assert [t["trial"] for t in after] == list(range(30))
@@ -408,10 +408,24 @@ def test_compare_on_a_synthetic_table(tmp_path, capsys):
     table = {"space": {"widths": [0, 8, 32], "max_layers": 2, "alphas": [1.0, 10.0, 100.0]},
              "deadline_ms": 5.0, "target": "stm32f4", "entries": entries}
     result = compare_methods(table, ("rl", "random"), seeds=5)
+    best = min(e["error_percent"] for e in entries if e["latency_ms"] <= 5.0)
+    goal = {(tuple(e["hidden"]), e["alpha"]) for e in entries
+            if e["latency_ms"] <= 5.0 and e["error_percent"] <= best * 1.05}
+    assert result["best_error_percent"] == best and result["at_goal"] == len(goal)
+    # random search's counts, replayed here: the first proposal that is at the goal
+    from penndyn.nas import make_searcher
+
+    for seed, count in enumerate(result["methods"]["random"]["trials"]):
+        searcher, trial = make_searcher("random", space, seed), 0
+        while True:
+            trial += 1
+            arch = searcher.propose()
+            searcher.observe(arch, 0.0)
+            if (tuple(arch.hidden), arch.alpha) in goal:
+                break
+        assert count == trial, (seed, count, trial)
     for r in result["methods"].values():
-        assert r["unsolved"] == 0 and 1 <= r["median"] <= result["max_trials"]
-    assert result["random_over_rl"] == (result["methods"]["random"]["median"]
-                                        / result["methods"]["rl"]["median"])
+        assert r["unsolved"] == 0 and r["median"] == float(np.median(r["trials"]))
     # without random search, the CLI's verdict rests on random search's exact median
     path = tmp_path / "table.json"
     path.write_text(json.dumps(table))
@@ -469,12 +483,12 @@ def ray_cluster(tmp_path):
     start = subprocess.run(["ray", "start", "--head", "--node-ip-address=127.0.0.1",
                             f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
                             "--disable-usage-stats", f"--temp-dir={short}"],
-                           env=env, capture_output=True, text=True, timeout=120)
+                           env=env, capture_output=True, text=True, timeout=1800)
     assert start.returncode == 0, start.stderr[-500:]
     try:
         yield f"127.0.0.1:{port}", env
     finally:
-        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)
+        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=1800)
         shutil.rmtree(short, ignore_errors=True)
 
 
@@ -485,7 +499,9 @@ def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
     cmd = [sys.executable, "-m", "penndyn", "search", str(search_data), "--trials", "5",
            "--epochs", "2", "--widths", "0,8,16", "--max-layers", "2", "--alphas", "1,10",
            "--ray", address, "--out", str(out)]
-    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    # the limits only stop a hang: 5 trials took 6 minutes on a loaded machine before Ray
+    # reused its workers (each trial a fresh actor importing torch)
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3600)
     assert run.returncode == 0, run.stderr[-800:]
     journal = read_journal(out)
     assert [t["trial"] for t in journal] == list(range(5))
@@ -494,7 +510,7 @@ def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
     # a wrong token is a clear error, and nothing is written to the journal
     bad = {**env, "RAY_AUTH_TOKEN": "0" * 32}
     run = subprocess.run(cmd[:-1] + [str(tmp_path / "bad")], env=bad, capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=3600)
     assert run.returncode == 2 and "Ray cluster" in run.stderr
     assert read_journal(tmp_path / "bad") == []
 
@@ -591,7 +607,7 @@ def test_workers_die_with_a_killed_search(search_data, tmp_path):
         "constraint=Constraint('stm32f4', 3, 1e9), space=SMALL_SPACE, method='random', "
         "trials=2, workers=2, child_fn=sleeping_child)\n")
     proc = subprocess.Popen([sys.executable, str(script)], stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    deadline = time.time() + 1200
     while time.time() < deadline and len(list(tmp_path.glob("worker-*.pid"))) < 2:
         time.sleep(0.2)
     workers = [int(p.stem.split("-")[1]) for p in tmp_path.glob("worker-*.pid")]
@@ -606,7 +622,7 @@ def test_workers_die_with_a_killed_search(search_data, tmp_path):
             return False
         return state not in "ZX"
 
-    deadline = time.time() + 10
+    deadline = time.time() + 120
     while time.time() < deadline and any(alive(p) for p in workers):
         time.sleep(0.1)
     assert not any(alive(p) for p in workers)

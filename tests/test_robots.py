@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pinocchio as pin
@@ -187,6 +188,11 @@ def test_a_broken_urdf_is_one_line_with_the_parsers_words(tmp_path, capfd):
     (lambda u: u.replace('ixx="', 'ixx="inf" data-ixx="', 1).encode(), "not a valid double"),
     (lambda u: u.replace('name="arm"', 'name="bras-m\u00e9canique"').encode("latin-1"),
      "not UTF-8 text (byte 0xe9"),
+    (lambda u: re.sub(r'ixx="[^"]*"', 'ixx="-1"', u, count=1).encode(),
+     "positive semidefinite inertia"),
+    (lambda u: u.replace('lower="-3"', 'lower="5"', 1).encode(), "position limits [5, 3]"),
+    (lambda u: u.replace('<mass value="1.2"/>', '<mass value="1e308"/>').encode(),
+     "mass 1e+308 kg"),
 ])
 def test_a_urdf_the_parser_half_reads_is_refused_in_one_line(edit, message, tmp_path,
                                                              capfd):

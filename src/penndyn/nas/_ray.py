@@ -79,8 +79,11 @@ def run_on_ray(address: str, run, child_fn, child_args, children: str) -> None:
     try:
         tuner = tune.Tuner(
             tune.with_resources(trainable, {"cpu": 1}),
+            # reuse_actors: a worker imports torch and penndyn and loads the data once,
+            # not once per trial (Tune's default starts a fresh actor for every trial)
             tune_config=tune.TuneConfig(search_alg=CentralSearcher(), num_samples=-1,
-                                        metric="error_percent", mode="min"),
+                                        metric="error_percent", mode="min",
+                                        reuse_actors=True),
             run_config=tune.RunConfig(
                 name="penndyn", storage_path=f"{children}/ray", verbose=0,
                 failure_config=tune.FailureConfig(max_failures=1)),

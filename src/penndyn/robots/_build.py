@@ -188,16 +188,44 @@ def _check_parser_output(said: str, file: Path) -> None:
                       PenndynWarning, stacklevel=3)
 
 
+#: A URDF value beyond this magnitude is refused (no link weighs 1e9 kg, no joint's limit
+#: is 1e9 rad): 1e308 where a number was meant to be large is not a robot.
+IMPLAUSIBLE = 1e9
+
+
 def _check_inertias(model: pin.Model, file: Path) -> None:
-    """Every link's mass, centre of mass and inertia finite, and no mass negative."""
+    """What urdfdom reads but no robot has: every link's mass, centre of mass and
+    inertia finite and under 1e9 in magnitude, no mass negative, no inertia matrix with a
+    negative eigenvalue; friction and damping finite, >= 0 and under 1e9; each joint's
+    lower limit at most its upper, both under 1e9 in magnitude."""
     for j in range(1, model.njoints):
         inertia = model.inertias[j]
-        values = np.concatenate([[inertia.mass], inertia.lever, inertia.inertia.ravel()])
-        if not np.all(np.isfinite(values)) or inertia.mass < 0:
+        matrix = np.asarray(inertia.inertia)
+        values = np.concatenate([[inertia.mass], inertia.lever, matrix.ravel()])
+        bad = (not np.all(np.isfinite(values)) or inertia.mass < 0
+               or np.max(np.abs(values)) > IMPLAUSIBLE)
+        if not bad:
+            eig = np.linalg.eigvalsh(0.5 * (matrix + matrix.T))
+            bad = eig[0] < -1e-9 * max(1.0, float(np.abs(eig).max()))
+        if bad:
             raise RobotError(f"could not use URDF {file}: the links on joint "
                              f"{model.names[j]} have mass {inertia.mass:g} kg and inertia "
-                             f"{np.round(inertia.inertia.ravel(), 6).tolist()} kg m^2; give "
-                             "each link a finite mass >= 0 and a finite inertia")
+                             f"{np.round(matrix.ravel(), 6).tolist()} kg m^2; give each link "
+                             "a finite mass >= 0 and a positive semidefinite inertia")
+    for what, values in (("damping", model.damping), ("friction", model.friction)):
+        values = np.asarray(values)
+        if values.size and (not np.all(np.isfinite(values)) or values.min() < 0
+                            or values.max() > IMPLAUSIBLE):
+            raise RobotError(f"could not use URDF {file}: joint {what} "
+                             f"{values.tolist()}; give finite values >= 0")
+    lo, hi = np.asarray(model.lowerPositionLimit), np.asarray(model.upperPositionLimit)
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    wrong = finite & ((lo > hi) | (np.abs(lo) > IMPLAUSIBLE) | (np.abs(hi) > IMPLAUSIBLE))
+    if np.any(wrong):
+        k = int(np.argmax(wrong))
+        raise RobotError(f"could not use URDF {file}: position limits [{lo[k]:g}, {hi[k]:g}]"
+                         f" (coordinate {k + 1}); give lower <= upper, each under "
+                         f"{IMPLAUSIBLE:.0e} in magnitude")
 
 
 def _chains(model: pin.Model) -> list[str]:
