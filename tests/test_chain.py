@@ -220,6 +220,7 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
     assert status == 0 and "pd_rnea" in (tmp_path / "c" / "penndyn_model.c").read_text()
 
 
+@pytest.mark.slow
 def test_chain_exports_to_onnx(tmp_path):
     pytest.importorskip("onnxruntime")
     from penndyn.embedded import export_onnx  # noqa: PLC0415

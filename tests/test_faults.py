@@ -305,6 +305,7 @@ def test_an_export_whose_constants_float32_cannot_hold_is_refused(tmp_path):
     generate_float(PENN(2, hidden=(4,), alpha=1e3))  # in range: fine
 
 
+@pytest.mark.slow
 def test_a_simulation_that_cannot_end_stops_with_one_line(robot_a):
     """Gains or friction that make the closed loop too stiff used to step for ever."""
     from penndyn.errors import SimulationError

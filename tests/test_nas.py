@@ -541,6 +541,7 @@ class Killed(BaseException):
     """Stands for SIGKILL."""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cut", ["before", "between", "after"])
 def test_best_follows_the_journal_after_a_kill_in_its_swap(search_data, tmp_path, monkeypatch,
                                                            cut):
@@ -628,6 +629,7 @@ def test_workers_die_with_a_killed_search(search_data, tmp_path):
     assert not any(alive(p) for p in workers)
 
 
+@pytest.mark.slow
 def test_force_replaces_penndyns_search_only_and_only_after_it_ended(search_data, tmp_path):
     from penndyn import _folders
 

@@ -523,10 +523,10 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
          alpha_source):
     torch.manual_seed(config.seed)
     model = build(model_config)
-    if state is None:
+    phases = _phases(model, train_set, val_set, config)  # refuses what cannot train
+    if state is None:  # what can train but will likely train badly
         for line in data_warnings(train_set, sum(p.numel() for p in model.parameters())):
             warnings.warn(line, PenndynWarning, stacklevel=2)
-    phases = _phases(model, train_set, val_set, config)
     if out_dir is not None and _folders.read_manifest(out_dir) is None:
         out_dir.mkdir(parents=True, exist_ok=True)  # penndyn's before its first file
         _folders.write_manifest(out_dir, "model", status="running")
