@@ -309,3 +309,27 @@ def test_too_little_or_degenerate_data_is_warned_of_before_training(small_data, 
     pose = dataclasses.replace(small_data, q=np.tile(small_data.q[:1], (len(small_data), 1)))
     assert "at one pose" in train_impl.data_warnings(pose, 100)[0]
     assert train_impl.data_warnings(small_data, 100) == []
+
+
+def test_library_seeding_leaves_the_callers_generator_alone(small_data):
+    """Training, the baselines, a random model and the RL controller seed torch's global
+    generator for their weights; the caller's generator comes back as it was."""
+    from penndyn.embedded._api import random_model
+    from penndyn.nas import SearchSpace, make_searcher
+
+    a, b, _ = train.split_for_training(small_data, train.TrainConfig())
+    calls = [
+        lambda: train.train(small_data, ModelConfig("penn", 3, hidden=(8,)),
+                            train.TrainConfig(epochs=1)),
+        lambda: train.train_mlp(a, b, (8,), steps=5, seed=3),
+        lambda: train.fit_sparse_gp(a, b, inducing=4, iterations=2, seed=2),
+        lambda: random_model(ModelConfig("penn", 3, hidden=(8,)), seed=4),
+        lambda: make_searcher("rl", SearchSpace(widths=(0, 8), max_layers=1,
+                                                alphas=(1.0,)), 5),
+    ]
+    torch.manual_seed(999)
+    want = torch.rand(3)
+    for call in calls:
+        torch.manual_seed(999)
+        call()
+        assert torch.equal(torch.rand(3), want), call

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from penndyn import _folders
+from penndyn._seeding import keeps_global_rng
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
 from penndyn.embedded._host import HostDynamics, HostTorque, ToolchainError
 from penndyn.embedded._latency import (
@@ -186,6 +187,7 @@ def _fit_point(target: str, int8: bool, dof: int, hidden, friction_hidden) -> di
             "flash_bytes": m.flash_bytes, "sram_bytes": m.sram_bytes, "config": config}
 
 
+@keeps_global_rng
 def random_model(config: ModelConfig, seed: int = 0):
     """A freshly initialised model and random calibration states (for latency only)."""
     torch.manual_seed(seed)

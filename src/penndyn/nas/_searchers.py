@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from penndyn._seeding import keeps_global_rng
 from penndyn.nas._space import Architecture, SearchSpace
 
 
@@ -152,6 +153,7 @@ class RLController(nn.Module):
 
     name = "rl"
 
+    @keeps_global_rng
     def __init__(self, space: SearchSpace, seed: int = 0, units: int = 32,
                  learning_rate: float = 0.05, baseline_decay: float = 0.8,
                  entropy_weight: float = 0.03, reward_scale: float = 0.01,

@@ -29,6 +29,7 @@ import scipy.linalg
 import torch
 from torch import nn
 
+from penndyn._seeding import keeps_global_rng
 from penndyn.data import Dataset
 from penndyn.errors import DataError
 from penndyn.metrics import torque_error_percent
@@ -213,6 +214,7 @@ def mlp_hidden_for(parameters: int, dof: int, depth: int = 4) -> tuple[int, ...]
     return best
 
 
+@keeps_global_rng
 def train_mlp(train_set: Dataset, val_set: Dataset, hidden: tuple[int, ...],
               epochs: int = 300, batch_size: int = 1024, learning_rate: float = 3e-3,
               final_learning_rate: float = 3e-5, patience: int = 60, seed: int = 0,

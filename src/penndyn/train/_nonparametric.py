@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from penndyn._seeding import keeps_global_rng
 from penndyn.data import Dataset
 from penndyn.errors import DataError
 from penndyn.metrics import nmse_per_joint
@@ -209,6 +210,7 @@ def _sgpr(x: torch.Tensor, y: torch.Tensor, inducing: torch.Tensor):
     return model, model.likelihood
 
 
+@keeps_global_rng
 def fit_sparse_gp(train_set: Dataset, val_set: Dataset, inducing: int = 256,
                   iterations: int = 150, learning_rate: float = 0.05, check_every: int = 10,
                   seed: int = 0, threads: int = 2, progress=None) -> SparseGPModel:

@@ -18,6 +18,7 @@ import torch
 
 from penndyn import _folders
 from penndyn._io import append_json_line, read_json_lines
+from penndyn._seeding import keeps_global_rng
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError, PenndynWarning
 from penndyn.metrics import joint_scores
@@ -442,6 +443,7 @@ def _working_folder(out_dir: Path, resume: bool, force: bool) -> Path:
     return staging
 
 
+@keeps_global_rng
 def _train_in(data, train_set, val_set, test_set, model_config, config, out_dir, state,
               progress, alpha_source):
     previous_threads = torch.get_num_threads()
