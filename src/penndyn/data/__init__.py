@@ -10,7 +10,15 @@
 
 from penndyn.data._bag import STAMPS, JointLog, bag_storage, read_bag
 from penndyn.data._csv import DEFAULT_COLUMNS, read_csv, write_csv
-from penndyn.data._dataset import FORMAT, LATENTS, SIGNALS, UNITS, Dataset
+from penndyn.data._dataset import (
+    FORMAT,
+    LATENTS,
+    SIGNALS,
+    STATIC_ACCEL_TOL,
+    STATIC_SPEED_TOL,
+    UNITS,
+    Dataset,
+)
 from penndyn.data._derive import DEFAULT_ORDER, savgol_derivative
 from penndyn.data._diagnose import (
     STATIC_NOISE_FACTOR,
@@ -42,6 +50,8 @@ __all__ = [
     "FORMAT",
     "LATENTS",
     "SIGNALS",
+    "STATIC_ACCEL_TOL",
+    "STATIC_SPEED_TOL",
     "UNITS",
     "Dataset",
     "JointLog",

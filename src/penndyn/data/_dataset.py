@@ -25,6 +25,10 @@ UNITS = {
     "tau_m": "N m", "H_qdd": "N m", "c": "N m", "g": "N m", "tau_f": "N m",
 }
 FORMAT = "penndyn-dataset-1"
+#: A sample is static (qd = qdd = 0 up to noise, TS-PENN's step 1) within these, by
+#: default: |qd| <= 1e-3 rad/s and |qdd| <= 1e-2 rad/s^2 on every joint.
+STATIC_SPEED_TOL = 1e-3
+STATIC_ACCEL_TOL = 1e-2
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,7 +128,8 @@ class Dataset:
         picked = {n: a[idx] for n, a in self.arrays().items()}
         return replace(self, **picked)
 
-    def static(self, speed_tol: float = 1e-3, accel_tol: float = 1e-2) -> Dataset:
+    def static(self, speed_tol: float = STATIC_SPEED_TOL,
+               accel_tol: float = STATIC_ACCEL_TOL) -> Dataset:
         """Samples at rest: every |qd| <= speed_tol (rad/s) and |qdd| <= accel_tol (rad/s^2).
 
         There tau_m = g(q) up to the thresholds' residual. Raises ``DataError`` saying how
@@ -141,7 +146,8 @@ class Dataset:
             )
         return self.select(mask)
 
-    def static_mask(self, speed_tol: float = 1e-3, accel_tol: float = 1e-2) -> np.ndarray:
+    def static_mask(self, speed_tol: float = STATIC_SPEED_TOL,
+                    accel_tol: float = STATIC_ACCEL_TOL) -> np.ndarray:
         """Boolean mask of the static samples (see ``static``)."""
         if speed_tol < 0 or accel_tol < 0:
             raise DataError("static thresholds must be >= 0")
@@ -194,7 +200,8 @@ class Dataset:
         return replace(self, trajectory=new)
 
     # -- summary -------------------------------------------------------------------------
-    def summary(self, speed_tol: float = 1e-3, accel_tol: float = 1e-2) -> dict[str, Any]:
+    def summary(self, speed_tol: float = STATIC_SPEED_TOL,
+                accel_tol: float = STATIC_ACCEL_TOL) -> dict[str, Any]:
         """Counts and per-joint RMS of each signal, JSON-able."""
         out: dict[str, Any] = {
             "samples": len(self),

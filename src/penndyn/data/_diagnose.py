@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from penndyn.data._dataset import Dataset
+from penndyn.data._dataset import STATIC_ACCEL_TOL, STATIC_SPEED_TOL, Dataset
 from penndyn.data._derive import noise_std
 
 #: Factors of the static thresholds tried to find ones that give TS-PENN enough poses.
@@ -35,7 +35,7 @@ def static_poses(data, mask, resolution: float = 0.01) -> int:
 
 
 def diagnose(data: Dataset, lower: np.ndarray | None = None, upper: np.ndarray | None = None,
-             speed_tol: float = 1e-3, accel_tol: float = 1e-2,
+             speed_tol: float = STATIC_SPEED_TOL, accel_tol: float = STATIC_ACCEL_TOL,
              min_static: int = 100) -> dict[str, Any]:
     """A JSON-able report on ``data``; ``lower``/``upper``: joint limits (rad) to compare
     the covered range with. Its ``warnings`` say where training is likely to fail."""
@@ -205,7 +205,7 @@ def plot_diagnosis(data: Dataset, report: dict[str, Any],
 #: ``static_tolerances``: the thresholds are this many noise standard deviations.
 STATIC_NOISE_FACTOR = 4.0
 #: ... and never below these (rad/s, rad/s^2): TS-PENN's fixed thresholds.
-STATIC_FLOOR = (1e-3, 1e-2)
+STATIC_FLOOR = (STATIC_SPEED_TOL, STATIC_ACCEL_TOL)
 
 
 def _signal_noise(data: Dataset, name: str) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 
 from penndyn.data import Dataset
 from penndyn.errors import DataError
-from penndyn.metrics import mean_absolute_error, nmse_per_joint, torque_error_percent
+from penndyn.metrics import joint_scores, mean_absolute_error, torque_error_percent
 from penndyn.models import LagrangianModel, predict
 
 #: Latent-term names in reports -> (model output, data set field).
@@ -39,14 +39,14 @@ def evaluate(model: LagrangianModel, data: Dataset) -> dict[str, Any]:
             f"the data set has {data.dof} joints but the model has {model.config.dof}"
         )
     pred = predict(model, data.q, data.qd, data.qdd)
-    per_joint = [torque_error_percent(pred["total"][:, j], data.tau_m[:, j])
-                 for j in range(data.dof)]
+    scores = joint_scores(pred["total"], data.tau_m)  # the one owner of per-joint scores
+    per_joint = scores["error_percent_per_joint"]
     result: dict[str, Any] = {
         "samples": len(data),
-        "torque_error_percent": torque_error_percent(pred["total"], data.tau_m),
+        "torque_error_percent": scores["error_percent"],
         "torque_error_percent_per_joint": per_joint,
         "worst_joint": int(np.argmax(per_joint)),
-        "nmse_per_joint": nmse_per_joint(pred["total"], data.tau_m).tolist(),
+        "nmse_per_joint": scores["nmse_per_joint"],
         "rms_tau_m_per_joint": np.sqrt(np.mean(np.square(data.tau_m), axis=0)).tolist(),
         "mae": {"tau_m": mean_absolute_error(pred["total"], data.tau_m)},
     }

@@ -40,8 +40,8 @@ class Budget:
 
 
 #: Random-walk via points: 0.4 s holds, 0.5 s moves, steps of at most 0.5 rad: about
-#: 28 static poses per 25 s trajectory.
-STATIC_POSE_VIA = {"hold": 0.4, "move": 0.5, "step": 0.5}
+#: 28 static poses per 25 s trajectory (``sim.MANY_STATIC_POSES``, its one owner).
+STATIC_POSE_VIA = sim.MANY_STATIC_POSES
 
 
 def training_data(name: str, budget: Budget, seed: int = 0) -> Dataset:

@@ -32,7 +32,7 @@ from torch import nn
 from penndyn._seeding import keeps_global_rng
 from penndyn.data import Dataset
 from penndyn.errors import DataError
-from penndyn.metrics import torque_error_percent
+from penndyn.metrics import joint_scores
 from penndyn.robots import Robot
 
 #: Pinocchio's dynamic parameters of one body, in its order (``toDynamicParameters``).
@@ -284,8 +284,8 @@ def baseline_errors(model: Any, data: Dataset) -> dict[str, Any]:
     """Torque error (%) overall and per joint, and latent predictions, of any model with
     ``latents(q, qd, qdd)`` (numpy)."""
     pred = model.latents(data.q, data.qd, data.qdd)
-    per_joint = [torque_error_percent(pred["total"][:, j], data.tau_m[:, j])
-                 for j in range(data.dof)]
-    return {"torque_error_percent": torque_error_percent(pred["total"], data.tau_m),
+    scores = joint_scores(pred["total"], data.tau_m)
+    per_joint = scores["error_percent_per_joint"]
+    return {"torque_error_percent": scores["error_percent"],
             "torque_error_percent_per_joint": per_joint,
             "worst_joint": int(np.argmax(per_joint)), "predictions": pred}

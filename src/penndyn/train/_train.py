@@ -19,7 +19,7 @@ import torch
 from penndyn import _folders
 from penndyn._io import append_json_line, read_json_lines
 from penndyn._seeding import keeps_global_rng
-from penndyn.data import Dataset
+from penndyn.data import STATIC_ACCEL_TOL, STATIC_SPEED_TOL, Dataset
 from penndyn.errors import DataError, PenndynError, PenndynWarning
 from penndyn.metrics import joint_scores
 from penndyn.models import (
@@ -112,8 +112,8 @@ class TrainConfig:
     static_epochs: int = 300
     refine_epochs: int = 100
     refine_learning_rate: float = 3e-4
-    speed_tol: float = 1e-3
-    accel_tol: float = 1e-2
+    speed_tol: float = STATIC_SPEED_TOL
+    accel_tol: float = STATIC_ACCEL_TOL
     min_static: int = 100
     split: tuple[float, float, float] = (0.7, 0.15, 0.15)
     seed: int = 0
