@@ -65,3 +65,14 @@ def test_architecture_names_the_exporters_that_refuse_the_chain():
     assert "_generate_chain_float" in (source / "embedded" / "_codegen.py").read_text()
     assert "(`embedded/_codegen.py`, `_generate_chain_float`) and the ONNX export take " \
         "the chain" in text
+
+
+def test_the_cli_takes_the_main_jobs_defaults_from_the_library():
+    """``penndyn run``'s defaults are ``pipeline.RunSettings``'s (they were retyped)."""
+    from penndyn import pipeline
+    from penndyn.cli._commands import build_parser
+
+    args = build_parser().parse_args(["run"])
+    settings = pipeline.RunSettings()
+    for name in ("robot", "seconds", "trajectories", "rate", "epochs", "eval_seconds", "seed"):
+        assert getattr(args, name) == getattr(settings, name), name

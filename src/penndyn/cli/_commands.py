@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from penndyn import robots, sim
+from penndyn import pipeline, robots, sim
 from penndyn.cli import _embedded, _learn, _search
 from penndyn.cli._args import Parser, count, output_file, positive, real, real_or_auto
 from penndyn.data import (
@@ -40,13 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(title="commands", metavar="COMMAND")
 
     p = sub.add_parser("run", help="the main job: simulate, train TS-PENN, evaluate, report")
-    p.add_argument("--robot", default=robots.DEFAULT_ROBOT, help="preset, real arm or URDF")
-    p.add_argument("--seconds", type=positive(1e6), default=20.0, help="seconds per trajectory")
-    p.add_argument("--trajectories", type=count(1), default=40)
-    p.add_argument("--rate", type=positive(1e6), default=50.0, help="sample rate (Hz)")
-    p.add_argument("--epochs", type=count(1), default=150, help="training epochs per step")
-    p.add_argument("--eval-seconds", type=positive(1e6), default=20.0, help="unseen motion (s)")
-    p.add_argument("--seed", type=count(0), default=0)
+    run_defaults = pipeline.RunSettings()  # the library's defaults, not retyped here
+    p.add_argument("--robot", default=run_defaults.robot, help="preset, real arm or URDF")
+    p.add_argument("--seconds", type=positive(1e6), default=run_defaults.seconds,
+                   help="seconds per trajectory")
+    p.add_argument("--trajectories", type=count(1), default=run_defaults.trajectories)
+    p.add_argument("--rate", type=positive(1e6), default=run_defaults.rate,
+                   help="sample rate (Hz)")
+    p.add_argument("--epochs", type=count(1), default=run_defaults.epochs,
+                   help="training epochs per step")
+    p.add_argument("--eval-seconds", type=positive(1e6), default=run_defaults.eval_seconds,
+                   help="unseen motion (s)")
+    p.add_argument("--seed", type=count(0), default=run_defaults.seed)
     p.add_argument("--out", type=Path, default=Path("penndyn-run"), help="report folder")
     p.add_argument("--force", action="store_true", help="replace an earlier run in --out "
                    "(after the new one is done; a folder penndyn did not write is never "
