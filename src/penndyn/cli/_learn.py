@@ -214,7 +214,7 @@ def progress() -> bool:
 
 def cmd_baseline(args: argparse.Namespace) -> int:
     from penndyn.data import join  # noqa: PLC0415
-    from penndyn.models import ModelConfig, build  # noqa: PLC0415
+    from penndyn.models import ModelConfig  # noqa: PLC0415
 
     options = {"--hidden": ("mlp",), "--steps": ("mlp",), "--epochs": ("mlp",),
                "--inducing": ("gp",), "--gp-iterations": ("gp",),
@@ -255,8 +255,8 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     elif args.method == "mlp":
         widths = _widths(args.hidden)
         if widths is None:
-            penn = build(ModelConfig("penn", data.dof, _widths(DEFAULT_HIDDEN["penn"])))
-            widths = train.mlp_hidden_for(train.parameter_count(penn), data.dof)
+            widths = train.mlp_hidden_like(ModelConfig("penn", data.dof,
+                                                       _widths(DEFAULT_HIDDEN["penn"])))
         if any(w < 1 for w in widths) or not widths:
             raise PenndynError(f"--hidden widths must be >= 1, got {args.hidden!r}")
         steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None

@@ -40,7 +40,7 @@ from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.metrics import torque_error_percent
-from penndyn.models import MASS_MODELS, ModelConfig, build
+from penndyn.models import MASS_MODELS, ModelConfig
 from penndyn.progress import Progress, Task
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import JointFriction, Robot
@@ -154,9 +154,8 @@ def _fit(method: str, robot: Robot, data: Dataset, config: train.TrainConfig,
             mc = train.chain_config(mc, robot)
         model = train.train(data, mc, config).model
     elif method == "mlp":
-        size = train.parameter_count(build(ModelConfig("penn", robot.dof)))
         tr, val, _ = train.split_for_training(data, config)
-        model = train.train_mlp(tr, val, train.mlp_hidden_for(size, robot.dof),
+        model = train.train_mlp(tr, val, train.mlp_hidden_like(ModelConfig("penn", robot.dof)),
                                 epochs=config.epochs, seed=config.seed, threads=config.threads)
     else:
         tr, _, _ = train.split_for_training(data, config)

@@ -199,6 +199,15 @@ def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def mlp_hidden_like(config) -> tuple[int, ...]:
+    """The black-box MLP's hidden widths (four equal layers) for a comparison with the
+    physics model of ``config`` (a ``ModelConfig``): as many weights and biases as that
+    model has. The one owner of the "MLP as large as the PENN" rule."""
+    from penndyn.models import build  # noqa: PLC0415 (models import nothing of train)
+
+    return mlp_hidden_for(parameter_count(build(config)), config.dof)
+
+
 def mlp_hidden_for(parameters: int, dof: int, depth: int = 4) -> tuple[int, ...]:
     """Equal widths at ``depth`` hidden layers whose MLP(q, qd, qdd) has about
     ``parameters`` weights and biases."""
