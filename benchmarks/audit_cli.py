@@ -179,8 +179,8 @@ class _Cut(BaseException):
 def fuzz(root: Path, values=("nan", "abc", "-1", "1e308"), seconds: int = 6) -> list[dict]:
     """Odd values on every option, in process; a run that outlives ``seconds`` accepted
     its value and was working (cut by SIGALRM)."""
-    from penndyn.cli import main  # noqa: PLC0415
-    from penndyn.cli._commands import build_parser  # noqa: PLC0415
+    from penndyn.cli import main
+    from penndyn.cli._commands import build_parser
 
     base = {"train": ["d.npz", "--model", "penn", "--epochs", "1", "--out", "OUT"],
             "evaluate": ["m", "d.npz"], "control": ["m", "--robot", "robot-a"],
@@ -242,14 +242,14 @@ def fuzz(root: Path, values=("nan", "abc", "-1", "1e308"), seconds: int = 6) -> 
 def _tests_helpers():
     """The tests' bag writer (rosbags' writers) and CRC re-encoder (the mcap library)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_bags import with_crcs, write_bag  # noqa: PLC0415
+    from test_bags import with_crcs, write_bag
 
     return write_bag, with_crcs
 
 
 def _arm_urdf() -> str:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from conftest import arm_urdf  # noqa: PLC0415
+    from conftest import arm_urdf
 
     return arm_urdf("arm", (0.3, 0.25, 0.2), (1.2, 0.9, 0.5), 0.03, "zyy", (-3, -2, -2),
                     (3, 2, 2), (0.4, 0.3, 0.2))
@@ -287,10 +287,10 @@ def _bag_file(path: Path) -> Path:
 def cases_two(root: Path) -> list[dict]:
     """Part two's cases (issue "Nothing lost, part two"): bags, URDFs, exports, a full
     disk, paths through a file, data too small to learn from."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from penndyn import robots as robots_mod  # noqa: PLC0415
-    from penndyn import sim  # noqa: PLC0415
+    from penndyn import robots as robots_mod
+    from penndyn import sim
 
     rows = []
     os.chdir(root)
@@ -399,12 +399,12 @@ def bag_fuzz(root: Path, trials: int = 12) -> list[dict]:
     clean bag's, is what this looks for. Where the storage has no checksum over message
     data (ROS 1, sqlite3, MCAP without CRCs), a change inside a value cannot be seen by
     any reader: those are counted apart as ``undetectable``."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
-    from penndyn import robots as robots_mod  # noqa: PLC0415
-    from penndyn import sim  # noqa: PLC0415
-    from penndyn.cli import main as cli  # noqa: PLC0415
-    from penndyn.data import Dataset  # noqa: PLC0415
+    from penndyn import robots as robots_mod
+    from penndyn import sim
+    from penndyn.cli import main as cli
+    from penndyn.data import Dataset
 
     arm = robots_mod.load("robot-a")
     refs = sim.random_trajectories(arm, 1, 3.0, "mixed", seed=4)
@@ -456,7 +456,7 @@ def bag_fuzz(root: Path, trials: int = 12) -> list[dict]:
 def _sane(model) -> bool:
     """A robot that could exist: inertias finite, masses >= 0, inertia matrices
     positive semidefinite, friction >= 0, lower limits <= upper, nothing over 1e9."""
-    import numpy as np  # noqa: PLC0415
+    import numpy as np
 
     for j in range(1, model.njoints):
         i = model.inertias[j]
@@ -475,10 +475,10 @@ def urdf_fuzz(root: Path) -> list[dict]:
     """Every numeric attribute of a 3-link URDF set to nan, inf, -1, 1e308, abc and
     empty, loaded in process: a traceback, or a robot loaded that could not exist
     (``_sane``), is what this looks for."""
-    import re  # noqa: PLC0415
+    import re
 
-    from penndyn import robots as robots_mod  # noqa: PLC0415
-    from penndyn.errors import PenndynError  # noqa: PLC0415
+    from penndyn import robots as robots_mod
+    from penndyn.errors import PenndynError
 
     text = _arm_urdf()
     spots = [m for m in re.finditer(r'(\w+)="([-0-9. e]+)"', text)]

@@ -119,7 +119,7 @@ def test_tspenn_chain_keeps_its_gravity_apart_and_frozen_in_step_two():
 def test_chain_float32_c_matches_the_float64_model(name, kind, alpha):
     """The generated C (pd_rnea, pd_sincos: no libm) gives the torque, g and f of the
     float64 model within float32 rounding, with and without the per-joint scale."""
-    from penndyn.embedded import HostTorque, generate  # noqa: PLC0415
+    from penndyn.embedded import HostTorque, generate
 
     robot = robots.load(name)
     q, qd, qdd = random_states(robot, 200, seed=4)
@@ -163,7 +163,7 @@ def test_chain_configuration_errors():
     with pytest.raises(ModelConfigError, match="finite"):
         ModelConfig("penn", 3, mass_model="chain", kinematics=config.kinematics,
                     gravity_vector=(0, 0, float("nan")))
-    from penndyn.quant import quantize  # noqa: PLC0415
+    from penndyn.quant import quantize
     with pytest.raises(ModelConfigError, match="network mass model only"):
         quantize(build(config), np.zeros((4, 3)), np.zeros((4, 3)))
 
@@ -223,7 +223,7 @@ def test_cli_trains_a_chain_with_the_robot_and_refuses_one_without(capsys, tmp_p
 @pytest.mark.slow
 def test_chain_exports_to_onnx(tmp_path):
     pytest.importorskip("onnxruntime")
-    from penndyn.embedded import export_onnx  # noqa: PLC0415
+    from penndyn.embedded import export_onnx
 
     robot = robots.load("robot-a")
     model = build(train.chain_config(ModelConfig("penn", robot.dof), robot))
@@ -236,9 +236,9 @@ def test_chain_c_on_a_board_is_the_hosts(toolchain, target):
     """The chain's C on a simulated board gives the host's torque: on the AVR every
     constant (the gravity vector too) is read from flash, where a generic pointer would
     read RAM (it did: joint 2's gravity came out 0.037 for -2.413 N m)."""
-    from penndyn.embedded import HostTorque, generate  # noqa: PLC0415
-    from penndyn.embedded._measure import bench_inputs, measure  # noqa: PLC0415
-    from penndyn.embedded._targets import get_target  # noqa: PLC0415
+    from penndyn.embedded import HostTorque, generate
+    from penndyn.embedded._measure import bench_inputs, measure
+    from penndyn.embedded._targets import get_target
 
     robot = robots.load("robot-friction")
     sources = generate(build(train.chain_config(ModelConfig("tspenn", 3), robot)))

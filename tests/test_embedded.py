@@ -382,7 +382,7 @@ def test_latency_cli_prints_measurements(toolchain, tmp_path, capsys):
 def test_firmware_torque_equals_the_host_reference(toolchain, target):
     """The torque computed on the simulated board (its own instruction set: SMLAD on the
     Cortex-M4 and ARM1176, 8-bit AVR, soft float on the M0+) is read back and compared."""
-    from penndyn.embedded._measure import bench_inputs  # noqa: PLC0415
+    from penndyn.embedded._measure import bench_inputs
 
     model, calib = random_model(SMALL, seed=9)
     q, qd, qdd = bench_inputs(3)

@@ -242,7 +242,7 @@ def test_every_child_of_a_search_is_validated_on_the_same_split(search_data, tmp
 
 
 def test_resume_refuses_another_searcher_version(search_data, tmp_path):
-    import json  # noqa: PLC0415
+    import json
 
     c = Constraint("stm32f4", 3, 5e-3)
     kw = dict(constraint=c, space=SMALL_SPACE, method="rl", child_fn=fake_child)
@@ -288,7 +288,7 @@ def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkey
 def test_a_pool_broken_between_trials_is_rebuilt(search_data, tmp_path, monkeypatch):
     """A worker can die after the last wait and before the next submit: the submit then
     raises BrokenProcessPool, and the search rebuilds the pool and goes on."""
-    from penndyn.nas import _run  # noqa: PLC0415
+    from penndyn.nas import _run
 
     calls = []
 
@@ -516,7 +516,7 @@ def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
 
 
 def test_random_search_exact_median_matches_sampling():
-    from penndyn.nas._bench import random_search_median  # noqa: PLC0415
+    from penndyn.nas._bench import random_search_median
 
     rng = np.random.default_rng(0)
     for n, k in [(273, 1), (273, 2), (50, 4), (7, 7)]:

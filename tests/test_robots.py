@@ -266,8 +266,8 @@ def test_a_chain_is_taken_out_of_a_larger_robot(tmp_path):
 
 
 def test_train_and_least_squares_take_an_arm_out_of_a_larger_robot(tmp_path, capsys):
-    from penndyn import sim  # noqa: PLC0415
-    from penndyn.cli import main  # noqa: PLC0415
+    from penndyn import sim
+    from penndyn.cli import main
 
     path = tmp_path / "two_arms.urdf"
     path.write_text(_two_armed_urdf())

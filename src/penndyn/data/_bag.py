@@ -98,8 +98,8 @@ def read_bag(
     A field that is NaN in every message (a driver that does not measure it) is taken as
     not logged.
     """
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415 (bags only: import time)
+    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415 (bags only: import time)
 
     source = Path(path)
     if not source.exists():
@@ -181,8 +181,8 @@ def check_bag(source: Path, storage: str) -> None:
 
 
 def _check_mcap(source: Path, path: Path) -> None:
-    from mcap.records import Message, Statistics
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Message, Statistics  # noqa: PLC0415 (bags only: import time)
+    from mcap.stream_reader import StreamReader  # noqa: PLC0415 (bags only: import time)
 
     messages, stated = 0, None
     try:
@@ -203,7 +203,7 @@ def _check_mcap(source: Path, path: Path) -> None:
 
 
 def _check_sqlite(source: Path, path: Path) -> None:
-    import sqlite3
+    import sqlite3  # noqa: PLC0415 (bags only: import time)
 
     try:
         with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro",

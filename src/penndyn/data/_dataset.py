@@ -48,7 +48,7 @@ class Dataset:
     qdd: np.ndarray
     tau_m: np.ndarray
     trajectory: np.ndarray | None = None
-    H_qdd: np.ndarray | None = None  # noqa: N815 (the paper's name)
+    H_qdd: np.ndarray | None = None
     c: np.ndarray | None = None
     g: np.ndarray | None = None
     tau_f: np.ndarray | None = None

@@ -150,9 +150,9 @@ def plot_diagnosis(data: Dataset, report: dict[str, Any],
                    path: str | os.PathLike[str]) -> Path:
     """A PNG of the report: workspace covered against the limits, the time steps, the
     static samples against their thresholds and the spectrum of qdd per joint."""
-    from scipy.signal import welch
+    from scipy.signal import welch  # noqa: PLC0415 (the plot only: import time)
 
-    from penndyn._plotting import pyplot, save_png
+    from penndyn._plotting import pyplot, save_png  # noqa: PLC0415 (matplotlib: import time)
 
     plt = pyplot()
     fig, ax = plt.subplots(2, 2, figsize=(11, 7.5))

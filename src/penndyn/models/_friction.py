@@ -51,7 +51,7 @@ class FrictionHead(nn.Module):
     def coefficients(self, dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
         """Fv, Fc, Fa, Fs (virtual units) and vc, vs (rad/s), each (dof,), computed in
         ``dtype`` (default: the parameters')."""
-        cast = (lambda p: p) if dtype is None else (lambda p: p.to(dtype))  # noqa: E731
+        cast = (lambda p: p) if dtype is None else (lambda p: p.to(dtype))
         coulomb = F.softplus(cast(self.raw_coulomb))
         return {
             "viscous": F.softplus(cast(self.raw_viscous)),

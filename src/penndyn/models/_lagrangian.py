@@ -288,12 +288,12 @@ def build(config: ModelConfig) -> LagrangianModel:
     return LagrangianModel(config)
 
 
-def LNN(dof: int, hidden=(64, 64, 64, 64), alpha: float = 1.0, **kw) -> LagrangianModel:  # noqa: N802
+def LNN(dof: int, hidden=(64, 64, 64, 64), alpha: float = 1.0, **kw) -> LagrangianModel:
     """Deep Lagrangian Network: one MLP q -> (L, g), no friction."""
     return build(ModelConfig("lnn", dof, tuple(hidden), alpha=alpha, **kw))
 
 
-def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=None, alpha: float = 1.0,  # noqa: N802
+def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=None, alpha: float = 1.0,
          **kw) -> LagrangianModel:
     """LNN with torque scaling alpha and a friction model f(qd), trained jointly: the
     structured head, or the paper's friction MLP when ``friction_hidden`` is given."""
@@ -302,7 +302,7 @@ def PENN(dof: int, hidden=(64, 64, 64, 64), friction_hidden=None, alpha: float =
                              else tuple(friction_hidden), **kw))
 
 
-def TSPENN(dof: int, hidden=(64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),  # noqa: N802
+def TSPENN(dof: int, hidden=(64, 64, 64, 64), gravity_hidden=(32, 32, 32, 32),
            friction_hidden=None, alpha: float = 1.0, **kw) -> LagrangianModel:
     """Networks for L and g and a friction model f (the structured head, or an MLP when
     ``friction_hidden`` is given), trained in two steps (g first on static samples)."""

@@ -146,7 +146,7 @@ def _load_controller(searcher, out: Path, trials: int) -> bool:
             meta = fh.metadata() or {}
             if meta.get("trials") != str(trials):
                 return False
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
         searcher.load_state_tensors(tensors, meta)
     except Exception:  # noqa: BLE001 - a damaged checkpoint: fall back to the replay
         return False
