@@ -274,6 +274,16 @@ def test_reproduce_real_quick(capsys, real_root):
             assert all(0 <= w <= 1 for w in row["residual_weights"])
     tspenn = next(row for row in given["rows"] if row["method"] == "tspenn")
     assert "skipped" in tspenn or "test" in tspenn
+    # the network PENN and the MLP: each width tried, the one of lowest validation kept
+    for name, key in (("penn", "hidden"), ("mlp", "as_large_as_penn_of")):
+        row = next(r for r in given["rows"] if r["method"] == name)
+        tried = row["width_validation_nmse"]
+        assert set(tried) == {"8", "16"}
+        assert row[key] == [int(min(tried, key=tried.get))] * 4
+    penn = next(r for r in given["rows"] if r["method"] == "penn")
+    assert penn["validation"]["nmse"] == pytest.approx(min(penn["width_validation_nmse"]
+                                                           .values()))
+    assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:
             assert len(row["test"]["nmse_per_joint"]) == 2

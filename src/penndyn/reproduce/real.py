@@ -13,6 +13,10 @@ metric of the inverse-dynamics literature) and error % (100 ||tau_hat - tau|| / 
 * the alternatives: the black-box MLP of the same size and budget, least squares on the
   URDF's regressor, k nearest neighbours and a sparse Gaussian process.
 
+The network PENN and TS-PENN are fitted with the hidden widths of ``WIDTHS`` and the one
+of lowest validation nMSE is kept; the MLP likewise, at the size of the PENN of each
+width (its train seconds count every width tried).
+
 Two splits: ``given`` (the data set's own train and test files; the validation part is
 cut from train as the folder's ``given_split`` says: ``rows`` where the test rows lie
 between training rows) and ``segments`` (train cut into ``BLOCKS`` blocks of equal
@@ -46,7 +50,7 @@ from penndyn._plotting import pyplot, save_png
 from penndyn.data import Dataset
 from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import joint_scores
-from penndyn.models import ModelConfig, build
+from penndyn.models import ModelConfig
 from penndyn.progress import Progress, Task
 from penndyn.reproduce._common import write_outputs
 
@@ -56,6 +60,12 @@ BLOCKS = 10
 TEST_BLOCKS = 2
 #: penndyn's models and the alternatives they are measured against.
 PHYSICS = ("penn", "tspenn", "penn-chain", "tspenn-chain")
+#: Widths of the networks' four hidden layers tried, the one of lowest validation nMSE
+#: kept: for the network PENN and TS-PENN, and for the black-box MLP (at the parameter
+#: count of the PENN of that width). On the Barrett WAM's given split the PENN of 4 x 128
+#: fitted its training rows to nMSE 0.039 (4 x 64: 0.117) and its test rows to 0.067
+#: (0.132): the default underfits a log of 10,000 rows.
+WIDTHS = (64, 128)
 ALTERNATIVES = ("mlp", "least-squares", "knn", "gp")
 RESIDUAL = "+knn"
 #: The learned residuals each physics model is also tried with (``fit_learned_residual``).
@@ -81,10 +91,12 @@ class RealBudget:
     gp_inducing: int = 256
     gp_iterations: int = 100
     max_rows: int | None = None  # every k-th row kept so that at most this many remain
+    widths: tuple[int, ...] = WIDTHS  # hidden-layer widths tried (network PENN and MLP)
 
     @staticmethod
     def quick() -> RealBudget:
-        return RealBudget(steps=30, gp_inducing=16, gp_iterations=4, max_rows=600)
+        return RealBudget(steps=30, gp_inducing=16, gp_iterations=4, max_rows=600,
+                          widths=(8, 16))
 
 
 @dataclass
@@ -224,16 +236,30 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
                      f"{config.speed_tol:g} rad/s, |qdd| <= {config.accel_tol:g} rad/s^2, "
                      f"chosen from the log's noise) in the training part, TS-PENN needs "
                      f"{config.min_static}"}]
-    mc = ModelConfig(kind, fit_data.dof)
-    if method.endswith("-chain"):
-        mc = train.chain_config(mc, real.robot)
+    chain = method.endswith("-chain")
+    widths = budget.widths if not chain else (None,)
     started = time.perf_counter()
-    result = train.train(fit_data, mc, config)
-    seconds = time.perf_counter() - started
+    fits = {}
+    for width in widths:  # the chain has no mass network to widen
+        mc = ModelConfig(kind, fit_data.dof)
+        if chain:
+            mc = train.chain_config(mc, real.robot)
+        else:
+            mc = ModelConfig(kind, fit_data.dof, hidden=(width,) * 4,
+                             gravity_hidden=(width,) * 4 if kind == "tspenn" else None)
+        result = train.train(fit_data, mc, config)
+        pred = train.base_latents(result.model, parts[1].q, parts[1].qd, parts[1].qdd)["total"]
+        fits[width] = (joint_scores(pred, parts[1].tau_m)["nmse"], result)
+    width = min(fits, key=lambda w: fits[w][0])
+    result = fits[width][1]
+    seconds = time.perf_counter() - started  # every width tried: the cost of the choice
     m = result.metrics
     info = {"converged": m.get("converged"), "optimizer_steps": m.get("optimizer_steps"),
             "last_tenth_train_loss_gain": m.get("last_tenth_train_loss_gain"),
             "alpha": m.get("alpha")}
+    if not chain:
+        info.update(hidden=[width] * 4,
+                    width_validation_nmse={str(w): fits[w][0] for w in fits})
     base = _row(method, result.model, seconds, parts, test, info)
     started = time.perf_counter()
     hybrid = train.fit_residual(result.model, *parts)
@@ -251,11 +277,14 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
     return rows
 
 
-def _learner(kind: str, dof: int, config: train.TrainConfig, budget: RealBudget):
-    """``learner(train, validation)`` of the alternative ``kind`` with its settings."""
+def _learner(kind: str, dof: int, config: train.TrainConfig, budget: RealBudget,
+             width: int | None = None):
+    """``learner(train, validation)`` of the alternative ``kind`` with its settings; the
+    MLP as large as the PENN whose hidden layers are ``width`` wide (None: the default
+    PENN's, as for the residuals)."""
     if kind == "mlp":
-        hidden = train.mlp_hidden_for(train.parameter_count(build(ModelConfig("penn", dof))),
-                                      dof)
+        hidden = train.mlp_hidden_like(ModelConfig("penn", dof) if width is None
+                                       else ModelConfig("penn", dof, hidden=(width,) * 4))
         return lambda a, b: train.train_mlp(a, b, hidden, steps=budget.steps,
                                             seed=config.seed, threads=config.threads)
     return lambda a, b: train.fit_sparse_gp(a, b, inducing=budget.gp_inducing,
@@ -273,10 +302,19 @@ def _alternative(method: str, real: RealData, config: train.TrainConfig, budget:
     elif method == "knn":
         model = train.fit_knn(fit_rows, val)
         extra = {"k": model.k, "weights": model.weights}
-    else:  # mlp, gp: the same learners the physics models' residuals get
+    elif method == "mlp":  # as large as the PENN of each width; the best on validation
+        fits = {}
+        for width in budget.widths:
+            model = _learner(method, fit_rows.dof, config, budget, width)(fit_rows, val)
+            pred = train.base_latents(model, val.q, val.qd, val.qdd)["total"]
+            fits[width] = (joint_scores(pred, val.tau_m)["nmse"], model)
+        width = min(fits, key=lambda w: fits[w][0])
+        model = fits[width][1]
+        extra = {"as_large_as_penn_of": [width] * 4,
+                 "width_validation_nmse": {str(w): fits[w][0] for w in fits}}
+    else:  # gp: the same learner the physics models' residuals get
         model = _learner(method, fit_rows.dof, config, budget)(fit_rows, val)
-        if method == "gp":
-            extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
+        extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
     return [_row(method, model, time.perf_counter() - started, parts, test, extra)]
 
 
@@ -401,7 +439,13 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
 
 
 def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
-    """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise)."""
+    """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise;
+    the widths tried: of the network PENN, TS-PENN and the MLP only)."""
+    widths = settings["budget"].get("widths")
+    settings = {k: v for k, v in settings.items() if k != "budget"} | {
+        "budget": {k: v for k, v in settings["budget"].items() if k != "widths"}}
+    if method in ("penn", "tspenn", "mlp"):
+        settings = {**settings, "widths": list(widths)}
     if method in PHYSICS:
         settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS),
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
