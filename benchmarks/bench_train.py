@@ -13,6 +13,15 @@ For 3 and 7 DoF, hidden 4 x 64, batch 1024, 2 threads, it times one training ste
 interleaved in rounds, and prints median samples per second and the ratios. It checks
 first that all three give the same torque. Then it times one single-sample torque from
 Python: the numpy path the controller uses (NumpyTorque) and the torch path.
+
+``--chain``: one training step of the chain mass model (TS-PENN's dynamics phase loss,
+batch 1024: the batch gathered from the training arrays, loss, backward, Adam) for a
+3-DoF (robot-a), a 6-DoF (ur5) and a 7-DoF (panda) arm, through the Newton-Euler
+recursion in torch (before) and through joint torque regressors precomputed per sample
+(after), at 1 and 2 threads, interleaved, and one full-batch pass (forward and backward
+over all 20,000 samples) through the regressors, what each L-BFGS evaluation of the chain's
+training costs (samples/s = 20,000 / its time); it checks first that both give the same
+torque.
 """
 
 from __future__ import annotations
@@ -25,8 +34,9 @@ import time
 import torch
 from torch.nn import functional as F
 
+from penndyn import robots
 from penndyn._io import atomic_write_text
-from penndyn.models import LNN, NumpyTorque
+from penndyn.models import LNN, ModelConfig, NumpyTorque, build
 
 
 # -- the two references, written plainly ---------------------------------------------------
@@ -108,14 +118,106 @@ def latency_us(fn, args, calls=2000):
     return statistics.median(rounds)
 
 
+def chain_steps(name: str, batch: int, samples: int = 20_000):
+    """{"newton-euler": step, "regressor": step} of a chain TS-PENN on ``name``, each
+    drawing a random batch of ``batch`` from ``samples`` stored states."""
+    robot = robots.load(name)
+    rows, gravity = robots.kinematic_chain(robot)
+    n = robot.dof
+    config = ModelConfig("tspenn", n, (64,) * 4, (32,) * 4, mass_model="chain",
+                         kinematics=rows, gravity_vector=gravity)
+    gen = torch.Generator().manual_seed(2)
+    q, qd, qdd = (torch.randn(samples, n, generator=gen) for _ in range(3))
+    pin_model = robots.chain_model(rows, gravity)
+    y_dyn = torch.from_numpy(robots.torque_regressor(pin_model, q, qd, qdd, dtype="float32",
+                                                     gravity=False))
+    y_grav = torch.from_numpy(robots.gravity_regressor(pin_model, q, dtype="float32"))
+    torch.manual_seed(0)
+    models = {"newton-euler": build(config), "regressor": build(config)}
+    models["regressor"].load_state_dict(models["newton-euler"].state_dict())
+    tau = models["newton-euler"].virtual_torque(q, qd, qdd).detach()
+    regressed = models["regressor"].regressed_virtual_torque(qd, qdd, y_dyn, y_grav).detach()
+    gap = float((regressed - tau).abs().max() / tau.abs().max())
+    assert gap < 1e-5, f"{name}: the regressor's torque is {gap:.1e} off the recursion's"
+    tau = tau + 0.1 * torch.randn(tau.shape, generator=gen)
+
+    def step_of(model, torque, arrays):
+        for p in model.gravity_parameters():  # frozen, as in TS-PENN's step 2
+            p.requires_grad_(False)
+        params = [*model.mass_parameters(), *model.friction_parameters()]
+        opt = torch.optim.Adam(params, lr=1e-4, fused=True)
+        draw = torch.Generator().manual_seed(3)
+
+        def step():
+            pick = torch.randint(0, samples, (batch,), generator=draw)
+            opt.zero_grad(set_to_none=True)
+            batch_arrays = [x.index_select(0, pick) for x in arrays]  # as train gathers
+            loss = F.mse_loss(torque(*batch_arrays[:-1]), batch_arrays[-1])
+            loss.backward()
+            opt.step()
+        return step
+
+    full = models["regressor"]
+    full_params = [*full.mass_parameters(), *full.friction_parameters()]
+
+    def full_batch():  # what one L-BFGS evaluation does: every sample, forward and backward
+        for p in full_params:
+            p.grad = None
+        F.mse_loss(full.regressed_virtual_torque(qd, qdd, y_dyn, y_grav), tau).backward()
+
+    full_batch.samples = samples
+    return {"newton-euler": step_of(models["newton-euler"],
+                                    models["newton-euler"].virtual_torque, (q, qd, qdd, tau)),
+            "regressor": step_of(models["regressor"],
+                                 models["regressor"].regressed_virtual_torque,
+                                 (qd, qdd, y_dyn, y_grav, tau)),
+            "regressor, full batch": full_batch}, gap
+
+
+def chain_benchmark(args) -> dict:
+    out = {}
+    for name in ("robot-a", "ur5", "panda"):
+        steps, gap = chain_steps(name, args.batch)
+        entry = {"max_relative_torque_gap": gap}
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for s in steps.values():
+                s()  # warm-up
+            times = {k: [] for k in steps}
+            for _ in range(args.rounds):
+                for k, s in steps.items():  # interleaved
+                    times[k].append(time_steps(s, args.steps))
+            rate = {k: getattr(steps[k], "samples", args.batch) / statistics.median(t)
+                    for k, t in times.items()}
+            full = rate["regressor, full batch"]
+            entry[f"{threads}_threads"] = {
+                "samples_per_s": rate, "ratio": rate["regressor"] / rate["newton-euler"],
+                "full_batch_ratio": full / rate["newton-euler"]}
+            print(f"chain {name} ({robots.load(name).dof} DoF), {threads} thread(s), samples/s "
+                  f"(median of {args.rounds} rounds x {args.steps} steps): Newton-Euler "
+                  f"{rate['newton-euler']:,.0f}, regressor {rate['regressor']:,.0f} "
+                  f"({rate['regressor'] / rate['newton-euler']:.1f}x), full batch through the "
+                  f"regressor {full:,.0f} ({full / rate['newton-euler']:.1f}x)")
+        out[name] = entry
+    torch.set_num_threads(2)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    parser.add_argument("--chain", action="store_true",
+                        help="time the chain mass model's step instead (see above)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args()
+    if args.chain:
+        results = {"batch": args.batch, "chain": chain_benchmark(args)}
+        if args.json:
+            atomic_write_text(args.json, json.dumps(results, indent=2) + "\n")
+        return
     torch.set_num_threads(2)
     results = {"batch": args.batch, "threads": 2, "hidden": [64] * 4, "dof": {}}
     for dof in (3, 7):

@@ -119,8 +119,8 @@ def test_reproduce_arms_quick_writes_tables_and_flags_the_bars(capsys, tmp_path)
 
     out = tmp_path / "arms"
     assert main(["reproduce", "arms", "--quick", "--robots", "robot-coulomb", "--methods",
-                 "penn,least-squares", "--splits", "speed", "--out", str(out),
-                 "--json", str(tmp_path / "a.json")]) == 0
+                 "penn,least-squares", "--splits", "speed", "--mass-model", "network",
+                 "--out", str(out), "--json", str(tmp_path / "a.json")]) == 0
     payload = json.loads((tmp_path / "a.json").read_text())
     rows = payload["rows"]
     assert [(r["method"], r["split"]) for r in rows] == [
@@ -129,7 +129,8 @@ def test_reproduce_arms_quick_writes_tables_and_flags_the_bars(capsys, tmp_path)
     assert payload["arms"]["robot-coulomb"]["coulomb"] is True
     for r in rows:
         assert len(r["held_out"]["all"]["per_joint"]) == 3
-    # two epochs of PENN cannot meet the bar, and the table says so
+    # two epochs of the network PENN cannot meet the bar, and the table says so (the
+    # chain's least-squares start and two L-BFGS rounds can: it is not the one to miss)
     assert rows[0]["meets"]["torque"] is False
     assert "MISSES" in (out / "arms.md").read_text()
     assert (out / "arms.png").stat().st_size > 0 and (out / "arms.csv").exists()
@@ -139,8 +140,8 @@ def test_reproduce_arms_quick_writes_tables_and_flags_the_bars(capsys, tmp_path)
                  "least-squares", "--splits", "none", "--out", str(out)]) == 0
     assert (out / "arms.jsonl").read_bytes() == journal
     (out / "arms.md").unlink()
-    assert main(["reproduce", "arms", "--quick", "--report-only", "--out", str(out),
-                 "--json", str(tmp_path / "b.json")]) == 0
+    assert main(["reproduce", "arms", "--quick", "--report-only", "--mass-model", "network",
+                 "--out", str(out), "--json", str(tmp_path / "b.json")]) == 0
     again = json.loads((tmp_path / "b.json").read_text())["rows"]
     assert sorted((r["method"], r["split"]) for r in again) == sorted(
         (r["method"], r["split"]) for r in rows)

@@ -89,6 +89,118 @@ def test_chain_learns_what_the_network_cannot(tmp_path):
         held.q, held.qd, held.qdd))), tau)
 
 
+@pytest.mark.parametrize(("name", "kind"), [("robot-a", "penn"), ("ur5", "tspenn"),
+                                           ("panda", "penn")])
+def test_regressor_torque_is_the_recursions(name, kind):
+    """Training's path (Pinocchio's joint torque regressor precomputed per sample, times
+    the links' parameters) gives the Newton-Euler recursion's torque and g to float64
+    precision, on links and armatures away from the start and a per-joint scale."""
+    robot = robots.load(name)
+    config = dataclasses.replace(train.chain_config(ModelConfig(kind, robot.dof), robot),
+                                 alpha=3.0, joint_scale=tuple(np.linspace(0.5, 2.0, robot.dof)))
+    model = build(config).double()
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for chain in (model.chain, model.gravity_chain):
+            if chain is not None:
+                chain.factor.add_(0.3 * torch.randn_like(chain.factor))
+                chain.armature_raw.add_(torch.randn_like(chain.armature_raw))
+    q, qd, qdd = random_states(robot, 40, seed=3)
+    pin_model = robots.chain_model(*model.chain.kinematic_rows())
+    y_dyn = torch.from_numpy(robots.torque_regressor(pin_model, q, qd, qdd, gravity=False))
+    y_grav = torch.from_numpy(robots.gravity_regressor(pin_model, q))
+    assert y_grav.shape == (40, robot.dof, 4 * robot.dof)
+    states = [torch.tensor(v) for v in (q, qd, qdd)]
+    with torch.no_grad():
+        recursion = model.virtual_torque(*states)
+        regressed = model.regressed_virtual_torque(states[1], states[2], y_dyn, y_grav)
+        gravity = model.virtual_gravity(*model.to_virtual(states[0]))
+        regressed_gravity = model.regressed_virtual_gravity(y_grav)
+    scale = float(recursion.abs().max())
+    assert float((regressed - recursion).abs().max()) <= 1e-12 * scale
+    assert float((regressed_gravity - gravity).abs().max()) <= 1e-12 * scale
+    # the full regressor at rest is the gravity regressor, padded with inertia columns
+    full = robots.torque_regressor(pin_model, q, 0 * qd, 0 * qdd)
+    links = np.arange(robot.dof)[:, None] * 10
+    np.testing.assert_array_equal(full[:, :, (links + np.arange(4)).ravel()], y_grav.numpy())
+    assert not full[:, :, (links + np.arange(4, 10)).ravel()].any()
+
+
+def _friction_tspenn(trajectories: int, seconds: float, epochs: int, optimizer: str):
+    """robot-friction, its simulated data, a chain TS-PENN and small settings."""
+    robot = robots.load("robot-friction")
+    data = sim.simulate(robot, sim.random_trajectories(robot, trajectories, seconds, "mixed",
+                                                       seed=2), seconds, rate=50.0, seed=2)
+    settings = train.TrainConfig(epochs=epochs, static_epochs=epochs,
+                                 refine_epochs=epochs // 2, batch_size=64, speed_tol=0.05,
+                                 accel_tol=0.5, min_static=10, threads=1,
+                                 chain_optimizer=optimizer)
+    return robot, data, train.chain_config(ModelConfig("tspenn", 3), robot), settings
+
+
+def test_lbfgs_through_regressors_beats_adam_through_the_recursion(monkeypatch):
+    """A chain TS-PENN trains through its regressors by full-batch L-BFGS (the default)
+    and, past the regressor budget, through the recursion by Adam. On the same data and
+    budget of rounds/epochs, the first ends far closer to the truth (H, g, f, torque on
+    other states), and both start from the same model."""
+    robot, data, config, settings = _friction_tspenn(6, 6.0, 8, "lbfgs")
+    fast = train.train(data, config, settings)
+    assert fast.metrics["chain_training"] == "regressor"
+    assert {r["optimizer"] for r in fast.log} == {"lbfgs"}
+    assert fast.metrics["optimizer_steps"] == sum(
+        max(r["iterations"] for r in fast.log if r["phase"] == name)
+        for name in ("gravity", "dynamics", "refine"))
+    monkeypatch.setattr("penndyn.train._train.REGRESSOR_BUDGET_BYTES", 0)
+    slow = train.train(data, config, settings)
+    assert slow.metrics["chain_training"] == "newton-euler"
+    assert "optimizer" not in slow.log[0]
+    q, qd, qdd = random_states(robot, 50, seed=4)
+    states = [torch.tensor(v) for v in (q, qd, qdd)]
+    truth = {"H": robot.mass_matrix(q), "g": robot.gravity(q),
+             "tau": robot.inverse_dynamics(q, qd, qdd)}
+
+    def errors(model):
+        model = model.double()
+        with torch.no_grad():
+            out = {"H": model.mass_matrix(states[0]), "g": model.gravity(states[0]),
+                   "tau": model.torque(*states)}
+        return {k: float(np.linalg.norm(v.numpy() - truth[k]) / np.linalg.norm(truth[k]))
+                for k, v in out.items()}
+
+    start, lbfgs, adam = errors(build(config)), errors(fast.model), errors(slow.model)
+    for key in truth:
+        assert lbfgs[key] < 0.1 * adam[key] < 0.1 * start[key], (key, lbfgs, adam, start)
+
+
+def test_adam_through_regressors_takes_the_recursions_steps(monkeypatch):
+    """A chain TS-PENN trained by Adam through the regressors (``chain_optimizer="adam"``)
+    and through the recursion (no regressor budget) take the same steps: after its three
+    phases, the same H, g, f and torque, to float32 rounding. (Weights are not compared:
+    the combinations of link parameters that no torque depends on get gradients of
+    rounding size from the recursion, which Adam turns into steps, and none from the
+    regressor.)"""
+    robot, data, config, settings = _friction_tspenn(3, 4.0, 4, "adam")
+    fast = train.train(data, config, settings)
+    assert fast.metrics["chain_training"] == "regressor"
+    assert "optimizer" not in fast.log[0]  # Adam's epochs
+    monkeypatch.setattr("penndyn.train._train.REGRESSOR_BUDGET_BYTES", 0)
+    slow = train.train(data, config, settings)
+    assert slow.metrics["chain_training"] == "newton-euler"
+    states = [torch.tensor(v) for v in random_states(robot, 50, seed=4)]
+
+    def outputs(model):
+        model = model.double()
+        with torch.no_grad():
+            return {"H": model.mass_matrix(states[0]), "g": model.gravity(states[0]),
+                    "f": model.friction(states[1]), "tau": model.torque(*states)}
+
+    start, a, b = outputs(build(config)), outputs(fast.model), outputs(slow.model)
+    for key, value in b.items():
+        moved = float((value - start[key]).abs().max())
+        gap = float((a[key] - value).abs().max())
+        assert gap <= 1e-3 * moved, (key, gap, moved)
+
+
 def test_tspenn_chain_keeps_its_gravity_apart_and_frozen_in_step_two():
     robot = robots.load("robot-a")
     model = chain_model(robot, "tspenn")
@@ -246,3 +358,70 @@ def test_chain_c_on_a_board_is_the_hosts(toolchain, target):
     want = HostTorque(sources, 3)(q, qd, qdd)[0]
     got = np.asarray(measure(sources, get_target(target), reps=2).result)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+
+
+def test_warm_start_is_consistent_least_squares():
+    """The chain's warm start: a consistent link is left as it is by the projection, an
+    inconsistent one is moved onto J >= floor; on simulated data the start lowers the
+    torque loss of a fresh chain PENN by orders of magnitude."""
+    from penndyn.train import _chain_fit, _train
+
+    robot = robots.load("robot-a")
+    true = torch.tensor(robots.inertial_parameters(robot))
+    torch.testing.assert_close(_chain_fit._consistent(true, 1e-12), true, rtol=1e-9,
+                               atol=1e-12)
+    bad = true.clone()
+    bad[0, 0] = -0.5  # a negative mass
+    fixed = _chain_fit._consistent(bad, 1e-6)
+    chain = build(train.chain_config(ModelConfig("penn", 3), robot)).chain.double()
+    chain.set_inertial_parameters(fixed)  # a Cholesky factor exists: J is definite
+    assert float(torch.linalg.eigvalsh(chain.pseudo_inertia().detach()).min()) >= 0.9e-6
+    friction = robots.load("robot-friction")
+    data = sim.simulate(friction, sim.random_trajectories(friction, 4, 6.0, "mixed", seed=3),
+                        6.0, rate=50.0, seed=3)
+    config = dataclasses.replace(train.chain_config(ModelConfig("penn", 3), friction),
+                                 alpha=10.0, chain_scale=(1.0, 0.1))
+    model = build(config)
+    phase = _train.Phase("joint", list(model.parameters()), data, None, 1)
+    batches = _train._PhaseTensors.of(model, phase)
+    loss = _train._loss_fn(model, "torque", False)
+    with torch.no_grad():
+        before = float(loss(*batches.train))
+        _chain_fit.warm_start(model, batches.train, frozen_gravity=False)
+        after = float(loss(*batches.train))
+    assert after < 1e-3 * before, (before, after)
+
+
+def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path,
+                                                                        monkeypatch):
+    """An L-BFGS phase writes its checkpoint when it ends; a run killed inside one
+    repeats that phase from its start on --resume and ends with the same weights, bit
+    for bit, with no round logged twice."""
+    from penndyn.train import _train as train_impl
+
+    robot = robots.load("robot-friction")
+    data = sim.simulate(robot, sim.random_trajectories(robot, 6, 6.0, "mixed", seed=2),
+                        6.0, rate=50.0, seed=2)
+    config = train.chain_config(ModelConfig("tspenn", 3), robot)
+    settings = train.TrainConfig(epochs=8, static_epochs=8, refine_epochs=4,
+                                 speed_tol=0.05, accel_tol=0.5, min_static=10, threads=1)
+    whole = train.train(data, config, settings, out=tmp_path / "whole")
+    real_append = train_impl._append_log
+
+    def killed(out_dir, record):
+        real_append(out_dir, record)
+        if record["phase"] == "dynamics" and record["epoch"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_impl, "_append_log", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(data, config, settings, out=tmp_path / "cut")
+    monkeypatch.setattr(train_impl, "_append_log", real_append)
+    resumed = train.train(data, config, settings, out=tmp_path / "cut", resume=True)
+    assert resumed.metrics["resumed"]
+    for key, value in whole.model.state_dict().items():
+        assert torch.equal(value, resumed.model.state_dict()[key]), key
+    logged = [json.loads(line) for line in
+              (tmp_path / "cut" / "train_log.jsonl").read_text().splitlines()]
+    assert [(r["phase"], r["epoch"]) for r in logged] == [(r["phase"], r["epoch"])
+                                                          for r in whole.log]

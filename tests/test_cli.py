@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import subprocess
 import sys
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import arm_urdf
 
+from penndyn import train
 from penndyn.cli import main
 from penndyn.data import Dataset, write_csv
 
@@ -60,18 +62,30 @@ def test_run_writes_a_report(capsys, tmp_path):
                          "50", "--epochs", "2", "--eval-seconds", "3", "--out", str(tmp_path / "r"))
     assert status == 0
     names = sorted(p.name for p in (tmp_path / "r").iterdir())
-    assert names == ["data.npz", "data.png", "latents.png", "model", "penndyn.json", "report.md",
-                     "summary.json"]
+    assert names == ["chain", "data.npz", "data.png", "latents-chain.png", "latents.png",
+                     "model", "penndyn.json", "report.md", "summary.json"]
     assert (tmp_path / "r" / "latents.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "r" / "latents-chain.png").read_bytes()[:4] == b"\x89PNG"
     report = (tmp_path / "r" / "report.md").read_text()
     assert "TS-PENN" in report and "PD alone" in report and "true model" in report
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["training"]["kind"] == "tspenn"
+    # the chain TS-PENN beside the networks, trained through its regressors, its
+    # controller step through the generated C where gcc is found
+    chain = summary["chain"]
+    assert chain["training"]["kind"] == "tspenn"
+    assert chain["training"]["chain_training"] == "regressor"
+    assert train.load_model(tmp_path / "r" / "chain").config.mass_model == "chain"
+    assert set(summary["tracking"]["results"]) == {"true model", "PD alone", "TS-PENN",
+                                                   "TS-PENN chain"}
+    assert summary["tracking"]["backends"] == {
+        "TS-PENN": "numpy", "TS-PENN chain": "c" if shutil.which("gcc") else "torch"}
+    assert "| TS-PENN chain |" in report and "| unseen motion: torque error % |" in report
     assert set(summary["evaluation"]["mae"]) == {"tau_m", "H_qdd", "c", "g", "f"}
     per_joint = summary["evaluation"]["torque_error_percent_per_joint"]
     assert len(per_joint) == 3
     assert summary["evaluation"]["worst_joint"] == int(np.argmax(per_joint)), per_joint
-    assert "| joint | torque error % |" in report and "worst joint" in out
+    assert "| joint | networks: torque error % |" in report and "worst joint" in out
 
 
 def test_train_evaluate_control(capsys, tmp_path):

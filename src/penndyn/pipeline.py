@@ -21,6 +21,7 @@ from penndyn._checks import number
 from penndyn._io import atomic_write_text
 from penndyn.control import compare_tracking
 from penndyn.data import Dataset, plot_dataset
+from penndyn.embedded import controller_dynamics
 from penndyn.errors import PenndynError
 from penndyn.eval import evaluate, plot_latents
 from penndyn.models import ModelConfig
@@ -103,15 +104,33 @@ def _run_into(s: RunSettings, work: Path, say: Callable[[str], None], progress: 
     # the model's lock file: the run's own lock (beside --out) already covers this folder
     (work / ".model.lock").unlink(missing_ok=True)
     say(f"alpha {result.metrics['alpha']:g}, test torque error "
-        f"{result.metrics['test_error_percent']:.3f} %; evaluating on unseen motion")
+        f"{result.metrics['test_error_percent']:.3f} %; training TS-PENN with the chain "
+        f"mass model ({robot.name}'s kinematics)")
+    chain = train.train(data, train.chain_config(ModelConfig("tspenn", robot.dof), robot),
+                        tc, out=work / "chain", progress=progress)
+    (work / ".chain.lock").unlink(missing_ok=True)
+    say(f"chain: test torque error {chain.metrics['test_error_percent']:.3f} %, trained in "
+        f"{chain.metrics['train_seconds']:.1f} s; evaluating both on unseen motion")
     seed = s.seed + EVAL_SEED_OFFSET
     ref = sim.random_trajectories(robot, 1, s.eval_seconds, "sinusoid", seed=seed)
     unseen = sim.simulate(robot, ref, s.eval_seconds, s.rate, seed=seed)
     scores = evaluate(result.model, unseen)
+    chain_scores = evaluate(chain.model, unseen)
     plot_latents(result.model, unseen, work / "latents.png")
-    tracking = compare_tracking(robot, {"TS-PENN": result.model}, seconds=s.eval_seconds,
-                                seed=s.seed + TRACKING_SEED_OFFSET)
+    plot_latents(chain.model, unseen, work / "latents-chain.png")
+    models = {"TS-PENN": result.model, "TS-PENN chain": chain.model}
+    backends = {}
+
+    def dynamics(model):
+        found, backends[next(k for k, m in models.items() if m is model)] = \
+            controller_dynamics(model)
+        return found
+
+    tracking = compare_tracking(robot, models, seconds=s.eval_seconds,
+                                seed=s.seed + TRACKING_SEED_OFFSET, dynamics=dynamics)
+    tracking["backends"] = backends
     report = {"data": summary, "training": result.metrics, "evaluation": scores,
+              "chain": {"training": chain.metrics, "evaluation": chain_scores},
               "tracking": tracking}
     atomic_write_text(work / "summary.json", json.dumps(report, indent=2) + "\n")
     atomic_write_text(work / "report.md", _run_report(robot, data, report))
@@ -120,6 +139,7 @@ def _run_into(s: RunSettings, work: Path, say: Callable[[str], None], progress: 
 
 def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
     s, m, e, tr = report["data"], report["training"], report["evaluation"], report["tracking"]
+    c, ce = report["chain"]["training"], report["chain"]["evaluation"]
     lines = [
         f"# penndyn run: {robot.name}",
         "",
@@ -130,30 +150,52 @@ def _run_report(robot, data: Dataset, report: dict[str, Any]) -> str:
         "",
         "![data](data.png)",
         "",
-        "## TS-PENN",
-        f"alpha {m['alpha']:g} ({m['alpha_source']}); validation error "
-        f"{m['validation_error_percent']:.3f} %, test error {m['test_error_percent']:.3f} % "
-        f"(100 ||tau_hat - tau_m|| / ||tau_m||); trained in {m['train_seconds']:.0f} s.",
+        "## TS-PENN: the paper's networks and the chain mass model",
+        "Both trained on the same samples with the same settings. The networks (the paper's "
+        "TS-PENN) learn H, g and f from the data alone; the chain mass model knows "
+        f"{robot.name}'s kinematics (joint placements and axes, as a URDF gives them) and "
+        "learns the links' inertial parameters, armatures and friction (docs/models.md).",
         "",
-        f"On {e['samples']} samples of unseen motion: torque error "
-        f"{e['torque_error_percent']:.3f} %; worst joint {e['worst_joint']}.",
-        "",
-        "| joint | torque error % | RMS tau_m (N m) |",
+        "| | networks | chain |",
         "|---|---|---|",
-        *[f"| {j} | {err:.3f} | {rms:.4g} |" for j, (err, rms) in enumerate(zip(
-            e["torque_error_percent_per_joint"], e["rms_tau_m_per_joint"], strict=True))],
+        f"| alpha | {m['alpha']:g} ({m['alpha_source']}) | {c['alpha']:g} ({c['alpha_source']}) |",
+        f"| validation torque error % | {m['validation_error_percent']:.3f} | "
+        f"{c['validation_error_percent']:.3f} |",
+        f"| test torque error % | {m['test_error_percent']:.3f} | "
+        f"{c['test_error_percent']:.3f} |",
+        f"| unseen motion: torque error % | {e['torque_error_percent']:.3f} | "
+        f"{ce['torque_error_percent']:.3f} |",
+        f"| unseen motion: worst joint | {e['worst_joint']} | {ce['worst_joint']} |",
+        f"| train s | {m['train_seconds']:.1f} | {c['train_seconds']:.1f} |",
+        f"| optimizer steps | {m['optimizer_steps']} | {c['optimizer_steps']} "
+        f"({'L-BFGS iterations' if c.get('chain_training') == 'regressor' else 'Adam'}) |",
         "",
-        "| term | MAE (N m) |",
-        "|---|---|",
-        *[f"| {k} | {v:.4g} |" for k, v in e["mae"].items()],
+        f"On {e['samples']} samples of unseen motion (100 ||tau_hat - tau_m|| / ||tau_m||, "
+        "per joint on that joint's torque; MAE of each term):",
         "",
-        "![latents](latents.png)",
+        "| joint | networks: torque error % | chain: torque error % | RMS tau_m (N m) |",
+        "|---|---|---|---|",
+        *[f"| {j} | {err:.3f} | {cerr:.3f} | {rms:.4g} |" for j, (err, cerr, rms) in
+          enumerate(zip(e["torque_error_percent_per_joint"],
+                        ce["torque_error_percent_per_joint"], e["rms_tau_m_per_joint"],
+                        strict=True))],
+        "",
+        "| term | networks: MAE (N m) | chain: MAE (N m) |",
+        "|---|---|---|",
+        *[f"| {k} | {v:.4g} | {ce['mae'][k]:.4g} |" for k, v in e["mae"].items()],
+        "",
+        "Networks: ![latents](latents.png)",
+        "",
+        "Chain: ![latents of the chain](latents-chain.png)",
         "",
         "## Closed-loop tracking",
-        "| controller | RMS error (rad) | step (us) |",
-        "|---|---|---|",
-        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} |"
-          for k, v in tr["results"].items()],
+        "Computed torque with each model's dynamics on an unseen reference; a step is one "
+        "controller update from Python (the model's torque through the named backend).",
+        "",
+        "| controller | RMS error (rad) | step (us) | torque through |",
+        "|---|---|---|---|",
+        *[f"| {k} | {v['tracking_rms_rad']:.4g} | {v['step_us']:.1f} | "
+          f"{tr.get('backends', {}).get(k, '-')} |" for k, v in tr["results"].items()],
         "",
     ]
     return "\n".join(lines)

@@ -145,9 +145,11 @@ def add_parsers(sub) -> None:
     p.add_argument("--data", type=Path, help="--on --int8: calibration data set (.npz)")
     p.add_argument("--rate", type=positive(1e5), default=200.0,
                    help="--on: control rate (Hz); the period is the deadline")
-    p.add_argument("--backend", choices=("numpy", "c"), default="numpy",
-                   help="the models' torque in the loop: a float64 numpy snapshot, or the "
-                   "generated C built for this machine (needs gcc)")
+    p.add_argument("--backend", choices=("auto", "numpy", "c"), default="auto",
+                   help="the models' torque in the loop: auto (the network mass model as a "
+                   "float64 numpy snapshot, the chain as its generated C built for this "
+                   "machine where gcc is found), numpy (a float64 snapshot in Python: torch "
+                   "for the chain), or c (the generated C for every model; needs gcc)")
     p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_control)
 
@@ -429,14 +431,25 @@ def cmd_control(args: argparse.Namespace) -> int:
             raise PenndynError(f"model {folder} has {model.config.dof} joints, robot "
                                f"{robot.name} has {robot.dof}")
         models[f"{model.config.kind} ({folder.name})"] = model
-    dynamics = model_dynamics
-    if args.backend == "c":
-        from penndyn.embedded import host_dynamics  # noqa: PLC0415
+    from penndyn.embedded import controller_dynamics, host_dynamics  # noqa: PLC0415
 
-        dynamics = host_dynamics
+    backends: dict[str, str] = {}
+
+    def dynamics(model):
+        name = next(k for k, m in models.items() if m is model)
+        if args.backend == "c":
+            backends[name] = "c"
+            return host_dynamics(model)
+        if args.backend == "numpy":
+            backends[name] = "numpy" if model.config.mass_model == "network" else "torch"
+            return model_dynamics(model)
+        found, backends[name] = controller_dynamics(model)
+        return found
+
     result = compare_tracking(robot, models, seconds=args.seconds, seed=args.seed,
                               dynamics=dynamics)
     result["backend"] = args.backend
+    result["backends"] = backends
     _print_tracking(result)
     write_json(args.json, result)
     return 0
@@ -459,7 +472,7 @@ def _control_in_the_loop(args: argparse.Namespace, robot) -> int:
         if data.dof != model.config.dof:
             raise PenndynError(f"--data has {data.dof} joints, the model {model.config.dof}")
         calibration = (data.q, data.qd)
-    if args.backend != "numpy":
+    if args.backend != "auto":
         raise PenndynError("--backend is for the loop in Python; --on runs the firmware")
     result = pil_control(model, robot, args.on, args.int8, calibration, rate=args.rate,
                          seconds=args.seconds, seed=args.seed, progress=progress())
@@ -491,9 +504,11 @@ def print_pil(r: dict[str, Any]) -> None:
 
 def _print_tracking(result: dict[str, Any]) -> None:
     print(f"tracking {result['robot']} for {result['seconds']:g} s on an unseen reference:")
-    print(f"  {'controller':<28} {'RMS error (rad)':>16} {'step (us)':>10}")
+    print(f"  {'controller':<28} {'RMS error (rad)':>16} {'step (us)':>10}  torque through")
+    backends = result.get("backends", {})
     for name, row in result["results"].items():
-        print(f"  {name:<28} {row['tracking_rms_rad']:>16.4g} {row['step_us']:>10.1f}")
+        print(f"  {name:<28} {row['tracking_rms_rad']:>16.4g} {row['step_us']:>10.1f}  "
+              f"{backends.get(name, '')}".rstrip())
 
 
 #: The options of ``reproduce`` that only some of its figures take.

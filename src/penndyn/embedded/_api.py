@@ -13,6 +13,7 @@ import torch
 
 from penndyn import _folders
 from penndyn._seeding import keeps_global_rng
+from penndyn.control import model_dynamics
 from penndyn.embedded._codegen import Sources, generate_float, generate_int8
 from penndyn.embedded._host import HostDynamics, HostTorque, ToolchainError
 from penndyn.embedded._latency import (
@@ -53,6 +54,19 @@ def host_dynamics(model, int8: bool = False, calibration=None) -> HostDynamics:
     ``control.compare_tracking(..., dynamics=host_dynamics)``; needs gcc."""
     return HostDynamics(HostTorque(generate(model, int8, calibration), model.config.dof,
                                    fast=True))
+
+
+def controller_dynamics(model) -> tuple[object, str]:
+    """(inverse dynamics, backend name) a controller in Python runs ``model`` through:
+    the network mass model as ``control.model_dynamics`` (a float64 numpy snapshot,
+    ``"numpy"``); the chain mass model, which has no numpy path, through its generated C
+    built for this machine (``host_dynamics``, ``"c"``), or, where gcc is missing,
+    ``control.model_dynamics``'s float64 torch (``"torch"``)."""
+    if model.config.mass_model == "network":
+        return model_dynamics(model), "numpy"
+    if shutil.which("gcc") is None:
+        return model_dynamics(model), "torch"
+    return host_dynamics(model), "c"
 
 
 def check_fits(sources: Sources, target: str) -> None:

@@ -25,6 +25,13 @@ from torch.nn import functional as F
 
 #: U at the start: mass m0 at each joint's origin, a small sphere's inertia.
 _START = (0.3, 0.3, 0.3, 1.0)
+#: theta's entries (m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) as sums of J's entries
+#: (row-major index into the 4 x 4 pseudo-inertia, sign): I = tr(Sigma) 1 - Sigma.
+_THETA_TERMS = (((15, 1.0),), ((3, 1.0),), ((7, 1.0),), ((11, 1.0),),
+                ((5, 1.0), (10, 1.0)), ((1, -1.0),), ((0, 1.0), (10, 1.0)), ((2, -1.0),),
+                ((6, -1.0),), ((0, 1.0), (5, 1.0)))
+#: The entries of vec(J) that gravity reaches: m and m c.
+_GRAVITY_ENTRIES = (15, 3, 7, 11)
 
 
 def _hat(v: torch.Tensor) -> torch.Tensor:
@@ -86,6 +93,19 @@ class RigidBodyChain(nn.Module):
         self.register_buffer("_u_scale", scale.float(), persistent=False)
         self.register_buffer("_armature_scale", torch.tensor(mass_scale * length_scale ** 2),
                              persistent=False)
+        # factor (n, 10) @ _u_map = U (n, 16, row-major) with the scale applied, and
+        # vec(J) (n, 16) @ _theta_map = theta (n, 10) (I = tr(Sigma) 1 - Sigma): the
+        # regressor's parameters in a few products, what a training step through
+        # precomputed regressors spends its time on.
+        u_map = torch.zeros(10, 16, dtype=torch.float64)
+        for e, (i, j) in enumerate(zip(self._u_rows, self._u_cols, strict=True)):
+            u_map[e, 4 * i + j] = scale[i]  # U row i scaled, as in pseudo_inertia
+        theta_map = torch.zeros(16, 10, dtype=torch.float64)
+        for column, terms in enumerate(_THETA_TERMS):
+            for flat, sign in terms:
+                theta_map[flat, column] = sign
+        self.register_buffer("_u_map", u_map.float(), persistent=False)
+        self.register_buffer("_theta_map", theta_map.float(), persistent=False)
         start = [_START[i] if i == j else 0.0 for i, j in zip(self._u_rows, self._u_cols,
                                                               strict=True)]
         self.factor = nn.Parameter(torch.tensor([start] * n))  # (n, 10): U's upper triangle
@@ -106,6 +126,27 @@ class RigidBodyChain(nn.Module):
         trace = sigma.diagonal(dim1=1, dim2=2).sum(1)
         eye = torch.eye(3, dtype=j.dtype, device=j.device)
         return j[:, 3, 3], j[:, :3, 3], trace[:, None, None] * eye - sigma
+
+    def parameter_vector(self) -> torch.Tensor:
+        """theta (10 n,): each link's m, m c, I about the origin (xx, xy, yy, xz, yz, zz),
+        the layout of ``robots.inertial_parameters`` and of the columns of Pinocchio's
+        joint torque regressor Y, so that Y theta + armature qdd is ``torque``."""
+        return (self._pseudo_inertia_rows() @ self._theta_map).reshape(-1)
+
+    def _pseudo_inertia_rows(self) -> torch.Tensor:
+        """vec(J) (n, 16), row-major: ``pseudo_inertia`` in three products."""
+        u = (self.factor @ self._u_map).view(self.dof, 4, 4)
+        return (u @ u.transpose(1, 2)).reshape(self.dof, 16)
+
+    def regressed_torque(self, regressor: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Y theta + armature qdd (B, n) N m, for a regressor Y (B, n, 10 n) precomputed
+        at the samples' states (``robots.torque_regressor``)."""
+        return regressor @ self.parameter_vector() + self.armature() * qdd
+
+    def regressed_gravity(self, regressor: torch.Tensor) -> torch.Tensor:
+        """g (B, n) N m for a gravity regressor Yg (B, n, 4 n) precomputed at the
+        samples' positions (``robots.gravity_regressor``: masses and first moments)."""
+        return regressor @ self._pseudo_inertia_rows()[:, _GRAVITY_ENTRIES].reshape(-1)
 
     def armature(self) -> torch.Tensor:
         """Reflected rotor inertia per joint (n,), kg m^2."""
@@ -136,6 +177,13 @@ class RigidBodyChain(nn.Module):
                 a = torch.as_tensor(armature, dtype=torch.float64) - self._floor()
                 x = (a / self._armature_scale.double()).clamp_min(1e-12)
                 self.armature_raw.copy_(x + torch.log(-torch.expm1(-x)))  # softplus^-1
+
+    def kinematic_rows(self) -> tuple[list[list[float]], list[float]]:
+        """(rows, gravity) as the model holds them (its buffers' values, which may be
+        rounded from the rows it was built from), in ``robots.kinematic_chain``'s layout."""
+        parts = (self._rot0.reshape(self.dof, 9), self._p, self._axis)
+        rows = torch.cat([t.double() for t in parts], dim=1).tolist()
+        return rows, self._gravity.double().tolist()
 
     def link_constants(self) -> torch.Tensor:
         """Per link, float64 (n, 47): R0, R0 [a]x, R0 [a]x^2 (row-major), p, a, m, m c,

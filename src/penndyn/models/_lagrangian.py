@@ -208,6 +208,22 @@ class LagrangianModel(nn.Module):
         inertia, coriolis, gravity, friction = self._virtual_terms(q, qd, qdd)
         return inertia + coriolis + gravity - friction
 
+    def regressed_virtual_torque(self, qd, qdd, dynamics_regressor, gravity_regressor
+                                 ) -> torch.Tensor:
+        """``virtual_torque`` of a chain model from regressors precomputed at the states
+        (``robots.torque_regressor`` without gravity, ``robots.gravity_regressor``): the
+        same torque, matrix products instead of the Newton-Euler recursion."""
+        gravity_chain = self.chain if self.gravity_chain is None else self.gravity_chain
+        tau = self.chain.regressed_torque(dynamics_regressor, qdd) + \
+            gravity_chain.regressed_gravity(gravity_regressor)
+        (qd_virtual,) = self.to_virtual(qd)
+        return self._to_virtual_torque(tau) - self._virtual_friction(qd_virtual)
+
+    def regressed_virtual_gravity(self, gravity_regressor) -> torch.Tensor:
+        """``virtual_gravity`` of a chain model from ``robots.gravity_regressor``."""
+        gravity_chain = self.chain if self.gravity_chain is None else self.gravity_chain
+        return self._to_virtual_torque(gravity_chain.regressed_gravity(gravity_regressor))
+
     def latents(self, q, qd, qdd) -> dict[str, torch.Tensor]:
         """inertia (H qdd), coriolis (c), gravity (g), friction (estimate of tau_f) and
         total (tau_m), each (B, n) in N m."""

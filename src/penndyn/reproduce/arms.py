@@ -116,7 +116,8 @@ def arm(name: str, budget: ArmBudget, seed: int = 0) -> Robot:
 def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a fit of ``method`` depends on: TS-PENN's own scaling threshold only
     for TS-PENN, the mass model and the physical parameters' learning rate only for the
-    PENNs (a journal from before these settings existed keeps the rows they leave)."""
+    PENNs, the chain's optimizer only for the chain (a journal from before these settings
+    existed keeps the rows they leave)."""
     auto = dict(settings.get("auto_scaling") or {})
     if method != "tspenn":
         auto.pop("spread_tspenn", None)
@@ -124,8 +125,14 @@ def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
     if method not in ("tspenn", "penn"):
         out.pop("mass_model", None)
         out.pop("physical_lr_gain", None)
-    elif "mass_model" not in out:  # written before the chain: the networks, gain 1
+        out.pop("chain_optimizer", None)
+        return out
+    if "mass_model" not in out:  # written before the chain: the networks, gain 1
         out.update(mass_model="network", physical_lr_gain=1.0)
+    if out["mass_model"] != "chain":  # the networks train by Adam whatever it says
+        out.pop("chain_optimizer", None)
+    elif "chain_optimizer" not in out:  # written before L-BFGS: Adam
+        out["chain_optimizer"] = "adam"
     return out
 
 
@@ -230,6 +237,7 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
     settings = {"quick": quick, "budget": budget.__dict__, "seed": seed,
                 "friction_head": friction_head, "threads": threads, "mass_model": mass_model,
                 "physical_lr_gain": train.TrainConfig.physical_lr_gain,
+                "chain_optimizer": train.TrainConfig.chain_optimizer,
                 "auto_scaling": {"spread": train.AUTO_SPREAD,
                                  "spread_tspenn": train.AUTO_SPREAD_TSPENN,
                                  "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}

@@ -21,7 +21,13 @@ from penndyn.robots._build import (
     real_robots_available,
     serial_arm,
 )
-from penndyn.robots._chain import inertial_parameters, kinematic_chain
+from penndyn.robots._chain import (
+    chain_model,
+    gravity_regressor,
+    inertial_parameters,
+    kinematic_chain,
+    torque_regressor,
+)
 from penndyn.robots._friction import JointFriction
 from penndyn.robots._presets import (
     DEFAULT_ROBOT,
@@ -43,8 +49,10 @@ __all__ = [
     "TABLE1_MAGNITUDES",
     "Magnitudes",
     "Robot",
+    "chain_model",
     "cylinder_inertia",
     "from_urdf",
+    "gravity_regressor",
     "inertial_parameters",
     "kinematic_chain",
     "known_names",
@@ -54,6 +62,7 @@ __all__ = [
     "real_robots_available",
     "serial_arm",
     "table1_scale",
+    "torque_regressor",
 ]
 
 

@@ -46,3 +46,54 @@ def inertial_parameters(robot: Robot) -> np.ndarray:
     xx, xy, yy, xz, yz, zz), the order of Pinocchio's ``Inertia.toDynamicParameters``."""
     return np.array([robot.model.inertias[i].toDynamicParameters()
                      for i in range(1, robot.model.njoints)])
+
+
+def chain_model(rows, gravity) -> pin.Model:
+    """A Pinocchio model of a kinematic chain's ``rows`` (``kinematic_chain``'s layout)
+    and base ``gravity`` (m/s^2), its links massless: what ``torque_regressor`` needs
+    where only the rows are known (a chain model read back from its folder)."""
+    model = pin.Model()
+    parent = 0
+    for i, row in enumerate(rows):
+        placement = pin.SE3(np.array(row[:9], dtype=float).reshape(3, 3),
+                            np.array(row[9:12], dtype=float))
+        joint = pin.JointModelRevoluteUnaligned(np.array(row[12:15], dtype=float))
+        parent = model.addJoint(parent, joint, placement, f"joint_{i + 1}")
+        model.appendBodyToJoint(parent, pin.Inertia.Zero(), pin.SE3.Identity())
+    model.gravity = pin.Motion(np.array(gravity, dtype=float), np.zeros(3))
+    return model
+
+
+def torque_regressor(model: pin.Model, q, qd, qdd, dtype=np.float64,
+                     gravity: bool = True) -> np.ndarray:
+    """Y (B, n, 10 n) with Y theta the rigid-body torque (N m) at each of B states:
+    Pinocchio's joint torque regressor, theta each link's inertial parameters in
+    ``inertial_parameters``' layout. ``gravity=False``: as if the base did not
+    accelerate (Y of H qdd + c only). Written sample by sample into one array of
+    ``dtype``, so memory is that array's, float32 halving it."""
+    q, qd, qdd = (np.ascontiguousarray(a, dtype=np.float64) for a in (q, qd, qdd))
+    if not gravity:
+        model = model.copy()
+        model.gravity = pin.Motion.Zero()
+    data = model.createData()
+    out = np.empty((len(q), model.nv, 10 * (model.njoints - 1)), dtype=dtype)
+    regressor = pin.computeJointTorqueRegressor
+    for i in range(len(q)):
+        out[i] = regressor(model, data, q[i], qd[i], qdd[i])
+    return out
+
+
+def gravity_regressor(model: pin.Model, q, dtype=np.float64) -> np.ndarray:
+    """Yg (B, n, 4 n) with Yg theta_g = g(q) (N m): the columns of ``torque_regressor``
+    at rest that gravity reaches, each link's mass and first moment m c (kg, kg m; the
+    rotational inertia does not enter g)."""
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    data = model.createData()
+    zero = np.zeros(model.nv)
+    links = model.njoints - 1
+    columns = (10 * np.arange(links)[:, None] + np.arange(4)).ravel()
+    out = np.empty((len(q), model.nv, 4 * links), dtype=dtype)
+    regressor = pin.computeJointTorqueRegressor
+    for i in range(len(q)):
+        out[i] = regressor(model, data, q[i], zero, zero)[:, columns]
+    return out

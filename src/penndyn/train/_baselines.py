@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 import scipy.linalg
 import torch
 from torch import nn
@@ -33,7 +32,7 @@ from penndyn._seeding import keeps_global_rng
 from penndyn.data import Dataset
 from penndyn.errors import DataError
 from penndyn.metrics import joint_scores
-from penndyn.robots import Robot
+from penndyn.robots import Robot, torque_regressor
 
 #: Pinocchio's dynamic parameters of one body, in its order (``toDynamicParameters``).
 BODY_PARAMETERS = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_yy", "I_xz", "I_yz",
@@ -48,11 +47,8 @@ def _regressor(robot: Robot, q, qd, qdd, coulomb_velocity: float) -> np.ndarray:
     """(B * n, p): rows joint-major per sample; columns: bodies' parameters, armature,
     viscous, Coulomb. tau_m = Y theta with theta the true values (friction sign: tau_m =
     rnea - tau_f = rnea + Fv qd + Fc tanh(qd / vc))."""
-    model, n = robot.model, robot.dof
-    data = model.createData()
-    bodies = np.empty((len(q), n, 10 * n))
-    for i in range(len(q)):
-        bodies[i] = pin.computeJointTorqueRegressor(model, data, q[i], qd[i], qdd[i])
+    n = robot.dof
+    bodies = torque_regressor(robot.model, q, qd, qdd)  # the chain's training uses it too
     eye = np.eye(n)
     extra = [qdd[:, :, None] * eye, qd[:, :, None] * eye,
              np.tanh(qd / coulomb_velocity)[:, :, None] * eye]

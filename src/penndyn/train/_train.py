@@ -3,6 +3,7 @@ two-step TS-PENN, safetensors checkpoints with resume."""
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -31,8 +32,15 @@ from penndyn.models import (
     predict,
 )
 from penndyn.progress import Progress, Task
-from penndyn.robots import Robot, kinematic_chain
+from penndyn.robots import (
+    Robot,
+    chain_model,
+    gravity_regressor,
+    kinematic_chain,
+    torque_regressor,
+)
 from penndyn.train import _folder as folder
+from penndyn.train._chain_fit import warm_start
 
 #: Automatic alpha makes the RMS of the virtual torque alpha * tau_m equal to this (N m).
 ALPHA_TARGET_RMS = 10.0
@@ -55,6 +63,8 @@ AUTO_SPREAD_TSPENN = 10.0
 AUTO_JOINT_SCALE_EXPONENT = 1.0
 
 
+#: How a chain model trains through its regressors (``TrainConfig.chain_optimizer``).
+CHAIN_OPTIMIZERS = ("adam", "lbfgs")
 #: How ``TrainConfig.validation`` may cut the validation and test parts.
 VALIDATION_SPLITS = ("trajectories", "segments", "rows")
 #: ``validation="segments"``: the number of pieces of equal duration per data set.
@@ -65,6 +75,19 @@ DEFAULT_STEPS = 8000
 #: of the budget before the end (its patience ran out or it improved no more), or when
 #: the last 10 % of the budget lowered the training loss by less than CONVERGED_GAIN.
 CONVERGED_GAIN = 0.01
+#: A chain model trains through joint torque regressors precomputed per sample (one
+#: matrix product per step instead of the Newton-Euler recursion) when a phase's
+#: regressors take at most this many bytes (float32: 56 n^2 bytes per sample, 2.7 kB at
+#: 7 DoF, so 780,000 samples); beyond it, through the recursion.
+REGRESSOR_BUDGET_BYTES = 2 * 2**30
+#: A chain phase through regressors (``_run_lbfgs_phase``): L-BFGS iterations per round,
+#: its history, the most rounds, the relative training-loss gain of a round below which
+#: it stops, and the rounds without a better validation loss after which it stops.
+LBFGS_ITERATIONS = 20
+LBFGS_HISTORY = 200
+LBFGS_ROUNDS = 100
+LBFGS_TOLERANCE = 1e-3
+LBFGS_PATIENCE = 5
 
 
 class TrainingDiverged(PenndynError):
@@ -101,6 +124,10 @@ class TrainConfig:
     by piece: unseen stretches of the same motions) or ``rows`` (random samples:
     interpolation between training states, the setting of a log whose test rows lie
     between its training rows).
+    ``chain_optimizer``: a chain model whose regressors fit ``REGRESSOR_BUDGET_BYTES``
+    trains through them by ``lbfgs`` (a least-squares start, then full-batch L-BFGS:
+    ``_run_lbfgs_phase``) or ``adam`` (the same mini-batch steps as through the
+    recursion, each a matrix product instead); docs/models.md compares them.
     """
 
     epochs: int = 300
@@ -124,9 +151,13 @@ class TrainConfig:
     physical_lr_gain: float = 10.0
     steps: int | None = None
     validation: str = "trajectories"
+    chain_optimizer: str = "lbfgs"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "split", tuple(float(v) for v in self.split))
+        if self.chain_optimizer not in CHAIN_OPTIMIZERS:
+            raise PenndynError(f"chain_optimizer must be one of {', '.join(CHAIN_OPTIMIZERS)}, "
+                               f"got {self.chain_optimizer!r}")
         if self.steps is not None and (isinstance(self.steps, bool)
                                        or not isinstance(self.steps, int) or self.steps < 1):
             raise PenndynError(f"steps must be an integer >= 1 or None, got {self.steps!r}")
@@ -542,6 +573,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
     started = time.perf_counter()
     compile_seconds = 0.0
     alpha = model_config.alpha
+    regressors: dict = {}  # the chain's regressors, shared by the phases
     for p_index in range(start_phase, len(phases)):
         phase = phases[p_index]
         if phase.epochs == 0:
@@ -549,7 +581,7 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         first_epoch = start_epoch if p_index == start_phase else 0
         ph_state = state if (state is not None and p_index == start_phase) else None
         compile_seconds += _run_phase(model, phase, p_index, first_epoch, ph_state, config,
-                                      out_dir, log, progress, model_config)
+                                      out_dir, log, progress, model_config, regressors)
         state = None
     train_seconds = time.perf_counter() - started
     model.eval()
@@ -566,6 +598,9 @@ def _run(data, train_set, val_set, test_set, model_config, config, out_dir, stat
         **_convergence(log, phases, config),
         "train_seconds": train_seconds,
         "compile_seconds": compile_seconds,
+        # how the chain's rigid-body torque was computed in training
+        "chain_training": None if model.chain is None else
+        ("regressor" if regressors else "newton-euler"),
         "epochs_run": {ph.name: sum(1 for r in log if r["phase"] == ph.name)
                        for ph in phases if ph.epochs > 0},
         "resumed": resumed,
@@ -603,11 +638,15 @@ def _convergence(log: list[dict[str, Any]], phases: list[Phase], config: TrainCo
                  ) -> dict[str, Any]:
     """Whether the last phase that fits the torque converged: it stopped on its patience,
     or its last tenth of epochs lowered the training loss by less than CONVERGED_GAIN
-    (relative); and the optimizer steps of every phase."""
+    (relative); and the optimizer steps of every phase (L-BFGS iterations where a chain
+    phase ran L-BFGS)."""
     steps = 0
     for ph in phases:
-        batches = max(1, math.ceil(len(ph.train) / config.batch_size))
-        steps += batches * sum(1 for r in log if r["phase"] == ph.name)
+        rows = [r for r in log if r["phase"] == ph.name]
+        if rows and rows[-1].get("optimizer") == "lbfgs":
+            steps += int(rows[-1]["iterations"])
+        else:
+            steps += max(1, math.ceil(len(ph.train) / config.batch_size)) * len(rows)
     main = [ph for ph in phases if ph.target == "torque" and ph.epochs > 0]
     if not main:
         return {"converged": None, "optimizer_steps": steps}
@@ -615,7 +654,8 @@ def _convergence(log: list[dict[str, Any]], phases: list[Phase], config: TrainCo
     rows = [r for r in log if r["phase"] == phase.name]
     if not rows:
         return {"converged": None, "optimizer_steps": steps}
-    stopped = len(rows) < phase.epochs
+    lbfgs = rows[-1].get("optimizer") == "lbfgs"
+    stopped = len(rows) < (min(phase.epochs, LBFGS_ROUNDS) if lbfgs else phase.epochs)
     tenth = max(1, len(rows) // 10)
     before = rows[-tenth - 1]["train_loss"] if len(rows) > tenth else rows[0]["train_loss"]
     gain = (before - rows[-1]["train_loss"]) / before if before > 0 else 0.0
@@ -632,26 +672,37 @@ def _train_dict(config: TrainConfig) -> dict[str, Any]:
 
 
 def _loss_fn(model: LagrangianModel, target: str, compiled: bool):
+    """The phase's loss of a batch (q, qd, qdd, tau') or, with regressors,
+    (q, qd, qdd, tau', Y without gravity, Y of gravity)."""
     if target == "gravity":
-        def gravity_loss(q, qd, qdd, tau):
-            return torch.mean(torch.square(model.virtual_gravity(*model.to_virtual(q)) - tau))
+        def gravity_loss(q, qd, qdd, tau, *regressors):
+            g = (model.regressed_virtual_gravity(regressors[1]) if regressors else
+                 model.virtual_gravity(*model.to_virtual(q)))
+            return torch.mean(torch.square(g - tau))
         return gravity_loss
     torque = model.virtual_torque
     if compiled:
         torque = torch.compile(torque, dynamic=False)
 
-    def torque_loss(q, qd, qdd, tau):
-        return torch.mean(torch.square(torque(q, qd, qdd) - tau))
+    def torque_loss(q, qd, qdd, tau, *regressors):
+        pred = (model.regressed_virtual_torque(qd, qdd, *regressors) if regressors else
+                torque(q, qd, qdd))
+        return torch.mean(torch.square(pred - tau))
     return torque_loss
 
 
 def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
-               progress, model_config) -> float:
+               progress, model_config, regressor_cache=None) -> float:
     """Train ``phase`` from ``first_epoch`` (resuming ``state`` if given); the model ends
-    with the phase's best validation weights. Returns the compile time (s)."""
+    with the phase's best validation weights. Returns the compile time (s).
+    ``regressor_cache``: a dict the phases of one run share their chain regressors in."""
     for p in model.gravity_parameters():  # TS-PENN step 2: g stays as step 1 left it
         p.requires_grad_(not phase.frozen_gravity)
-    batches = _PhaseTensors.of(model, phase)
+    batches = _PhaseTensors.of(model, phase, regressor_cache)
+    if batches.regressed and config.chain_optimizer == "lbfgs":
+        _run_lbfgs_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
+                         progress, model_config, batches)
+        return 0.0
     lr_start = phase.learning_rate or config.learning_rate
     lr_end = min(config.final_learning_rate, lr_start)
     optimizer = torch.optim.Adam(_param_groups(model, phase.params, config), lr=lr_start,
@@ -661,12 +712,12 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
         _load_optimizer(optimizer, state)
         best = _Best(state["best_loss"], state["best_epoch"], state["bad"],
                      {k: v.clone() for k, v in state["tensors"]["best"].items()})
-    loss_fn = _loss_fn(model, phase.target, config.compile)
+    compiled = config.compile and phase.target == "torque" and not batches.regressed
+    loss_fn = _loss_fn(model, phase.target, compiled)
     compile_seconds = 0.0
-    if config.compile and phase.target == "torque":
+    if compiled:
         t0 = time.perf_counter()
-        q, qd, qdd, tau = (x[:config.batch_size] for x in batches.train)
-        loss_fn(q, qd, qdd, tau).backward()
+        loss_fn(*(x[:config.batch_size] for x in batches.train)).backward()
         optimizer.zero_grad(set_to_none=True)
         compile_seconds = time.perf_counter() - t0
     with Task(progress, f"train {model_config.kind} ({phase.name})", phase.epochs,
@@ -702,6 +753,100 @@ def _run_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
     return compile_seconds
 
 
+def _run_lbfgs_phase(model, phase, p_index, first_epoch, state, config, out_dir, log,
+                     progress, model_config, batches: _PhaseTensors) -> None:
+    """A chain model's phase through its regressors: full-batch L-BFGS (strong Wolfe line
+    search) on the phase's loss over all its training samples, in rounds of
+    ``LBFGS_ITERATIONS`` iterations (one log record each; at most the phase's epochs and
+    ``LBFGS_ROUNDS`` in all), keeping the round of best validation loss. Two stages: the
+    friction head's speeds (vc, vs) held at their start until a round lowers the training
+    loss by less than ``LBFGS_TOLERANCE`` (relative), then everything until the same;
+    either also ends when the validation loss has not improved for ``LBFGS_PATIENCE``
+    rounds. (Free from the start, L-BFGS's first long steps can drop a joint's Stribeck
+    term to zero, where its speed has no gradient left: robot-coulomb's joint 3 ended at
+    1.3 % so.) A round costs about an epoch of Adam, and the optimum of a few hundred
+    link parameters takes tens of rounds where Adam takes hundreds of epochs
+    (docs/models.md). The checkpoint is written when the phase ends, so a run killed
+    inside it repeats the phase whole: a resumed run gives the same weights."""
+    for p in model.gravity_parameters():
+        p.requires_grad_(not phase.frozen_gravity)
+    free = [p for p in phase.params if p.requires_grad]
+    speeds = set()
+    if model.friction_head is not None:
+        head = model.friction_head
+        speeds = {id(head.log_coulomb_velocity), id(head.raw_stribeck_velocity)}
+    stages = [[p for p in free if id(p) not in speeds], free]
+    if len(stages[0]) == len(free) or not stages[0]:
+        stages = [free]
+    loss_fn = _loss_fn(model, phase.target, False)
+    gravity_loss = _loss_fn(model, "gravity", False)
+
+    def objective() -> torch.Tensor:
+        loss = loss_fn(*batches.train)
+        if batches.anchor is not None:
+            loss = loss + gravity_loss(*batches.anchor)
+        return loss
+
+    best = _Best()
+    if state is not None and state["best_epoch"] >= 0:
+        best = _Best(state["best_loss"], state["best_epoch"], state["bad"],
+                     {k: v.clone() for k, v in state["tensors"]["best"].items()})
+    rounds = min(phase.epochs, LBFGS_ROUNDS)
+    epoch, iterations = first_epoch, 0
+    if phase.target == "torque" and first_epoch == 0:
+        with torch.no_grad():
+            before, weights = float(objective()), copy.deepcopy(model.state_dict())
+            warm_start(model, batches.train, phase.frozen_gravity)
+            if not float(objective()) < before:  # a start only where it helps
+                model.load_state_dict(weights)
+    model.train()
+    with Task(progress, f"train {model_config.kind} ({phase.name}, L-BFGS)", rounds,
+              "round") as task:
+        for stage, params in enumerate(stages):
+            optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=LBFGS_ITERATIONS,
+                                          history_size=LBFGS_HISTORY,
+                                          line_search_fn="strong_wolfe",
+                                          tolerance_grad=0.0, tolerance_change=0.0)
+
+            def closure(optimizer=optimizer) -> torch.Tensor:
+                optimizer.zero_grad(set_to_none=True)
+                loss = objective()
+                loss.backward()
+                return loss
+
+            done_before = iterations
+            best.bad = 0
+            while epoch < rounds:
+                with torch.no_grad():
+                    before = float(objective())
+                optimizer.step(closure)
+                iterations = done_before + int(optimizer.state[params[0]].get("n_iter", 0))
+                with torch.no_grad():
+                    train_loss = float(objective())
+                    val_loss = train_loss if batches.val is None else float(
+                        _loss_fn(model, phase.target, False)(*batches.val))
+                if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
+                    _diverged(model, best.weights, best.epoch, epoch, phase, config, out_dir)
+                improved = best.offer(model, val_loss, epoch)
+                record = {"phase": phase.name, "phase_index": p_index, "epoch": epoch,
+                          "train_loss": train_loss, "val_loss": val_loss, "lr": 1.0,
+                          "best": improved, "optimizer": "lbfgs", "stage": stage,
+                          "iterations": iterations}
+                log.append(record)
+                if out_dir is not None:
+                    _append_log(out_dir, record)
+                task.step(epoch + 1, train_loss=train_loss, val_loss=val_loss)
+                epoch += 1
+                gain = (before - train_loss) / before if before > 0 else 0.0
+                if gain < LBFGS_TOLERANCE or best.bad >= LBFGS_PATIENCE:
+                    break
+            if best.weights is not None:  # the next stage starts from the best round
+                model.load_state_dict(best.weights)
+    if out_dir is not None:  # phase done: the next one starts from here
+        _write_checkpoint(out_dir, model, None, best.weights, model_config, config,
+                          p_index + 1, 0, math.inf, -1, 0, fresh_optimizer=True)
+
+
 def _param_groups(model: LagrangianModel, params, config: TrainConfig) -> list[dict]:
     """Adam's groups: the networks' weights at gain 1, the physical parameters at
     ``physical_lr_gain`` (a group left empty is dropped)."""
@@ -715,27 +860,56 @@ def _param_groups(model: LagrangianModel, params, config: TrainConfig) -> list[d
 @dataclass
 class _PhaseTensors:
     """A phase's samples as tensors, torques in the virtual units the networks fit:
-    ``train`` and ``val`` (q, qd, qdd, tau'), ``anchor`` (q, g') of step 3."""
+    ``train``, ``val`` and ``anchor`` (step 3's static samples, whose g' is fitted)
+    (q, qd, qdd, tau'), and for a chain model whose regressors fit
+    ``REGRESSOR_BUDGET_BYTES`` the two regressors (Y without gravity, Y of gravity)
+    after them (``regressed``)."""
 
     train: tuple[torch.Tensor, ...]
     val: tuple[torch.Tensor, ...] | None
-    anchor: tuple[torch.Tensor, torch.Tensor] | None
+    anchor: tuple[torch.Tensor, ...] | None
+    regressed: bool = False
 
     @staticmethod
-    def of(model: LagrangianModel, phase: Phase) -> _PhaseTensors:
+    def of(model: LagrangianModel, phase: Phase, cache: dict | None = None) -> _PhaseTensors:
         dtype = next(model.parameters()).dtype
         scale = _virtual_torque_scale(model, dtype)
+        parts = [d for d in (phase.train, phase.val, phase.anchor) if d is not None]
+        regressed = model.chain is not None and sum(
+            _regressor_bytes(d, dtype) for d in parts) <= REGRESSOR_BUDGET_BYTES
+        cache = {} if cache is None else cache
 
-        def scaled(data: Dataset) -> tuple[torch.Tensor, ...]:
+        def scaled(data: Dataset | None) -> tuple[torch.Tensor, ...] | None:
+            if data is None:
+                return None
             q, qd, qdd, tau = _tensors(data, dtype)
-            return q, qd, qdd, tau * scale
+            out = (q, qd, qdd, tau * scale)
+            return (*out, *_chain_regressors(model, data, dtype, cache)) if regressed else out
 
-        anchor = None
-        if phase.anchor is not None:  # step 1's loss on the static samples stays on
-            q, _, _, tau = scaled(phase.anchor)
-            anchor = (q, tau)
-        return _PhaseTensors(scaled(phase.train),
-                             None if phase.val is None else scaled(phase.val), anchor)
+        return _PhaseTensors(scaled(phase.train), scaled(phase.val), scaled(phase.anchor),
+                             regressed)
+
+
+def _regressor_bytes(data: Dataset, dtype) -> int:
+    n = data.dof
+    return len(data) * n * 14 * n * torch.finfo(dtype).bits // 8
+
+
+def _chain_regressors(model: LagrangianModel, data: Dataset, dtype, cache: dict
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Y without gravity (B, n, 10 n), Yg (B, n, 4 n)) at ``data``'s states, for the
+    chain's kinematics as the model holds them, in its dtype; computed once per data
+    set of a run (``cache``, keyed by the data set's identity). TS-PENN's two chains
+    share the kinematics."""
+    key = id(data)
+    if key not in cache:
+        as_held = np.dtype(torch.empty((), dtype=dtype).numpy().dtype)
+        pin_model = chain_model(*model.chain.kinematic_rows())
+        dynamics = torque_regressor(pin_model, data.q, data.qd, data.qdd, dtype=as_held,
+                                    gravity=False)
+        cache[key] = (data, (torch.from_numpy(dynamics), torch.from_numpy(
+            gravity_regressor(pin_model, data.q, dtype=as_held))))
+    return cache[key][1]
 
 
 @dataclass
@@ -766,18 +940,17 @@ def _epoch(model, optimizer, loss_fn, batches: _PhaseTensors, config, p_index: i
     gen = torch.Generator().manual_seed(config.seed * 1_000_003 + p_index * 7919 + epoch)
     n = batches.train[0].shape[0]
     perm = torch.randperm(n, generator=gen)
-    sq, sqd, sqdd, stau = (x[perm] for x in batches.train)
     gravity_loss = _loss_fn(model, "gravity", False) if batches.anchor is not None else None
     total = 0.0
     model.train()
     for i in range(0, n, config.batch_size):
-        sl = slice(i, i + config.batch_size)
+        pick = perm[i:i + config.batch_size]
         optimizer.zero_grad(set_to_none=True)
-        loss = loss_fn(sq[sl], sqd[sl], sqdd[sl], stau[sl])
+        loss = loss_fn(*(x.index_select(0, pick) for x in batches.train))
         if batches.anchor is not None:
-            anchor_q, anchor_g = batches.anchor
-            pick = torch.randint(0, anchor_q.shape[0], (config.batch_size,), generator=gen)
-            loss = loss + gravity_loss(anchor_q[pick], None, None, anchor_g[pick])
+            pick = torch.randint(0, batches.anchor[0].shape[0], (config.batch_size,),
+                                 generator=gen)
+            loss = loss + gravity_loss(*(x.index_select(0, pick) for x in batches.anchor))
         loss.backward()
         optimizer.step()
         total += float(loss.detach()) * min(config.batch_size, n - i)
