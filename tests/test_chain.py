@@ -425,3 +425,10 @@ def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path
               (tmp_path / "cut" / "train_log.jsonl").read_text().splitlines()]
     assert [(r["phase"], r["epoch"]) for r in logged] == [(r["phase"], r["epoch"])
                                                           for r in whole.log]
+
+
+def test_an_unknown_chain_optimizer_is_refused_in_one_line():
+    from penndyn.errors import PenndynError
+
+    with pytest.raises(PenndynError, match="chain_optimizer must be one of adam, lbfgs, got 'sgd'"):
+        train.TrainConfig(chain_optimizer="sgd")

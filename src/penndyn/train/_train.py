@@ -824,7 +824,7 @@ def _run_lbfgs_phase(model, phase, p_index, first_epoch, state, config, out_dir,
                 with torch.no_grad():
                     train_loss = float(objective())
                     val_loss = train_loss if batches.val is None else float(
-                        _loss_fn(model, phase.target, False)(*batches.val))
+                        loss_fn(*batches.val))
                 if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
                     _diverged(model, best.weights, best.epoch, epoch, phase, config, out_dir)
                 improved = best.offer(model, val_loss, epoch)
