@@ -150,7 +150,7 @@ def test_lbfgs_through_regressors_beats_adam_through_the_recursion(monkeypatch):
     assert fast.metrics["optimizer_steps"] == sum(
         max(r["iterations"] for r in fast.log if r["phase"] == name)
         for name in ("gravity", "dynamics", "refine"))
-    monkeypatch.setattr("penndyn.train._train.REGRESSOR_BUDGET_BYTES", 0)
+    monkeypatch.setattr("penndyn.train._phases.REGRESSOR_BUDGET_BYTES", 0)
     slow = train.train(data, config, settings)
     assert slow.metrics["chain_training"] == "newton-euler"
     assert "optimizer" not in slow.log[0]
@@ -183,7 +183,7 @@ def test_adam_through_regressors_takes_the_recursions_steps(monkeypatch):
     fast = train.train(data, config, settings)
     assert fast.metrics["chain_training"] == "regressor"
     assert "optimizer" not in fast.log[0]  # Adam's epochs
-    monkeypatch.setattr("penndyn.train._train.REGRESSOR_BUDGET_BYTES", 0)
+    monkeypatch.setattr("penndyn.train._phases.REGRESSOR_BUDGET_BYTES", 0)
     slow = train.train(data, config, settings)
     assert slow.metrics["chain_training"] == "newton-euler"
     states = [torch.tensor(v) for v in random_states(robot, 50, seed=4)]
@@ -364,7 +364,7 @@ def test_warm_start_is_consistent_least_squares():
     """The chain's warm start: a consistent link is left as it is by the projection, an
     inconsistent one is moved onto J >= floor; on simulated data the start lowers the
     torque loss of a fresh chain PENN by orders of magnitude."""
-    from penndyn.train import _chain_fit, _train
+    from penndyn.train import _chain_fit, _phases
 
     robot = robots.load("robot-a")
     true = torch.tensor(robots.inertial_parameters(robot))
@@ -382,9 +382,9 @@ def test_warm_start_is_consistent_least_squares():
     config = dataclasses.replace(train.chain_config(ModelConfig("penn", 3), friction),
                                  alpha=10.0, chain_scale=(1.0, 0.1))
     model = build(config)
-    phase = _train.Phase("joint", list(model.parameters()), data, None, 1)
-    batches = _train._PhaseTensors.of(model, phase)
-    loss = _train._loss_fn(model, "torque", False)
+    phase = _phases.Phase("joint", list(model.parameters()), data, None, 1)
+    batches = _phases.PhaseTensors.of(model, phase)
+    loss = _phases.loss_fn(model, "torque", False)
     with torch.no_grad():
         before = float(loss(*batches.train))
         _chain_fit.warm_start(model, batches.train, frozen_gravity=False)
@@ -397,7 +397,7 @@ def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path
     """An L-BFGS phase writes its checkpoint when it ends; a run killed inside one
     repeats that phase from its start on --resume and ends with the same weights, bit
     for bit, with no round logged twice."""
-    from penndyn.train import _train as train_impl
+    from penndyn.train import _state
 
     robot = robots.load("robot-friction")
     data = sim.simulate(robot, sim.random_trajectories(robot, 6, 6.0, "mixed", seed=2),
@@ -406,17 +406,17 @@ def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path
     settings = train.TrainConfig(epochs=8, static_epochs=8, refine_epochs=4,
                                  speed_tol=0.05, accel_tol=0.5, min_static=10, threads=1)
     whole = train.train(data, config, settings, out=tmp_path / "whole")
-    real_append = train_impl._append_log
+    real_append = _state.append_log
 
     def killed(out_dir, record):
         real_append(out_dir, record)
         if record["phase"] == "dynamics" and record["epoch"] == 2:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(train_impl, "_append_log", killed)
+    monkeypatch.setattr(_state, "append_log", killed)
     with pytest.raises(KeyboardInterrupt):
         train.train(data, config, settings, out=tmp_path / "cut")
-    monkeypatch.setattr(train_impl, "_append_log", real_append)
+    monkeypatch.setattr(_state, "append_log", real_append)
     resumed = train.train(data, config, settings, out=tmp_path / "cut", resume=True)
     assert resumed.metrics["resumed"]
     for key, value in whole.model.state_dict().items():

@@ -131,10 +131,10 @@ def test_train_evaluate_control(capsys, tmp_path):
     assert status == 2 and "static samples" in err and "found 0" in err
     status, _, err = run(capsys, "train", str(data), "--model", "lnn", "--alpha", "big",
                          "--out", str(tmp_path / "x"))
-    assert status == 2 and "--alpha takes" in err
+    assert status == 2 and "alpha takes" in err
     status, _, err = run(capsys, "train", str(data), "--model", "lnn", "--alpha", "nan",
                          "--out", str(tmp_path / "x"))
-    assert status == 2 and "--alpha must be finite" in err
+    assert status == 2 and "alpha must be finite" in err
     # a joint that carries no torque: the per-joint scale cannot be chosen (one line, exit 2)
     d = Dataset.load(data)
     tau = d.tau_m.copy()

@@ -86,17 +86,17 @@ def test_a_kill_at_every_rename_then_resume_gives_the_same_weights(data, whole, 
 
 def test_a_damaged_checkpoint_is_refused_in_one_line(data, tmp_path, monkeypatch):
     out = tmp_path / "m"
-    real_append = train._train._append_log
+    real_append = train._state.append_log
 
     def stop(out_dir, record):
         real_append(out_dir, record)
         if record["phase"] == "dynamics" and record["epoch"] == 2:
             raise Killed
 
-    monkeypatch.setattr(train._train, "_append_log", stop)
+    monkeypatch.setattr(train._state, "append_log", stop)
     with pytest.raises(Killed):
         train.train(data, CONFIG, FAST, out=out)
-    monkeypatch.setattr(train._train, "_append_log", real_append)
+    monkeypatch.setattr(train._state, "append_log", real_append)
     path = out / _folder.CHECKPOINT
     raw = bytearray(path.read_bytes())
     raw[-3] ^= 0xFF  # one flipped bit in a tensor

@@ -223,3 +223,82 @@ def test_search_refuses_a_folder_it_did_not_write(tmp_path, data, capsys):
     err = capsys.readouterr().err
     assert status == 2 and "did not write it" in err
     assert (user / "best" / "thesis.tex").read_text() == "mine"
+
+
+def test_one_writing_sequence_for_every_output_folder(tmp_path):
+    """``_folders.writing``: built beside and renamed in; the user's empty folder filled,
+    not replaced; finished work replaced only with force, after the block succeeded;
+    a failure leaves no trace of a job that starts over, and keeps a checkpointing
+    job's work for resume, which continues it where it is."""
+    out = tmp_path / "out"
+    out.mkdir()
+    inode = out.stat().st_ino
+    with _folders.writing(out, "run") as w:
+        assert w.path != out and w.replaces  # built beside, even for a new folder
+        (w.path / "a.txt").write_text("1")
+        w.settings = {"n": 1}
+    assert out.stat().st_ino == inode  # the user's empty folder: filled in place
+    manifest = json.loads((out / _folders.MANIFEST).read_text())
+    assert manifest["status"] == "complete" and manifest["settings"] == {"n": 1}
+    assert set(manifest["files"]) == {"a.txt"}
+    with pytest.raises(_folders.FolderError, match="--force"):
+        with _folders.writing(out, "run"):
+            pytest.fail("finished work entered without force")
+    with pytest.raises(RuntimeError):
+        with _folders.writing(out, "run", force=True) as w:
+            (w.path / "a.txt").write_text("2")
+            raise RuntimeError("the work failed")
+    assert (out / "a.txt").read_text() == "1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.lock", "out"]
+    with _folders.writing(out, "run", force=True) as w:
+        (w.path / "a.txt").write_text("3")
+    assert (out / "a.txt").read_text() == "3"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.lock", "out"]
+    with pytest.raises(_folders.FolderError, match="holds a penndyn run"):
+        with _folders.writing(out, "model", force=True):
+            pytest.fail("another kind entered")
+
+    job = tmp_path / "job"
+    with pytest.raises(KeyboardInterrupt):
+        with _folders.writing(job, "model", resumable=True) as w:
+            assert w.path == job and not w.resumed  # new: written in place
+            w.path.mkdir()
+            _folders.write_manifest(w.path, "model", status="running")
+            (w.path / "checkpoint").write_text("half")
+            raise KeyboardInterrupt
+    assert (job / "checkpoint").read_text() == "half"  # kept for resume
+    with _folders.writing(job, "model", resumable=True, resume=True) as w:
+        assert w.path == job and w.resumed
+        (w.path / "checkpoint").unlink()
+        (w.path / "weights").write_text("done")
+    with pytest.raises(KeyboardInterrupt):  # a forced replacement, stopped
+        with _folders.writing(job, "model", resumable=True, force=True) as w:
+            assert w.replaces
+            (w.path / "weights").write_text("new, half")
+            raise KeyboardInterrupt
+    assert (job / "weights").read_text() == "done"
+    with _folders.writing(job, "model", resumable=True, resume=True) as w:
+        assert w.replaces and w.resumed and (w.path / "weights").read_text() == "new, half"
+        (w.path / "weights").write_text("new")
+    assert (job / "weights").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".job.lock", ".out.lock", "job",
+                                                          "out"]
+
+
+def test_recover_finishes_or_drops_what_a_kill_left_of_a_swap(tmp_path):
+    dest = tmp_path / "best"
+    staged = _folders.staging_path(dest)
+    staged.mkdir()
+    _folders.write_manifest(staged, "model")
+    _folders.recover(dest, "model", whole=True)  # cut between the renames: finished
+    assert dest.is_dir() and not staged.exists()
+    staged.mkdir()
+    (staged / "half").write_text("x")
+    old = tmp_path / ".best.old-abc"
+    old.mkdir()
+    mine = tmp_path / ".best.old-mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("not penndyn's")
+    _folders.recover(dest, "model", whole=False)  # a copy cut short: dropped
+    assert not staged.exists() and not old.exists() and dest.is_dir()
+    assert (mine / "notes.txt").read_text() == "not penndyn's"

@@ -15,7 +15,7 @@ import torch
 from penndyn import robots, sim, train
 from penndyn.errors import DataError, PenndynError
 from penndyn.models import ModelConfig, ModelConfigError, predict
-from penndyn.train import _train as train_impl
+from penndyn.train import _loop, _split, _state
 
 SMALL = dict(hidden=(16, 16))
 FAST = train.TrainConfig(epochs=6, static_epochs=4, refine_epochs=0, batch_size=256,
@@ -123,17 +123,17 @@ def test_seeded_training_repeats(small_data):
 def test_resume_after_a_kill_gives_the_same_model(small_data, tmp_path, monkeypatch):
     cfg = ModelConfig("tspenn", 3, **SMALL)
     whole = train.train(small_data, cfg, FAST, out=tmp_path / "whole")
-    real_append = train_impl._append_log
+    real_append = _state.append_log
 
     def killed(out_dir, record):
         real_append(out_dir, record)
         if record["phase"] == "dynamics" and record["epoch"] == 2:
             raise KeyboardInterrupt  # after the checkpoint at epoch 2, mid-phase
 
-    monkeypatch.setattr(train_impl, "_append_log", killed)
+    monkeypatch.setattr(_state, "append_log", killed)
     with pytest.raises(KeyboardInterrupt):
         train.train(small_data, cfg, FAST, out=tmp_path / "cut")
-    monkeypatch.setattr(train_impl, "_append_log", real_append)
+    monkeypatch.setattr(_state, "append_log", real_append)
     with pytest.raises(PenndynError, match="unfinished run"):
         train.train(small_data, cfg, FAST, out=tmp_path / "cut")
     resumed = train.train(small_data, cfg, FAST, out=tmp_path / "cut", resume=True)
@@ -145,7 +145,7 @@ def test_resume_after_a_kill_gives_the_same_model(small_data, tmp_path, monkeypa
 
 
 def test_divergence_stops_with_a_clear_message(small_data, tmp_path, monkeypatch):
-    real = train_impl._loss_fn
+    real = _loop.loss_fn
     calls = {"n": 0}
 
     def poisoned(model, target, compiled):
@@ -157,7 +157,7 @@ def test_divergence_stops_with_a_clear_message(small_data, tmp_path, monkeypatch
             return value * float("nan") if calls["n"] > 12 else value
         return loss
 
-    monkeypatch.setattr(train_impl, "_loss_fn", poisoned)
+    monkeypatch.setattr(_loop, "loss_fn", poisoned)
     with pytest.raises(train.TrainingDiverged, match="diverged.*kept the last good weights"):
         train.train(small_data, ModelConfig("penn", 3, **SMALL), FAST, out=tmp_path / "d")
     kept = train.load_model(tmp_path / "d")
@@ -303,12 +303,12 @@ def test_too_little_or_degenerate_data_is_warned_of_before_training(small_data, 
     q = small_data.q.copy()
     q[:, 1] = 0.3
     still = dataclasses.replace(small_data, q=q)
-    lines = train_impl.data_warnings(still, 100)
+    lines = _split.data_warnings(still, 100)
     assert lines == ["joint(s) 2 do not move in the training split (range < 0.001 rad): "
                      "their inertia and friction are not learnt"]
     pose = dataclasses.replace(small_data, q=np.tile(small_data.q[:1], (len(small_data), 1)))
-    assert "at one pose" in train_impl.data_warnings(pose, 100)[0]
-    assert train_impl.data_warnings(small_data, 100) == []
+    assert "at one pose" in _split.data_warnings(pose, 100)[0]
+    assert _split.data_warnings(small_data, 100) == []
 
 
 def test_library_seeding_leaves_the_callers_generator_alone(small_data):
@@ -333,3 +333,24 @@ def test_library_seeding_leaves_the_callers_generator_alone(small_data):
         torch.manual_seed(999)
         call()
         assert torch.equal(torch.rand(3), want), call
+
+
+def test_the_model_configuration_a_caller_gets_is_the_clis():
+    """``train.model_config_for`` owns the ``--mass-model auto`` rule and
+    ``train.alpha_option`` the alpha rule, for Python callers and the CLI alike."""
+    assert train.model_config_for("penn", 3).mass_model == "network"
+    chain = train.model_config_for("tspenn", 3, robot="robot-friction")
+    assert chain.mass_model == "chain" and chain.kinematics is not None
+    assert train.model_config_for("penn", 3, hidden=(8,)).hidden == (8,)
+    for kwargs, match in (({"robot": "robot-friction", "mass_model": "network"}, "does not use"),
+                          ({"mass_model": "chain"}, "needs the arm"),
+                          ({"chain": "a:b"}, "give it with --robot"),
+                          ({"mass_model": "bogus"}, "mass_model takes")):
+        with pytest.raises(PenndynError, match=match):
+            train.model_config_for("penn", 3, **kwargs)
+    assert [train.alpha_option(v) for v in ("auto", "scalar", "per-joint", None, "2.5", 3)] \
+        == ["auto", "scalar", "per-joint", None, 2.5, 3.0]
+    for bad, match in (("big", "alpha takes"), ("nan", "finite and > 0"), (0, "> 0"),
+                       (True, "> 0"), ("-1", "> 0")):
+        with pytest.raises(PenndynError, match=match):
+            train.alpha_option(bad)

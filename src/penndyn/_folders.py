@@ -13,6 +13,10 @@ settings, the SHA-256 of each file). The rules, shared by the CLI and the Python
 * any other folder (no manifest, another kind, or files the manifest does not list) is
   refused with its name and never changed;
 * one writer at a time: ``lock`` holds an ``fcntl`` lock beside the folder for the run.
+
+``writing`` is the one sequence every writer of an output folder goes through (lock,
+ownership, where to write, manifest, swap); ``recover`` finishes or drops what a kill
+left of a swap. Callers never name the hidden siblings these use.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -206,3 +211,118 @@ def lock(folder: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)
+
+
+def _finished(folder: Path) -> bool:
+    """``folder`` (penndyn's) holds finished work: its manifest says complete, or it is a
+    legacy folder written before manifests."""
+    manifest = read_manifest(folder)
+    return manifest is None or manifest.get("status") != "running"
+
+
+def _fsync_tree(folder: Path) -> None:
+    for path in sorted(folder.rglob("*")):
+        if path.is_file():
+            with open(path, "rb") as fh:
+                os.fsync(fh.fileno())
+
+
+@dataclass
+class Writing:
+    """An output folder being written by ``writing``: the work goes into ``path`` (the
+    folder itself, or its hidden sibling when it replaces finished work, swapped in at
+    the end); ``settings`` go into the manifest when the work succeeded; ``resumed``
+    says that ``path`` holds stopped work of penndyn's to continue."""
+
+    folder: Path
+    path: Path
+    kind: str
+    settings: dict[str, Any] = field(default_factory=dict)
+    resumed: bool = False
+    manifest: bool = True  # False: the caller writes the final manifest itself
+
+    @property
+    def replaces(self) -> bool:
+        return self.path != _absolute(self.folder) and self.path != Path(self.folder)
+
+
+@contextlib.contextmanager
+def writing(folder: Path, kind: str, *, force: bool = False, resumable: bool = False,
+            resume: bool = False, exists: str | Exception | None = None
+            ) -> Iterator[Writing]:
+    """Write the output folder ``folder`` of ``kind`` under penndyn's rules (see the
+    module docstring): one writer at a time, a folder penndyn did not write refused
+    (``FolderError``), finished work replaced only with ``force`` (else ``exists`` is
+    raised: a message for a ``FolderError``, or an exception), and only after the block
+    succeeded.
+
+    Not ``resumable`` (a job that starts over): the work is built beside ``folder`` and,
+    when the block succeeds, its manifest written (every file synced first) and it is
+    renamed in (an empty folder is filled instead, so it stays the user's); a failure
+    removes it and leaves ``folder`` as it was.
+
+    ``resumable`` (a job that checkpoints): a new folder, or penndyn's stopped work in it,
+    is written in place and kept on failure, for a later ``resume``; finished work that
+    ``force`` replaces is built beside and kept there on failure too. ``resume``: continue
+    what is there, in place or in that stopped replacement, finished or not (the caller
+    checks that there is something to continue). The block writes the manifests itself (set
+    ``Writing.manifest`` False) or leaves the final one to this."""
+    folder = Path(folder)
+    with lock(folder):
+        owner = ownership(folder, kind, compare=not resume)
+        staging = staging_path(folder)
+        path, resumed = folder, False
+        if resume and resumable:
+            if staging.is_dir() and not _finished(staging):
+                ownership(staging, kind)  # a stopped replacement: continued where it is
+                path = staging
+            resumed = owner == "ours" or path == staging
+        elif owner == "ours" and _finished(folder):
+            if not force:
+                raise exists if isinstance(exists, Exception) else FolderError(
+                    exists or f"{folder} already holds a penndyn {kind}; use --force to "
+                    "replace it (after the new one is done) or another --out")
+            path = staging
+        elif (owner == "ours" and force) or not resumable:
+            path = staging  # penndyn's stopped work replaced, or a job that starts over
+        if path == staging and not resumed:
+            if staging.exists():  # a replacement that was stopped: penndyn's, started over
+                ownership(staging, kind)
+                shutil.rmtree(staging)
+            staging.mkdir(parents=True)
+            write_manifest(staging, kind, status="running")
+        session = Writing(folder, path, kind, resumed=resumed)
+        try:
+            yield session
+        except BaseException:
+            if path == staging and not resumable:  # nothing half-written is left
+                shutil.rmtree(staging, ignore_errors=True)
+            raise
+        if session.manifest:
+            _fsync_tree(path)
+            write_manifest(path, kind, session.settings)
+        if path == staging:
+            if folder.is_dir() and not any(folder.iterdir()):  # the user's empty folder
+                for item in staging.iterdir():
+                    os.replace(item, folder / item.name)
+                staging.rmdir()
+            else:
+                swap_in(staging, folder)
+
+
+def recover(folder: Path, kind: str, whole: bool) -> None:
+    """After a kill, what ``writing`` or ``swap_in`` left of a replacement of ``folder``:
+    a staged copy that ``whole`` says is complete is renamed in where the cut came
+    between the renames (``folder`` gone), else dropped; an old folder left by a swap
+    (empty, or penndyn's of ``kind``) is removed. Anything else is left alone."""
+    folder = _absolute(folder)
+    staging = staging_path(folder)
+    if staging.exists():
+        if not folder.exists() and whole:
+            os.replace(staging, folder)
+        elif (read_manifest(staging) or {}).get("kind") in (kind, None):
+            shutil.rmtree(staging)
+    for old in folder.parent.glob(f".{folder.name}.old-*"):  # swap_in's names
+        manifest = read_manifest(old) if old.is_dir() else None
+        if old.is_dir() and (not any(old.iterdir()) or (manifest or {}).get("kind") == kind):
+            shutil.rmtree(old)

@@ -10,7 +10,6 @@ unseen motion, close the control loop with it, and write a report folder.
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,7 +21,6 @@ from penndyn._io import atomic_write_text
 from penndyn.control import compare_tracking
 from penndyn.data import Dataset, plot_dataset
 from penndyn.embedded import controller_dynamics
-from penndyn.errors import PenndynError
 from penndyn.eval import evaluate, plot_latents
 from penndyn.models import ModelConfig
 
@@ -60,24 +58,11 @@ def run(out: str | Path, settings: RunSettings = RunSettings(), force: bool = Fa
     summary.json). The work is built beside ``out`` and swapped in when it succeeded; an
     earlier run there is replaced only with ``force``; a folder penndyn did not write is
     refused. ``say`` gets one line per stage."""
-    out = Path(out)
-    with _folders.lock(out):
-        if _folders.ownership(out, "run") == "ours" and not force:
-            raise PenndynError(f"{out} holds an earlier penndyn run; use --force to replace "
-                               "it (after the new one is done) or another --out")
-        work = _folders.staging_path(out)
-        if work.exists():  # a run that was stopped: penndyn's own, started over
-            _folders.ownership(work, "run")
-            shutil.rmtree(work)
-        work.mkdir(parents=True)
-        _folders.write_manifest(work, "run", status="running")
-        try:
-            report = _run_into(settings, work, say, progress)
-        except BaseException:  # nothing half-written is left; out was never touched
-            shutil.rmtree(work, ignore_errors=True)
-            raise
-        _folders.write_manifest(work, "run", asdict(settings))
-        _folders.swap_in(work, out)
+    with _folders.writing(Path(out), "run", force=force, exists=(
+            f"{out} holds an earlier penndyn run; use --force to replace it (after the new "
+            "one is done) or another --out")) as written:
+        report = _run_into(settings, written.path, say, progress)
+        written.settings = asdict(settings)
     return report
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.metrics import nmse_per_joint
 from penndyn.models import FRICTION_HEADS, MASS_MODELS
+from penndyn.reproduce import REPRODUCTIONS
 
 DEFAULT_HIDDEN = {"lnn": "64,64,64,64", "penn": "64,64,64,64", "tspenn": "64,64,64,64"}
 
@@ -154,8 +154,7 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_control)
 
     p = sub.add_parser("reproduce", help="reproduce a figure or table of the paper")
-    p.add_argument("what", choices=["table1", "fig1-pil", "fig5", "fig6", "fig8", "fig9",
-                                    "arms", "noise", "real"])
+    p.add_argument("what", choices=list(REPRODUCTIONS))
     p.add_argument("--quick", action="store_true", help="tiny budget, for tests")
     p.add_argument("--robots", help="table1: comma-separated subset of robot-a..robot-g; "
                    "arms: a subset of robot-light, robot-coulomb, robot-7dof, panda, ur5")
@@ -301,39 +300,17 @@ def cmd_baseline(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from penndyn.models import ModelConfig  # noqa: PLC0415
-
     if args.steps is not None and args.epochs is not None:
         raise PenndynError("give the budget as --steps or as --epochs, not both")
     data = Dataset.load(args.data)
-    alpha: float | str = args.alpha
-    if alpha not in ("auto", "scalar", "per-joint"):
-        try:
-            alpha = float(alpha)
-        except ValueError:
-            raise PenndynError("--alpha takes auto, scalar, per-joint or a number, got "
-                               f"{args.alpha!r}") from None
-        if not (math.isfinite(alpha) and alpha > 0):
-            raise PenndynError(f"--alpha must be finite and > 0, got {args.alpha!r}")
-    config = ModelConfig(
-        args.model, data.dof, _widths(args.hidden or DEFAULT_HIDDEN[args.model]),
+    alpha = train.alpha_option(args.alpha)
+    config = train.model_config_for(
+        args.model, data.dof, robot=args.robot, chain=args.chain, mass_model=args.mass_model,
+        hidden=_widths(args.hidden or DEFAULT_HIDDEN[args.model]),
         gravity_hidden=_widths(args.gravity_hidden),
         friction_hidden=_widths(args.friction_hidden), activation=args.activation,
-        friction_head=args.friction_head,
-    )
-    mass_model = args.mass_model
-    if args.chain and not args.robot:
-        raise PenndynError("--chain takes the arm out of a URDF: give it with --robot URDF")
-    if mass_model == "auto":
-        mass_model = "chain" if args.robot else "network"
-    if mass_model == "chain":
-        if not args.robot:
-            raise PenndynError("the chain mass model needs the arm's kinematics: "
-                               "--robot NAME|URDF")
-        config = train.chain_config(config, robots.load(args.robot, chain=args.chain))
-    elif args.robot:
-        raise PenndynError("--robot gives the chain mass model its kinematics; the network "
-                           "mass model does not use it (drop --robot or --mass-model network)")
+        friction_head=args.friction_head)
+    mass_model = config.mass_model
     steps = (train.DEFAULT_STEPS if args.epochs is None and args.steps is None
              else args.steps)
     speed_tol, accel_tol = args.speed_tol, args.accel_tol
@@ -511,75 +488,29 @@ def _print_tracking(result: dict[str, Any]) -> None:
               f"{backends.get(name, '')}".rstrip())
 
 
-#: The options of ``reproduce`` that only some of its figures take.
-REPRODUCE_OPTIONS = {"--robots": ("table1", "arms"), "--methods": ("arms",),
-                     "--splits": ("arms", "real"), "--data": ("real",),
-                     "--friction-head": ("arms",),
-                     "--mass-model": ("arms",),
-                     "--report-only": ("arms", "noise")}
+#: The options of ``reproduce`` that take comma-separated lists ('none': an empty one).
+LIST_OPTIONS = ("robots", "methods", "splits")
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from penndyn.reproduce import (  # noqa: PLC0415
-        reproduce_arms,
-        reproduce_fig1_pil,
-        reproduce_fig5,
-        reproduce_fig6,
-        reproduce_fig8,
-        reproduce_noise,
-        reproduce_real,
-        reproduce_table1,
-    )
-
-    for flag, whats in REPRODUCE_OPTIONS.items():
-        value = getattr(args, flag.lstrip("-").replace("-", "_"))
-        if value not in (None, False) and args.what not in whats:
-            raise PenndynError(f"{flag} applies to reproduce {' and '.join(whats)}, not "
-                               f"{args.what}")
-    stem = "fig8" if args.what == "fig9" else args.what  # figs. 8 and 9 share their runs
-    out = args.out or Path("reproductions") / (stem + ("-quick" if args.quick else ""))
+    what = REPRODUCTIONS[args.what]
+    options = {}
+    for name in ("robots", "methods", "splits", "data", "friction_head", "mass_model",
+                 "report_only", "threads", "workers"):
+        value = getattr(args, name)
+        if name in what.options:
+            if value not in (None, False):
+                options[name] = (() if value == "none" else tuple(value.split(","))
+                                 ) if name in LIST_OPTIONS else value
+        elif value not in (None, False) and name not in ("threads", "workers"):
+            takes = [k for k, r in REPRODUCTIONS.items() if name in r.options]
+            raise PenndynError(f"--{name.replace('_', '-')} applies to reproduce "
+                               f"{' and '.join(takes)}, not {args.what}")
+    out = args.out or Path("reproductions") / (what.stem + ("-quick" if args.quick else ""))
     if out.exists() and not out.is_dir():
         raise PenndynError(f"--out {out} exists and is not a folder")
-    if args.what == "table1":
-        names = args.robots.split(",") if args.robots else None
-        for name in names or []:
-            if name not in robots.TABLE1_MAGNITUDES:
-                raise PenndynError(f"--robots: {name!r} is not one of robot-a..robot-g")
-        payload = reproduce_table1(out, args.quick, names, seed=args.seed, progress=progress(),
-                                   threads=args.threads)
-    elif stem == "fig8":
-        payload = reproduce_fig8(out, args.quick, seed=args.seed, workers=args.workers,
-                                 progress=True)
-    elif args.what == "arms":
-        from penndyn.reproduce.arms import ARMS, METHODS, SPLITS  # noqa: PLC0415
-
-        splits = (() if args.splits == "none" else
-                  tuple(args.splits.split(",")) if args.splits else SPLITS)
-        payload = reproduce_arms(
-            out, args.quick, tuple(args.robots.split(",")) if args.robots else ARMS,
-            tuple(args.methods.split(",")) if args.methods else METHODS, splits,
-            seed=args.seed, threads=args.threads, friction_head=args.friction_head,
-            mass_model=args.mass_model or "chain", progress=progress(),
-            report_only=args.report_only)
-    elif args.what == "real":
-        from penndyn.reproduce.real import SPLITS as REAL_SPLITS  # noqa: PLC0415
-
-        splits = tuple(args.splits.split(",")) if args.splits else REAL_SPLITS
-        payload = reproduce_real(out, args.quick, args.data, splits, seed=args.seed,
-                                 threads=args.threads, progress=progress())
-    elif args.what == "fig1-pil":
-        payload = reproduce_fig1_pil(out, args.quick, seed=args.seed, progress=progress(),
-                                     threads=args.threads)
-    elif args.what == "noise":
-        payload = reproduce_noise(out, args.quick, seed=args.seed, progress=progress(),
-                                  threads=args.threads, report_only=args.report_only)
-    elif args.what == "fig6":
-        payload = reproduce_fig6(out, args.quick, seed=args.seed, progress=True,
-                                 threads=args.threads)
-    else:
-        payload = reproduce_fig5(out, args.quick, seed=args.seed, progress=progress(),
-                                 threads=args.threads)
-    print((out / f"{stem}.md").read_text())
+    payload = what(out, args.quick, seed=args.seed, progress=progress(), **options)
+    print((out / f"{what.stem}.md").read_text())
     print(f"written to {out}")
     write_json(args.json, payload)
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 from pathlib import Path
 
@@ -10,6 +11,16 @@ from penndyn._io import read_json
 from penndyn.cli._args import count, output_file, positive, real
 from penndyn.cli._learn import write_json
 from penndyn.errors import PenndynError
+from penndyn.nas import METHODS, ChildBudget, Constraint, Reward, SearchSpace, compare_methods
+
+_SPACE, _BUDGET = SearchSpace(), ChildBudget()
+_DEADLINE_MS = 1e3 * Constraint.__dataclass_fields__["deadline_s"].default
+_COMPARE = {k: v.default for k, v in inspect.signature(compare_methods).parameters.items()}
+
+
+def _listed(values) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
 
 #: What --resume reads from search.json.
 SEARCH_SETTINGS = {"space": dict, "budget": dict, "reward": dict, "data": str, "target": str,
@@ -21,17 +32,19 @@ def add_parsers(sub) -> None:
     p.add_argument("data", type=Path, nargs="?", help="data set (.npz) the children train on "
                    "(not needed with --resume DIR)")
     p.add_argument("--target", default="stm32f4")
-    p.add_argument("--deadline-ms", type=positive(1e6), default=5.0)
+    p.add_argument("--deadline-ms", type=positive(1e6), default=_DEADLINE_MS)
     p.add_argument("--int8", action="store_true", help="latency of the int8 build")
     p.add_argument("--trials", type=count(1), help="trials in all (default 50; on --resume, the "
                    "saved number)")
-    p.add_argument("--method", default="rl", choices=["rl", "rl-no-latency", "random", "tpe"])
+    p.add_argument("--method", default="rl", choices=list(METHODS))
     p.add_argument("--workers", type=count(1, 1024), default=1, help="parallel child trainings")
-    p.add_argument("--widths", default="0,8,16,32,64,128", help="neurons per layer (0 ends)")
-    p.add_argument("--max-layers", type=count(1, 64), default=4)
-    p.add_argument("--alphas", default="0.1,1,10,100,400,1000,10000")
-    p.add_argument("--epochs", type=count(1), default=40, help="child training epochs")
-    p.add_argument("--lam", type=real(0), default=10.0, help="reward: 100 - lam * error")
+    p.add_argument("--widths", default=_listed(_SPACE.widths), help="neurons per layer (0 ends)")
+    p.add_argument("--max-layers", type=count(1, 64), default=_SPACE.max_layers)
+    p.add_argument("--alphas", default=_listed(_SPACE.alphas))
+    p.add_argument("--epochs", type=count(1), default=_BUDGET.epochs,
+                   help="child training epochs")
+    p.add_argument("--lam", type=real(0), default=Reward().lam,
+                   help="reward: 100 - lam * error")
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--ray", metavar="ADDRESS", help="run trials on a Ray cluster")
     p.add_argument("--resume", nargs="?", const=True, default=False, metavar="DIR",
@@ -53,9 +66,9 @@ def add_parsers(sub) -> None:
     p.add_argument("--repeats", type=count(1), default=1, help="trainings per architecture "
                    "(child seeds); the table keeps their mean error")
     p.add_argument("--seed", type=count(0), default=0)
-    p.add_argument("--widths", default="0,8,16,32,64,128", help="layer widths of the "
+    p.add_argument("--widths", default=_listed(_SPACE.widths), help="layer widths of the "
                    "table's space (0 ends the network; the reduced tables': 0,8,32,128)")
-    p.add_argument("--max-layers", type=count(1, 64), default=4)
+    p.add_argument("--max-layers", type=count(1, 64), default=_SPACE.max_layers)
     p.add_argument("--reuse", type=Path, metavar="TABLE", help="take the runs of this table "
                    "(same robot, seed, repeats and child budget; a smaller space) instead "
                    "of training them again")
@@ -64,9 +77,10 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
     p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
-    p.add_argument("--seeds", type=count(1), default=30)
-    p.add_argument("--tolerance", type=real(0), default=0.05, help="relative, to the best error")
-    p.add_argument("--methods", default="rl,random,tpe")
+    p.add_argument("--seeds", type=count(1), default=_COMPARE["seeds"])
+    p.add_argument("--tolerance", type=real(0), default=_COMPARE["tolerance"],
+                   help="relative, to the best error")
+    p.add_argument("--methods", default=",".join(_COMPARE["methods"]))
     p.add_argument("--max-trials", type=count(1), help="a run not at the goal after this many "
                    "trials counts as unsolved (default: 3 x the table's architectures)")
     p.add_argument("--json", type=output_file, metavar="FILE")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -122,28 +121,13 @@ def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
         except ToolchainError as exc:
             info["measured_note"] = str(exc).split(";")[0]
     files = project_files(fmt, sources, target, info)
-    with _folders.lock(out):
-        _folders.ownership(out, "export")  # again, now that no one else writes it
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-        try:
-            for name, data in files.items():
-                (tmp / name).parent.mkdir(parents=True, exist_ok=True)
-                (tmp / name).write_bytes(data)
-            (tmp / "export.json").write_text(json.dumps(info, indent=2) + "\n")
-            for path in tmp.rglob("*"):
-                if path.is_file():
-                    with open(path, "rb") as fh:
-                        os.fsync(fh.fileno())
-            for path in tmp.rglob("*"):
-                if path.is_dir():
-                    os.chmod(path, 0o755)
-            _folders.write_manifest(tmp, "export", {"target": target, "int8": int8,
-                                                    "format": fmt})
-            os.chmod(tmp, 0o755)
-            _folders.swap_in(tmp, out)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)  # the folder made above, penndyn's own
-            raise
+    with _folders.writing(out, "export", force=force,
+                          exists=f"{out} exists; use --force to replace it") as written:
+        for name, data in files.items():
+            (written.path / name).parent.mkdir(parents=True, exist_ok=True)
+            (written.path / name).write_bytes(data)
+        (written.path / "export.json").write_text(json.dumps(info, indent=2) + "\n")
+        written.settings = {"target": target, "int8": int8, "format": fmt}
     return info
 
 

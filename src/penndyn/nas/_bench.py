@@ -27,6 +27,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from penndyn import _folders, robots, sim
 from penndyn._checks import output_file
@@ -232,13 +233,26 @@ def random_search_median(architectures: int, at_goal: int) -> int:
 def compare_methods(table: dict, methods=("rl", "random", "tpe"), seeds: int = 30,
                     tolerance: float = 0.05, max_trials: int | None = None,
                     lam: float = 10.0, seed_offset: int = 0,
-                    progress: bool | Progress = False) -> dict:
+                    progress: bool | Progress = False, threads: int = 1) -> dict:
     """Trials each method needs to reach the table's best feasible error (within
     ``tolerance``, relative) over ``seeds`` runs (seeds ``seed_offset`` onwards): median
     and interquartile range. ``random_exact_median`` is random search's median without
     sampling noise (:func:`random_search_median`). ``progress`` (see
     ``penndyn.progress``): one task per method, ``compare METHOD``, in runs (seeds);
-    ``info`` has the run's ``trials``."""
+    ``info`` has the run's ``trials``. The controllers' tensors are tiny: they run on
+    ``threads`` torch threads (more oversubscribe a busy machine), the caller's count
+    restored after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _compare_methods(table, methods, seeds, tolerance, max_trials, lam,
+                                seed_offset, progress)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _compare_methods(table, methods, seeds, tolerance, max_trials, lam, seed_offset,
+                     progress) -> dict:
     if seeds < 1:
         raise SearchError(f"seeds must be >= 1, got {seeds}")
     if not tolerance >= 0:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import functools
 import json
 import math
 import os
@@ -40,7 +41,6 @@ class ChildBudget:
     patience: int = 15
 
 
-_DATA_CACHE: dict[str, Any] = {}
 
 
 #: prctl(2) option: the signal a process gets when its parent dies (Linux).
@@ -60,16 +60,23 @@ def _worker_init(parent: int | None = None) -> None:
             os._exit(1)
 
 
+@functools.lru_cache(maxsize=2)
+def _load_data(path: str, mtime_ns: int, size: int):
+    """The data set at ``path`` as it is now (the key holds its time and size, so a file
+    written anew is read anew)."""
+    from penndyn.data import Dataset  # noqa: PLC0415
+
+    return Dataset.load(path)
+
+
 def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int],
                 budget: dict, seed: int, folder: str) -> dict:
     """Train one child (in a worker); returns its validation error (%). ``seed`` draws
     the initial weights, and the data split too unless ``budget`` has a ``split_seed``."""
-    from penndyn.data import Dataset  # noqa: PLC0415
     from penndyn.train import TrainConfig, train  # noqa: PLC0415
 
-    if data_path not in _DATA_CACHE:
-        _DATA_CACHE[data_path] = Dataset.load(data_path)
-    data = _DATA_CACHE[data_path]
+    stat = os.stat(data_path)  # a worker trains many children on one file: read it once
+    data = _load_data(data_path, stat.st_mtime_ns, stat.st_size)
     a = Architecture.from_dict(arch)
     tc = TrainConfig(epochs=budget["epochs"], batch_size=budget["batch_size"],
                      learning_rate=budget["learning_rate"], patience=budget["patience"],
@@ -219,17 +226,17 @@ def _run_local(workers, run: _SearchRun, child_fn, child_args, children) -> None
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-BEST, BEST_STAGING = "best", ".best.tmp"
+BEST = "best"
 
 
 def _install_best(out: Path, children: Path, trial_id: int) -> bool:
-    """Copy child ``trial_id`` into ``out/best``: built in .best.tmp, its manifest (which
+    """Copy child ``trial_id`` into ``out/best``: built beside it, its manifest (which
     names the trial) written last as the mark that the copy is whole, then swapped in by
     rename. False when the child folder is gone."""
     src = children / f"{trial_id:05d}"
     if not src.is_dir():
         return False
-    tmp = out / BEST_STAGING
+    tmp = _folders.staging_path(out / BEST)
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
     _folders.write_manifest(tmp, "model", {"search_trial": trial_id})  # replaces the child's
@@ -247,17 +254,8 @@ def _best_trial(folder: Path) -> int | None:
 def _restore_best(out: Path, children: Path, best: dict | None) -> None:
     """After a kill: finish a swap of best/ that was cut between its renames, drop a
     copy that was cut short, and copy the journal's best child in if best/ lags it."""
-    tmp = out / BEST_STAGING
-    if tmp.exists():
-        if not (out / BEST).exists() and _best_trial(tmp) is not None:
-            os.replace(tmp, out / BEST)  # the copy was whole: the cut came between renames
-        else:
-            shutil.rmtree(tmp)
-    for old in out.glob(f".{BEST}.old-*"):  # swap_in's names: the empty folder it made
-        # or the best/ it replaced (a model of penndyn's); anything else is left alone
-        manifest = _folders.read_manifest(old) if old.is_dir() else None
-        if old.is_dir() and (not any(old.iterdir()) or (manifest or {}).get("kind") == "model"):
-            shutil.rmtree(old)
+    staged = _folders.staging_path(out / BEST)
+    _folders.recover(out / BEST, "model", whole=_best_trial(staged) is not None)
     if best is not None and best.get("status") == "ok" \
             and _best_trial(out / BEST) != best["trial"]:
         _install_best(out, children, best["trial"])
@@ -281,22 +279,21 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     ``progress`` (see ``penndyn.progress``): task ``search``, in trials; ``info`` has the
     trial's journal ``record``, the ``result`` so far and ``best_error_percent``."""
     out = Path(out)
-    with _folders.lock(out):
-        work = out
-        if force and not resume and (out / SETTINGS).exists():
-            _folders.ownership(out, "search")  # refuses a folder with anything else in it
-            work = _folders.staging_path(out)
-            if work.exists():  # a replacement that was stopped: penndyn's own
-                _folders.ownership(work, "search")
-                shutil.rmtree(work)
-        result = _search(data_path, work, constraint=constraint, space=space, method=method,
-                         trials=trials, workers=workers, seed=seed, budget=budget,
-                         reward=reward, resume=resume, progress=progress, child_fn=child_fn,
-                         ray_address=ray_address)
-        if work != out:
-            _folders.swap_in(work, out)
+    if force and not resume and (out / SETTINGS).exists():  # replaced, after it ended
+        written = _folders.writing(out, "search", force=True, resumable=True)
+    else:  # new, or continued in place (_open_folder checks the settings)
+        written = _folders.writing(out, "search", resumable=True, resume=resume, exists=(
+            SearchError(f"{out} holds a search; use --resume to continue it, --force to "
+                        "replace it, or another --out")))
+    with written as w:
+        w.manifest = False  # _search writes the search folder's manifests
+        result = _search(data_path, w.path, constraint=constraint, space=space,
+                         method=method, trials=trials, workers=workers, seed=seed,
+                         budget=budget, reward=reward, resume=resume, progress=progress,
+                         child_fn=child_fn, ray_address=ray_address)
+        if w.replaces:
             result.folder = out
-        return result
+    return result
 
 
 def _search(data_path, out: Path, *, constraint, space, method, trials, workers, seed,

@@ -16,6 +16,7 @@ import numpy as np
 
 from penndyn import robots
 from penndyn._plotting import pyplot, save_png
+from penndyn.errors import PenndynError
 from penndyn.eval import predictions
 from penndyn.models import ModelConfig
 from penndyn.progress import Progress, Task
@@ -41,7 +42,10 @@ def reproduce_table1(
 ) -> dict[str, Any]:
     """Run the Table I reproduction, write table1.{md,csv,json} and fig3.png to ``out``."""
     budget = Budget.quick() if quick else Budget.full()
-    names = robot_names or list(robots.TABLE1_MAGNITUDES)
+    names = list(robot_names or robots.TABLE1_MAGNITUDES)
+    for name in names:
+        if name not in robots.TABLE1_MAGNITUDES:
+            raise PenndynError(f"robot {name!r} is not one of Table I's robot-a..robot-g")
     config = TrainConfig(epochs=budget.epochs, seed=seed, threads=threads)
     rows, fig3_models, started = [], {}, time.perf_counter()
     jobs = len(names) * (2 + len(alphas))

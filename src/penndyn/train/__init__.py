@@ -18,6 +18,13 @@ from penndyn.train._baselines import (
     parameter_names,
     train_mlp,
 )
+from penndyn.train._config import (
+    DEFAULT_STEPS,
+    VALIDATION_SPLITS,
+    TrainConfig,
+    TrainingDiverged,
+    TrainResult,
+)
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._nonparametric import (
     KNN_KS,
@@ -31,30 +38,31 @@ from penndyn.train._nonparametric import (
     fit_residual,
     fit_sparse_gp,
 )
-from penndyn.train._train import (
+from penndyn.train._phases import budget_epochs
+from penndyn.train._scaling import (
+    ALPHA_RULES,
     ALPHA_TARGET_RMS,
     AUTO_JOINT_SCALE_EXPONENT,
     AUTO_SPREAD,
     AUTO_SPREAD_TSPENN,
-    DEFAULT_STEPS,
     JOINT_SCALE_EXPONENT,
-    VALIDATION_SPLITS,
     JointScaling,
-    TrainConfig,
-    TrainingDiverged,
-    TrainResult,
+    alpha_option,
     auto_spread,
-    budget_epochs,
     chain_config,
     choose_alpha,
     choose_chain_scale,
     choose_joint_scaling,
-    split_for_training,
+    model_config_for,
     torque_spread,
-    train,
 )
+from penndyn.train._split import split_for_training
+from penndyn.train._train import train
 
 __all__ = [
+    "ALPHA_RULES",
+    "alpha_option",
+    "model_config_for",
     "ALPHA_TARGET_RMS",
     "AUTO_JOINT_SCALE_EXPONENT",
     "AUTO_SPREAD",

@@ -75,28 +75,15 @@ def save_baseline(model: Any, folder: str | os.PathLike[str], robot: str | None 
     out = Path(folder)
     meta, tensors = _pack(model, None if robot is None else str(robot))
     urdf = robot is not None and str(robot).lower().endswith(".urdf")
-    with _folders.lock(out):
-        owner = _folders.ownership(out, KIND)
-        if owner == "ours" and not force:
-            raise PenndynError(f"{out} already holds a baseline; use --force or another --save")
-        staging = _folders.staging_path(out)
-        if staging.exists():
-            _folders.ownership(staging, KIND)
-            shutil.rmtree(staging)
-        staging.mkdir(parents=True)
+    with _folders.writing(out, KIND, force=force, exists=(
+            f"{out} already holds a baseline; use --force or another --save")) as written:
         if urdf:
-            shutil.copyfile(robot, staging / "robot.urdf")
+            shutil.copyfile(robot, written.path / "robot.urdf")
             meta["robot"] = "robot.urdf"
-        atomic_write_bytes(staging / ARRAYS, tensors_to_bytes(
+        atomic_write_bytes(written.path / ARRAYS, tensors_to_bytes(
             {k: torch.as_tensor(v) for k, v in tensors.items()}))
-        write_json(staging / BASELINE, {**meta, **(extra or {})})
-        _folders.write_manifest(staging, KIND, {"method": meta["method"]})
-        if owner == "new" and out.is_dir():  # an empty folder: filled, not replaced
-            for item in staging.iterdir():
-                os.replace(item, out / item.name)
-            staging.rmdir()
-        else:
-            _folders.swap_in(staging, out)
+        write_json(written.path / BASELINE, {**meta, **(extra or {})})
+        written.settings = {"method": meta["method"]}
     return out
 
 
