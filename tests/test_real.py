@@ -208,6 +208,39 @@ def test_sparse_gp_fits_a_smooth_function():
         train.fit_sparse_gp(tr, val, inducing=0)
 
 
+def test_gp_blend_takes_the_physics_detail_the_gp_smooths_away():
+    """The GP conditioned on the measured torque again is the GP; with a model that
+    knows a fast term the GP smooths, the blend takes it (b near 1, far better than the
+    GP); with a model of noise, b near 0 and the blend is the GP."""
+    fast = _table(900, 2, noise=0.01, fn=lambda q: np.sin(q) + 0.3 * np.sin(9 * q))
+    tr, val, test = train.split_for_training(fast, train.TrainConfig(validation="rows"))
+    gp = train.fit_sparse_gp(tr, val, inducing=16, iterations=40, threads=1)
+    np.testing.assert_allclose(gp.with_targets(tr.tau_m).predict(test.q, test.qd, test.qdd),
+                               gp.predict(test.q, test.qd, test.qdd), rtol=1e-9, atol=1e-9)
+
+    class Truth:
+        def latents(self, q, qd, qdd):
+            total = (np.sin(q) + 0.3 * np.sin(9 * q)) * np.arange(1, 3)
+            return {"total": total, "gravity": total, "friction": 0 * total}
+
+    class Noise:
+        def latents(self, q, qd, qdd):
+            total = np.random.default_rng(len(q)).normal(size=q.shape) * 5
+            return {"total": total, "gravity": total, "friction": 0 * total}
+
+    alone = nmse_per_joint(gp.predict(test.q, test.qd, test.qdd), test.tau_m)
+    good = train.fit_gp_blend(Truth(), tr, val, gp)
+    assert min(good.blend) > 0.9
+    blended = nmse_per_joint(good.latents(test.q, test.qd, test.qdd)["total"], test.tau_m)
+    assert np.all(blended < 0.2 * alone)
+    bad = train.fit_gp_blend(Noise(), tr, val, gp)
+    assert max(bad.blend) < 0.1
+    noisy = nmse_per_joint(bad.latents(test.q, test.qd, test.qdd)["total"], test.tau_m)
+    assert np.all(noisy < 1.5 * alone + 1e-3)
+    with pytest.raises(DataError, match="not fitted on these"):
+        train.fit_gp_blend(Truth(), val, tr, gp)
+
+
 def test_gzip_csv_reads_like_the_csv(tmp_path):
     data = _table(50, 2)
     plain = write_csv(data, tmp_path / "log.csv")
@@ -265,8 +298,9 @@ def test_reproduce_real_quick(capsys, real_root):
     assert [r["split"] for r in payload["results"]] == ["given", "segments"]
     given = payload["results"][0]
     methods = [row["method"] for row in given["rows"]]
-    for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn-chain", "penn-chain+knn",
-              "penn-chain+mlp", "penn-chain+gp", "mlp", "least-squares", "knn", "gp"):
+    for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn+gp-blend", "penn-chain",
+              "penn-chain+knn", "penn-chain+mlp", "penn-chain+gp", "penn-chain+gp-blend",
+              "mlp", "least-squares", "knn", "gp"):
         assert m in methods
     for row in given["rows"]:
         if row["method"].endswith(("+mlp", "+gp")):
@@ -274,15 +308,21 @@ def test_reproduce_real_quick(capsys, real_root):
             assert all(0 <= w <= 1 for w in row["residual_weights"])
     tspenn = next(row for row in given["rows"] if row["method"] == "tspenn")
     assert "skipped" in tspenn or "test" in tspenn
-    # the network PENN and the MLP: each width tried, the one of lowest validation kept
-    for name, key in (("penn", "hidden"), ("mlp", "as_large_as_penn_of")):
-        row = next(r for r in given["rows"] if r["method"] == name)
-        tried = row["width_validation_nmse"]
-        assert set(tried) == {"8", "16"}
-        assert row[key] == [int(min(tried, key=tried.get))] * 4
+    # the MLP: each width tried, the one of lowest validation kept; the network PENN:
+    # each width and friction model
+    mlp = next(r for r in given["rows"] if r["method"] == "mlp")
+    tried = mlp["width_validation_nmse"]
+    assert set(tried) == {"8", "16"}
+    assert mlp["as_large_as_penn_of"] == [int(min(tried, key=tried.get))] * 4
     penn = next(r for r in given["rows"] if r["method"] == "penn")
-    assert penn["validation"]["nmse"] == pytest.approx(min(penn["width_validation_nmse"]
-                                                           .values()))
+    tried = penn["candidate_validation_nmse"]
+    assert set(tried) == {"8 structured", "8 network", "16 structured", "16 network"}
+    width, head = min(tried, key=tried.get).split()
+    assert penn["hidden"] == [int(width)] * 4 and penn["friction_head"] == head
+    assert penn["validation"]["nmse"] == pytest.approx(min(tried.values()))
+    # the GP row and the GP blends share one GP: the blend's b = 0 would be the GP itself
+    blend = next(r for r in given["rows"] if r["method"] == "penn+gp-blend")
+    assert len(blend["gp_blend"]) == 2 and all(0 <= b <= 1 for b in blend["gp_blend"])
     assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:

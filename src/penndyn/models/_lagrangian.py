@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from penndyn.models._chain import RigidBodyChain, chain_length_scale
 from penndyn.models._config import ModelConfig, ModelConfigError
 from penndyn.models._friction import FrictionHead
+from penndyn.models._mass import ChainMass, MassModel, NetworkMass
 from penndyn.models._mlp import MLP
 
 LATENT_NAMES = ("inertia", "coriolis", "gravity", "friction", "total")
@@ -88,21 +88,14 @@ class LagrangianModel(nn.Module):
         scatter[torch.arange(self.n_entries), flat] = 1.0
         self.register_buffer("_scatter", scatter, persistent=False)
         self.register_buffer("_alpha", torch.tensor(float(config.alpha)), persistent=False)
+        #: what models H and g (``models._mass``): asked, never branched on
+        self.mass: MassModel = (ChainMass(self) if config.mass_model == "chain"
+                                else NetworkMass(self))
 
     # -- pieces ----------------------------------------------------------------------------
     def _cholesky(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """L (B, n, n) from raw entries, and d diag/d raw (B, n)."""
-        n, c = self.config.dof, self.config
-        shifted = raw[:, :n] + c.diagonal_shift
-        entries = torch.cat([F.softplus(shifted) + c.diagonal_epsilon, raw[:, n:]], dim=1)
-        return (entries @ self._scatter).view(-1, n, n), torch.sigmoid(shifted)
-
-    def _virtual_gravity(self, q: torch.Tensor, mass_out: torch.Tensor | None) -> torch.Tensor:
-        if self.gravity_net is not None:
-            return self.gravity_net(q)
-        if mass_out is None:
-            mass_out = self.mass_net(q)
-        return mass_out[:, self.n_entries:]
+        """L (B, n, n) from raw entries of the mass network, and d diag/d raw (B, n)."""
+        return NetworkMass(self).cholesky(raw)
 
     def _virtual_friction(self, qd: torch.Tensor) -> torch.Tensor:
         f = None if self.friction_net is None else self.friction_net(qd)
@@ -113,19 +106,17 @@ class LagrangianModel(nn.Module):
 
     def mass_parameters(self) -> list[nn.Parameter]:
         """The parameters of H (and of g where one model gives both)."""
-        return list((self.mass_net if self.chain is None else self.chain).parameters())
+        return self.mass.mass_parameters()
 
     def gravity_parameters(self) -> list[nn.Parameter]:
         """The parameters of TS-PENN's separate g model (empty for lnn and penn)."""
-        separate = self.gravity_net if self.gravity_chain is None else self.gravity_chain
-        return [] if separate is None else list(separate.parameters())
+        return self.mass.gravity_parameters()
 
     def physical_parameters(self) -> list[nn.Parameter]:
         """The parameters with physical meaning (the friction head's coefficients, the
         chains' link inertias), which training moves at their own learning rate."""
         return [*(self.friction_head.parameters() if self.friction_head is not None else ()),
-                *(p for c in (self.chain, self.gravity_chain) if c is not None
-                  for p in c.parameters())]
+                *self.mass.physical_parameters()]
 
     def friction_parameters(self) -> list[nn.Parameter]:
         """The parameters of f: the friction network's and the structured head's."""
@@ -151,44 +142,12 @@ class LagrangianModel(nn.Module):
 
     def _virtual_terms(self, q, qd, qdd):
         """(H qdd, c, g, f) of the virtual robot, each (B, n), from real q, qd, qdd."""
-        if self.chain is not None:
-            return self._chain_terms(q, qd, qdd)
-        n = self.config.dof
-        q, qd, qdd = self.to_virtual(q, qd, qdd)
-        out, out_dot, slopes = self.mass_net.forward_tangent(q, qd)
-        m = self.n_entries
-        L, ddiag = self._cholesky(out[:, :m])
-        # dL/dt along qd: the diagonal goes through the softplus.
-        dentries = torch.cat([ddiag * out_dot[:, :n], out_dot[:, n:m]], dim=1)
-        L_dot = (dentries @ self._scatter).view(-1, n, n)
-        v = (L * qd.unsqueeze(2)).sum(1)  # L^T qd
-        w = (L * qdd.unsqueeze(2)).sum(1)  # L^T qdd
-        inertia = (L * w.unsqueeze(1)).sum(2)  # L L^T qdd
-        u = (L_dot * qd.unsqueeze(2)).sum(1)  # L_dot^T qd
-        h_dot_qd = (L_dot * v.unsqueeze(1)).sum(2) + (L * u.unsqueeze(1)).sum(2)
-        # Reverse pass: dT/dL = qd v^T on the lower triangle; diag through the softplus.
-        outer = (qd.unsqueeze(2) * v.unsqueeze(1)).reshape(-1, n * n)
-        entries_bar = outer @ self._scatter.T
-        raw_bar = torch.cat([entries_bar[:, :n] * ddiag, entries_bar[:, n:]], dim=1)
-        d_kinetic_dq = self.mass_net.input_gradient(slopes, raw_bar, rows=m)
-        coriolis = h_dot_qd - d_kinetic_dq
-        gravity = self._virtual_gravity(q, out)
-        friction = self._virtual_friction(qd)
-        return inertia, coriolis, gravity, friction
+        (qd_virtual,) = self.to_virtual(qd)
+        return (*self.mass.virtual_terms(q, qd, qdd), self._virtual_friction(qd_virtual))
 
-    def _to_virtual_torque(self, real: torch.Tensor) -> torch.Tensor:
+    def to_virtual_torque(self, real: torch.Tensor) -> torch.Tensor:
         """alpha k tau of a torque tau (B, n) in N m."""
         return real * self._alpha * (self._k if self.scaled else 1.0)
-
-    def _chain_terms(self, q, qd, qdd):
-        """The chain's (H qdd, c, g, f) in virtual units: the Newton-Euler terms of the
-        real robot, scaled to the virtual one."""
-        inertia, coriolis, gravity = self.chain.terms(q, qd, qdd)
-        if self.gravity_chain is not None:
-            gravity = self.gravity_chain.gravity(q)
-        (qd_virtual,) = self.to_virtual(qd)
-        return (*(self._to_virtual_torque(t) for t in (inertia, coriolis, gravity)),
-                self._virtual_friction(qd_virtual))
 
     # -- public API ------------------------------------------------------------------------
     def torque(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
@@ -197,32 +156,27 @@ class LagrangianModel(nn.Module):
 
     def virtual_torque(self, q, qd, qdd) -> torch.Tensor:
         """alpha k tau_m, what the networks are trained on (q, qd, qdd real)."""
-        if self.chain is not None:  # one recursion (and g's own for tspenn)
-            (qd_virtual,) = self.to_virtual(qd)
-            if self.gravity_chain is None:
-                tau = self.chain.torque(q, qd, qdd)
-            else:
-                tau = self.chain.torque(q, qd, qdd, gravity=False) + \
-                    self.gravity_chain.gravity(q)
-            return self._to_virtual_torque(tau) - self._virtual_friction(qd_virtual)
-        inertia, coriolis, gravity, friction = self._virtual_terms(q, qd, qdd)
-        return inertia + coriolis + gravity - friction
+        (qd_virtual,) = self.to_virtual(qd)
+        return self.mass.virtual_rigid_torque(q, qd, qdd) - self._virtual_friction(qd_virtual)
 
     def regressed_virtual_torque(self, qd, qdd, dynamics_regressor, gravity_regressor
                                  ) -> torch.Tensor:
         """``virtual_torque`` of a chain model from regressors precomputed at the states
         (``robots.torque_regressor`` without gravity, ``robots.gravity_regressor``): the
         same torque, matrix products instead of the Newton-Euler recursion."""
-        gravity_chain = self.chain if self.gravity_chain is None else self.gravity_chain
-        tau = self.chain.regressed_torque(dynamics_regressor, qdd) + \
-            gravity_chain.regressed_gravity(gravity_regressor)
         (qd_virtual,) = self.to_virtual(qd)
-        return self._to_virtual_torque(tau) - self._virtual_friction(qd_virtual)
+        return self._chain_mass().regressed_rigid_torque(
+            qdd, dynamics_regressor, gravity_regressor) - self._virtual_friction(qd_virtual)
 
     def regressed_virtual_gravity(self, gravity_regressor) -> torch.Tensor:
         """``virtual_gravity`` of a chain model from ``robots.gravity_regressor``."""
-        gravity_chain = self.chain if self.gravity_chain is None else self.gravity_chain
-        return self._to_virtual_torque(gravity_chain.regressed_gravity(gravity_regressor))
+        return self._chain_mass().regressed_gravity(gravity_regressor)
+
+    def _chain_mass(self) -> ChainMass:
+        if not isinstance(self.mass, ChainMass):
+            raise ModelConfigError("regressors are the chain mass model's; this model's "
+                                   "mass model is the network")
+        return self.mass
 
     def latents(self, q, qd, qdd) -> dict[str, torch.Tensor]:
         """inertia (H qdd), coriolis (c), gravity (g), friction (estimate of tau_f) and
@@ -233,14 +187,7 @@ class LagrangianModel(nn.Module):
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """H(q) (kg m^2), (B, n, n), symmetric positive definite."""
-        if self.chain is not None:
-            return self.chain.mass_matrix(q)
-        (q,) = self.to_virtual(q)
-        L, _ = self._cholesky(self.mass_net(q)[:, : self.n_entries])
-        h = L @ L.transpose(1, 2)
-        if self.scaled:  # H = H' / (alpha k_i k_j)
-            return h / self._alpha / (self._k.unsqueeze(1) * self._k.unsqueeze(0))
-        return h / self._alpha
+        return self.mass.mass_matrix(q)
 
     def gravity(self, q: torch.Tensor) -> torch.Tensor:
         """g(q) (N m)."""
@@ -249,12 +196,7 @@ class LagrangianModel(nn.Module):
 
     def virtual_gravity(self, q_virtual: torch.Tensor) -> torch.Tensor:
         """g' = alpha k g at virtual positions q' = q / k, what TS-PENN's step 1 fits."""
-        if self.chain is not None:
-            q = q_virtual * self._k if self.scaled else q_virtual
-            chain = self.chain if self.gravity_chain is None else self.gravity_chain
-            return self._to_virtual_torque(chain.gravity(q))
-        out = None if self.gravity_net is not None else self.mass_net(q_virtual)
-        return self._virtual_gravity(q_virtual, out)
+        return self.mass.virtual_gravity(q_virtual)
 
     def friction(self, qd: torch.Tensor) -> torch.Tensor:
         """The friction estimate f(qd) of tau_f (N m); zero for LNN."""

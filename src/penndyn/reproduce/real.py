@@ -35,6 +35,7 @@ journaled (``real.jsonl``): a killed run resumes with the fits it finished.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -66,10 +67,19 @@ PHYSICS = ("penn", "tspenn", "penn-chain", "tspenn-chain")
 #: fitted its training rows to nMSE 0.039 (4 x 64: 0.117) and its test rows to 0.067
 #: (0.132): the default underfits a log of 10,000 rows.
 WIDTHS = (64, 128)
+#: The friction models the network PENN and TS-PENN are tried with, at every width: the
+#: structured head (penndyn train's default) and the paper's network f(qd). On SARCOS's
+#: segments split (4 x 128) the network took the PENN's test nMSE from 0.091 to 0.060
+#: and its own training rows' from 0.031 to 0.011: a real arm's friction is not the
+#: head's viscous-Coulomb-Stribeck law (docs/models.md).
+FRICTION_HEADS_TRIED = ("structured", "network")
 ALTERNATIVES = ("mlp", "least-squares", "knn", "gp")
 RESIDUAL = "+knn"
 #: The learned residuals each physics model is also tried with (``fit_learned_residual``).
 LEARNED_RESIDUALS = ("+mlp", "+gp")
+#: The sparse GP of the torque corrected by the physics model (``fit_gp_blend``): the GP
+#: of the alternatives (fitted once per data set and split, shared with the ``gp`` row).
+GP_BLEND = "+gp-blend"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
 FIT_SPLIT = (0.8, 0.15, 0.05)
@@ -92,6 +102,7 @@ class RealBudget:
     gp_iterations: int = 100
     max_rows: int | None = None  # every k-th row kept so that at most this many remain
     widths: tuple[int, ...] = WIDTHS  # hidden-layer widths tried (network PENN and MLP)
+    friction_heads: tuple[str, ...] = FRICTION_HEADS_TRIED  # tried by the network PENN
 
     @staticmethod
     def quick() -> RealBudget:
@@ -223,9 +234,10 @@ def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
 
 
 def _physics(method: str, real: RealData, fit_data: Dataset, config: train.TrainConfig,
-             budget: RealBudget, parts, test: Dataset) -> list[dict[str, Any]]:
-    """The PENN fit of ``method`` and the same plus k-NN on its residual; or one row
-    saying why it does not apply."""
+             budget: RealBudget, parts, test: Dataset, shared_gp) -> list[dict[str, Any]]:
+    """The PENN fit of ``method`` and the same plus k-NN, an MLP, a sparse GP on its
+    residual and the GP blend; or one row saying why it does not apply. ``shared_gp()``:
+    the alternatives' GP of this data set and split and its fit seconds."""
     kind = method.split("-")[0]
     if kind == "tspenn":  # the static thresholds penndyn train chooses: from the noise
         chosen = data_mod.static_tolerances(fit_data)
@@ -237,29 +249,33 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
                      f"chosen from the log's noise) in the training part, TS-PENN needs "
                      f"{config.min_static}"}]
     chain = method.endswith("-chain")
-    widths = budget.widths if not chain else (None,)
+    # the chain has no mass network to widen; its friction is penndyn train's default
+    candidates = ([(None, None)] if chain else
+                  [(w, h) for w in budget.widths for h in budget.friction_heads])
     started = time.perf_counter()
     fits = {}
-    for width in widths:  # the chain has no mass network to widen
+    for width, head in candidates:
         mc = ModelConfig(kind, fit_data.dof)
         if chain:
             mc = train.chain_config(mc, real.robot)
         else:
             mc = ModelConfig(kind, fit_data.dof, hidden=(width,) * 4,
-                             gravity_hidden=(width,) * 4 if kind == "tspenn" else None)
+                             gravity_hidden=(width,) * 4 if kind == "tspenn" else None,
+                             friction_head=head)
         result = train.train(fit_data, mc, config)
         pred = train.base_latents(result.model, parts[1].q, parts[1].qd, parts[1].qdd)["total"]
-        fits[width] = (joint_scores(pred, parts[1].tau_m)["nmse"], result)
-    width = min(fits, key=lambda w: fits[w][0])
-    result = fits[width][1]
-    seconds = time.perf_counter() - started  # every width tried: the cost of the choice
+        fits[(width, head)] = (joint_scores(pred, parts[1].tau_m)["nmse"], result)
+    width, head = min(fits, key=lambda c: fits[c][0])
+    result = fits[(width, head)][1]
+    seconds = time.perf_counter() - started  # every candidate tried: the cost of the choice
     m = result.metrics
     info = {"converged": m.get("converged"), "optimizer_steps": m.get("optimizer_steps"),
             "last_tenth_train_loss_gain": m.get("last_tenth_train_loss_gain"),
             "alpha": m.get("alpha")}
     if not chain:
-        info.update(hidden=[width] * 4,
-                    width_validation_nmse={str(w): fits[w][0] for w in fits})
+        info.update(hidden=[width] * 4, friction_head=head,
+                    candidate_validation_nmse={f"{w} {h}": fits[(w, h)][0]
+                                               for w, h in fits})
     base = _row(method, result.model, seconds, parts, test, info)
     started = time.perf_counter()
     hybrid = train.fit_residual(result.model, *parts)
@@ -274,6 +290,10 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
                                              _learner(suffix[1:], fit_data.dof, config, budget))
         rows.append(_row(method + suffix, learned, seconds + time.perf_counter() - started,
                          parts, test, {**info, "residual_weights": learned.weights}))
+    gp, gp_seconds = shared_gp()
+    blended = train.fit_gp_blend(result.model, *parts, gp)
+    rows.append(_row(method + GP_BLEND, blended, seconds + gp_seconds + blended.fit_seconds,
+                     parts, test, {**info, "gp_blend": blended.blend}))
     return rows
 
 
@@ -293,7 +313,7 @@ def _learner(kind: str, dof: int, config: train.TrainConfig, budget: RealBudget,
 
 
 def _alternative(method: str, real: RealData, config: train.TrainConfig, budget: RealBudget,
-                 parts, test: Dataset) -> list[dict[str, Any]]:
+                 parts, test: Dataset, shared_gp) -> list[dict[str, Any]]:
     fit_rows, val = parts
     started = time.perf_counter()
     extra: dict[str, Any] = {}
@@ -312,9 +332,10 @@ def _alternative(method: str, real: RealData, config: train.TrainConfig, budget:
         model = fits[width][1]
         extra = {"as_large_as_penn_of": [width] * 4,
                  "width_validation_nmse": {str(w): fits[w][0] for w in fits}}
-    else:  # gp: the same learner the physics models' residuals get
-        model = _learner(method, fit_rows.dof, config, budget)(fit_rows, val)
+    else:  # gp: the same learner the physics models' residuals get, fitted once
+        model, seconds = shared_gp()
         extra = {"inducing": model.inducing, "iterations_kept": model.iterations}
+        return [_row(method, model, seconds, parts, test, extra)]
     return [_row(method, model, time.perf_counter() - started, parts, test, extra)]
 
 
@@ -378,9 +399,11 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "real.jsonl"
     done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    inputs = {s.name: _inputs_digest(s) for s in sets}  # a changed file is a new data set
     for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
         if isinstance(record, dict) and isinstance(record.get("rows"), list) and \
-                record.get("settings") == _job_settings(settings, record.get("job")):
+                record.get("settings") == _job_settings(settings, record.get("job")) and \
+                record.get("inputs") == inputs.get(record.get("data")):
             done[(record["data"], record["split"], record["job"])] = record["rows"]
     jobs = [(s, split, m) for s in sets for split in splits for m in _jobs(s)]
     started = time.perf_counter()
@@ -395,15 +418,19 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                     fit_data, test = segments_split(real.train, seed)
                     cfg = _replace(config, validation="segments")
                 parts = train.split_for_training(fit_data, cfg)[:2]
+                shared_gp = _once(lambda parts=parts, cfg=cfg, dof=real.train.dof: _timed(
+                    _learner("gp", dof, cfg, budget), *parts))
                 rows: list[dict[str, Any]] = []
                 for method in _jobs(real):
                     key = (real.name, split, method)
                     if key not in done:
-                        fitted = (_physics(method, real, fit_data, cfg, budget, parts, test)
-                                  if method in PHYSICS else
-                                  _alternative(method, real, cfg, budget, parts, test))
+                        fitted = (_physics(method, real, fit_data, cfg, budget, parts, test,
+                                           shared_gp) if method in PHYSICS else
+                                  _alternative(method, real, cfg, budget, parts, test,
+                                               shared_gp))
                         append_json_line(journal, {"settings": _job_settings(settings, method),
                                                    "data": real.name,
+                                                   "inputs": inputs[real.name],
                                                    "split": split, "job": method,
                                                    "rows": fitted})
                         done[key] = fitted
@@ -438,16 +465,49 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     return payload
 
 
+def _inputs_digest(real: RealData) -> str:
+    """SHA-256 over the data set folder's files that its fits read."""
+    digest = hashlib.sha256()
+    for path in sorted(real.folder.iterdir()):
+        if path.is_file() and (path.name.startswith(("train.", "test.", "dataset.json"))
+                               or path.suffix == ".urdf"):
+            digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
+def _once(fn):
+    """``fn()``'s value, computed at the first call only."""
+    done: list = []
+
+    def value():
+        if not done:
+            done.append(fn())
+        return done[0]
+    return value
+
+
+def _timed(fn, *args):
+    """(fn(*args), its wall seconds)."""
+    started = time.perf_counter()
+    return fn(*args), time.perf_counter() - started
+
+
 def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise;
     the widths tried: of the network PENN, TS-PENN and the MLP only)."""
     widths = settings["budget"].get("widths")
     settings = {k: v for k, v in settings.items() if k != "budget"} | {
         "budget": {k: v for k, v in settings["budget"].items() if k != "widths"}}
+    heads = settings["budget"].get("friction_heads")
+    settings = {**settings, "budget": {k: v for k, v in settings["budget"].items()
+                                       if k != "friction_heads"}}
     if method in ("penn", "tspenn", "mlp"):
         settings = {**settings, "widths": list(widths)}
+    if method in ("penn", "tspenn"):
+        settings = {**settings, "friction_heads": list(heads)}
     if method in PHYSICS:
         settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS),
+                    "gp_blend": True,
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
@@ -488,7 +548,12 @@ def _markdown(payload: dict[str, Any]) -> str:
              "their neighbours from the training and validation rows once chosen, and are "
              "ranked by their validation nMSE before that. `+mlp`, `+gp`: plus an MLP or a "
              "sparse GP (the alternatives' sizes and budget) fitted to the model's residual, "
-             "weighted per joint by w_j in [0, 1] chosen on validation. "
+             "weighted per joint by w_j in [0, 1] chosen on validation. `+gp-blend`: the "
+             "GP of the torque corrected by the model, tau_j = gp(tau)_j + b_j (model_j - "
+             "gp(model)_j), gp(model) the same GP given the model's torque at the training "
+             "states, b_j in [0, 1] chosen on validation (b = 0: the GP alone). The network "
+             "PENN is fitted at each width and friction model (structured head, network "
+             "f(qd)) and the one of lowest validation nMSE kept. "
              f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
              f"{payload['budget']['gp_inducing']} inducing points.", ""]
     for name, info in payload["data"].items():
@@ -518,6 +583,12 @@ def _markdown(payload: dict[str, Any]) -> str:
                 if row["method"].endswith(LEARNED_RESIDUALS):
                     notes.append("residual weights " + " ".join(
                         f"{b:.2f}" for b in row["residual_weights"]))
+                if "gp_blend" in row:
+                    notes.append("physics blend " + " ".join(
+                        f"{b:.2f}" for b in row["gp_blend"]))
+                if "friction_head" in row and not row["method"].endswith(
+                        (RESIDUAL, *LEARNED_RESIDUALS, GP_BLEND)):
+                    notes.append(f"{row['hidden'][0]} wide, friction {row['friction_head']}")
                 star = "**" if row["method"] == v.get("best") else ""
                 lines.append(
                     f"| {star}{row['method']}{star} | {_g(row['test']['nmse'])} | "

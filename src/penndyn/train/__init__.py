@@ -28,11 +28,13 @@ from penndyn.train._config import (
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._nonparametric import (
     KNN_KS,
+    GPBlendModel,
     KNNModel,
     LearnedResidualModel,
     ResidualModel,
     SparseGPModel,
     base_latents,
+    fit_gp_blend,
     fit_knn,
     fit_learned_residual,
     fit_residual,
@@ -60,6 +62,8 @@ from penndyn.train._split import split_for_training
 from penndyn.train._train import train
 
 __all__ = [
+    "GPBlendModel",
+    "fit_gp_blend",
     "ALPHA_RULES",
     "alpha_option",
     "model_config_for",

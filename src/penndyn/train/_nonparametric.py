@@ -14,6 +14,11 @@ with a non-parametric residual.
   dense. k is chosen on the validation part, and "no residual" is one of the choices,
   so that the residual is used only where it helps there. The physics model's latent
   terms (g, f) are kept as they are; the residual is reported beside them.
+* ``fit_gp_blend``: a sparse GP of the torque corrected by a trained model, per joint
+  tau_j = gp(tau)_j + b_j (model_j - gp(model)_j), gp(model) the same GP (the torque's
+  hyper-parameters and inducing points) given the model's torque at the training
+  states: the model's detail beyond what the GP smooths, b_j in [0, 1] chosen on the
+  validation part (0: the GP alone; 1: model plus the GP of its residual).
 * ``fit_learned_residual``: the same model plus a learned model (an MLP, a sparse GP)
   of its residual, weighted per joint by b_j in [0, 1] chosen on the validation part
   (b = 0: the physics alone on that joint): a smooth correction for test states away
@@ -24,11 +29,12 @@ Every model has ``latents(q, qd, qdd)`` (numpy in, N m out) like the other basel
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -187,6 +193,18 @@ class SparseGPModel:
     def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
         """total (N m); the other latent terms are NaN (a black box has none)."""
         return _black_box(self.predict(q, qd, qdd))
+
+    def with_targets(self, tau: np.ndarray) -> SparseGPModel:
+        """The same GP (hyper-parameters, inducing points, scaling) conditioned on the
+        torque ``tau`` (N m, one row per training state) instead of the measured one."""
+        y = torch.as_tensor((np.asarray(tau, np.float64) - self.tau_mean) / self.tau_std)
+        joints = []
+        for j, (model, _) in enumerate(self.joints):
+            twin = copy.deepcopy(model)
+            twin.set_train_data(twin.train_inputs, y[:, j].contiguous(), strict=False)
+            twin.eval()
+            joints.append((twin, twin.likelihood))
+        return replace(self, joints=joints)
 
 
 def _sgpr(x: torch.Tensor, y: torch.Tensor, inducing: torch.Tensor):
@@ -397,3 +415,50 @@ def fit_learned_residual(base: Any, train_set: Dataset, val_set: Dataset,
     score = float(np.mean(nmse_per_joint(on_val + w * m, yv)))
     return LearnedResidualModel(base, model, [float(x) for x in w], base_score, score,
                                 time.perf_counter() - started)
+
+
+@dataclass
+class GPBlendModel:
+    """A sparse GP of the torque corrected by ``base``, per joint j:
+    tau_j = gp(tau)_j + blend_j (base_j - gp(base)_j) (N m); ``gp_of_base`` is ``gp``
+    conditioned on the base's torque at the training states (``with_targets``)."""
+
+    base: Any
+    gp: SparseGPModel
+    gp_of_base: SparseGPModel
+    blend: list[float]
+    base_validation_nmse: float
+    validation_nmse: float
+    fit_seconds: float = 0.0
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """The base model's latent terms; ``total`` the blend, ``residual`` its change
+        from the base (N m)."""
+        out = dict(base_latents(self.base, q, qd, qdd))
+        total = out["total"]
+        new = self.gp.predict(q, qd, qdd) + np.asarray(self.blend) * (
+            total - self.gp_of_base.predict(q, qd, qdd))
+        out["residual"] = new - total
+        out["total"] = new
+        return out
+
+
+def fit_gp_blend(base: Any, train_set: Dataset, val_set: Dataset, gp: SparseGPModel
+                 ) -> GPBlendModel:
+    """``gp`` (``fit_sparse_gp`` on ``train_set``'s torque) corrected by ``base`` (see
+    ``GPBlendModel``), the blend per joint the least-squares one in [0, 1] on
+    ``val_set``."""
+    _check_parts(train_set, val_set)
+    if len(gp.joints) != train_set.dof or \
+            gp.joints[0][0].train_inputs[0].shape[0] != len(train_set):
+        raise DataError("the GP was not fitted on these training rows")
+    started = time.perf_counter()
+    own, on_val, base_score = _base_on_parts(base, train_set, val_set)
+    of_base = gp.with_targets(own)
+    smooth, smooth_base = (g.predict(val_set.q, val_set.qd, val_set.qdd)
+                           for g in (gp, of_base))
+    blend = _blend(val_set.tau_m, smooth, on_val, smooth_base)
+    score = float(np.mean(nmse_per_joint(smooth + blend * (on_val - smooth_base),
+                                         val_set.tau_m)))
+    return GPBlendModel(base, gp, of_base, [float(b) for b in blend], base_score, score,
+                        time.perf_counter() - started)
