@@ -302,3 +302,18 @@ def test_recover_finishes_or_drops_what_a_kill_left_of_a_swap(tmp_path):
     _folders.recover(dest, "model", whole=False)  # a copy cut short: dropped
     assert not staged.exists() and not old.exists() and dest.is_dir()
     assert (mine / "notes.txt").read_text() == "not penndyn's"
+
+
+def test_no_writer_names_the_hidden_siblings_of_a_folder():
+    """The lock, staging and old-folder names are ``_folders``'s alone (a writer that
+    named them would break when they change)."""
+    from pathlib import Path
+
+    import penndyn
+
+    package = Path(penndyn.__file__).parent
+    offenders = [f"{path.relative_to(package)}: {name}"
+                 for path in sorted(package.rglob("*.py")) if path.name != "_folders.py"
+                 for name in ('.lock"', ".partial", ".old-", 'lock").unlink')
+                 if name in path.read_text(encoding="utf-8")]
+    assert offenders == []

@@ -190,6 +190,17 @@ def swap_in(staging: Path, folder: Path) -> None:
     shutil.rmtree(old)
 
 
+def _lock_path(folder: Path) -> Path:
+    folder = _absolute(folder)
+    return folder.parent / f".{folder.name}.lock"
+
+
+def drop_lock(folder: Path) -> None:
+    """Remove the lock file beside ``folder`` (no one may hold it): for a folder written
+    inside another output folder, whose own lock covers it."""
+    _lock_path(folder).unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def lock(folder: Path) -> Iterator[None]:
     """Hold the lock of ``folder`` (a file beside it) for the block; a second writer gets
@@ -197,7 +208,7 @@ def lock(folder: Path) -> Iterator[None]:
     of ``--out .`` lies beside the current folder, never in it."""
     folder = _absolute(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    path = folder.parent / f".{folder.name}.lock"
+    path = _lock_path(folder)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:

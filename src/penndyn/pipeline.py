@@ -87,13 +87,13 @@ def _run_into(s: RunSettings, work: Path, say: Callable[[str], None], progress: 
     result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=work / "model",
                          progress=progress)
     # the model's lock file: the run's own lock (beside --out) already covers this folder
-    (work / ".model.lock").unlink(missing_ok=True)
+    _folders.drop_lock(work / "model")
     say(f"alpha {result.metrics['alpha']:g}, test torque error "
         f"{result.metrics['test_error_percent']:.3f} %; training TS-PENN with the chain "
         f"mass model ({robot.name}'s kinematics)")
     chain = train.train(data, train.chain_config(ModelConfig("tspenn", robot.dof), robot),
                         tc, out=work / "chain", progress=progress)
-    (work / ".chain.lock").unlink(missing_ok=True)
+    _folders.drop_lock(work / "chain")
     say(f"chain: test torque error {chain.metrics['test_error_percent']:.3f} %, trained in "
         f"{chain.metrics['train_seconds']:.1f} s; evaluating both on unseen motion")
     seed = s.seed + EVAL_SEED_OFFSET
