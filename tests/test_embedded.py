@@ -683,3 +683,45 @@ def test_control_on_a_board_writes_every_steps_cost(toolchain, tmp_path, capsys,
     assert r["worst_step"]["latency_ms"] == max(steps["latency_ms"])
     assert "missed deadlines: " in capsys.readouterr().out
 
+
+
+@pytest.mark.toolchain
+def test_a_new_board_of_a_known_simulator_is_one_target(toolchain, monkeypatch):
+    """A board given as data only (here the STM32F4 under another name) is measured and
+    runs in the loop like the shipped one: nothing in measure or the PIL branches on
+    the board's name."""
+    from dataclasses import replace
+
+    from penndyn.embedded import FirmwareTorque, _targets
+
+    board = replace(get_target("stm32f4"), name="my-m4")
+    monkeypatch.setitem(_targets.TARGETS, "my-m4", board)
+    model, calib = random_model(SMALL)
+    sources = generate(model, True, calib)
+    ours, shipped = measure(sources, board, reps=2), measure(sources, get_target("stm32f4"),
+                                                             reps=2)
+    assert ours.target == "my-m4" and ours.cycles == shipped.cycles
+    q, qd, qdd = (np.full(3, v, np.float32) for v in (0.1, -0.2, 0.3))
+    with FirmwareTorque(sources, "stm32f4") as firmware:
+        expected = firmware(q, qd, qdd)
+    with FirmwareTorque(sources, "my-m4") as firmware:
+        np.testing.assert_array_equal(firmware(q, qd, qdd), expected)
+        assert len(firmware.instructions) == 1 and firmware.instructions[0] > 0
+
+
+def test_nothing_in_embedded_branches_on_a_board_or_simulator_name():
+    from pathlib import Path
+
+    import penndyn.embedded as embedded
+
+    package = Path(embedded.__file__).parent
+    names = ('"arduino-mega"', '"mkr1000"', '"stm32f4"', '"rpi-zero"', '"simavr"',
+             '"qemu-system"', '"qemu-user"')
+    offenders = []
+    for path in sorted(package.glob("*.py")):
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            code = line.split("#")[0]
+            if any(f"== {n}" in code or f"!= {n}" in code or f"{n}:" in code
+                   for n in names) and path.name not in ("_targets.py", "_simulators.py"):
+                offenders.append(f"{path.name}:{number}: {line.strip()}")
+    assert offenders == []

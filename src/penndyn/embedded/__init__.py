@@ -32,7 +32,7 @@ from penndyn.embedded._latency import (
     fit_latency,
     load_latency_models,
 )
-from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._measure import Measurement, measure, measure_reps
 from penndyn.embedded._onnx import export_onnx
 from penndyn.embedded._pil import PIL_TARGETS, FirmwareTorque, PILResult, pil_control
 from penndyn.embedded._targets import TARGETS, Target, TargetError, get_target
@@ -68,6 +68,7 @@ __all__ = [
     "host_dynamics",
     "load_latency_models",
     "measure",
+    "measure_reps",
     "measure_latency",
     "measure_targets",
     "pil_control",

@@ -21,8 +21,9 @@ from penndyn.embedded._latency import (
     fit_latency,
     load_latency_models,
 )
-from penndyn.embedded._measure import Measurement, measure
+from penndyn.embedded._measure import Measurement, measure, measure_reps
 from penndyn.embedded._projects import check_format, project_files
+from penndyn.embedded._simulators import toolchain
 from penndyn.embedded._targets import TARGETS, TargetError, get_target
 from penndyn.errors import PenndynError
 from penndyn.models import ModelConfig, build
@@ -78,11 +79,13 @@ def check_fits(sources: Sources, target: str) -> None:
             f"the model does not fit the {t.board}: {sources.constant_bytes} bytes of "
             f"constants for {t.flash_bytes} of flash, {sources.buffer_bytes} bytes of buffers "
             f"for {t.sram_bytes} of SRAM; choose smaller layers or --int8")
-    if t.toolchain == "avr" and sources.largest_array_bytes > 32767:
+    tools = toolchain(t)
+    if tools.max_array_bytes is not None and sources.largest_array_bytes > tools.max_array_bytes:
         raise TargetError(
             f"the model does not fit the {t.board}: a weight array of "
-            f"{sources.largest_array_bytes} bytes exceeds avr-gcc's 32 KB object limit; "
-            "choose smaller layers or --int8")
+            f"{sources.largest_array_bytes} bytes exceeds {tools.cc}'s "
+            f"{tools.max_array_bytes // 1024 + 1} KB object limit; choose smaller layers or "
+            "--int8")
 
 
 def export(model, target: str, out: str | os.PathLike[str], int8: bool = False,
@@ -177,8 +180,8 @@ def _fit_point(target: str, int8: bool, dof: int, hidden, friction_hidden) -> di
         check_fits(sources, target)
     except TargetError:
         return None
-    m = measure(sources, get_target(target), reps=2 if target == "arduino-mega" and not int8
-                else 3)
+    t = get_target(target)
+    m = measure(sources, t, reps=measure_reps(t, int8))
     macs, neurons = architecture_cost(config)
     return {"target": target, "int8": int8, "dof": dof, "hidden": list(hidden),
             "macs": macs, "neurons": neurons, "cycles": m.cycles, "latency_ms": m.latency_ms,

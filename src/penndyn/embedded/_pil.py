@@ -2,12 +2,12 @@
 
 At each control period the state (3 n float32: q, qd, qdd) goes to the firmware, which
 computes the feedforward torque with the generated C and sends tau (n float32) back. How,
-per board (``CHANNELS``):
+per board (``Target.pil_channel``):
 
 * stm32f4: USART1 of QEMU's netduinoplus2 (an STM32F405) on a Unix socket. QEMU runs with
   ``-icount shift=ICOUNT_SHIFT``, each instruction 2^shift ns of virtual time, so the
   168 MHz SysTick ticks the firmware sends after tau count instructions
-  (``TICKS_PER_INSTRUCTION``).
+  (``Target.systick_hz``).
 * mkr1000: the UART of QEMU's micro:bit (nRF51, Cortex-M0: the MKR1000's ARMv6-M
   instruction set) on a Unix socket.
 * rpi-zero: fd 0 and fd 1 of the program in qemu-arm (Linux user mode, ARM1176).
@@ -36,55 +36,22 @@ import numpy as np
 
 from penndyn.control import model_dynamics, true_dynamics
 from penndyn.embedded._api import check_fits, generate
-from penndyn.embedded._host import ToolchainError, run_tool
-from penndyn.embedded._measure import (
-    START_HEADERS,
-    _host_tool,
-    _linker_script,
-    _support,
-    compile_model,
-    measure,
-    qemu_plugin,
-)
-from penndyn.embedded._targets import Target, TargetError, get_target
+from penndyn.embedded._host import ToolchainError
+from penndyn.embedded._measure import measure
+from penndyn.embedded._simulators import qemu_plugin, simulator, symbol
+from penndyn.embedded._targets import ICOUNT_SHIFT, TARGETS, TargetError, get_target
 from penndyn.errors import PenndynError
 from penndyn.robots import Robot
 from penndyn.sim import Gains, SampledRun, random_trajectories, simulate_sampled
 
-PIL_TARGETS = ("arduino-mega", "mkr1000", "stm32f4", "rpi-zero")
-ICOUNT_SHIFT = 3
-SYSTICK_HZ = 168e6  # QEMU's netduinoplus2 clocks the SysTick from the 168 MHz SYSCLK
-TICKS_PER_INSTRUCTION = SYSTICK_HZ * 2**ICOUNT_SHIFT * 1e-9
-_FRAMES = "binary little-endian float32 frames (3 n in, n out"
-CHANNELS = {
-    "stm32f4": (f"USART1 of QEMU's netduinoplus2 on a Unix socket, {_FRAMES} and one uint32 "
-                f"of SysTick ticks); qemu -icount shift={ICOUNT_SHIFT}, instructions from the "
-                "ticks"),
-    "mkr1000": (f"the UART of QEMU's micro:bit (nRF51, Cortex-M0) on a Unix socket, {_FRAMES}"
-                "); instructions counted by penndyn's QEMU plugin between two markers"),
-    "rpi-zero": (f"fd 0 / fd 1 of the program in qemu-arm -cpu arm1176, {_FRAMES}); "
-                 "instructions counted by penndyn's QEMU plugin between two markers"),
-    "arduino-mega": ("memory shared with penndyn's simavr runner (state written into the "
-                     "firmware's RAM, tau read back); exact cycles between two marker stores"),
-}
-
-
-def _simavr_pil() -> Path:
-    return _host_tool("simavr_pil.c", "penndyn-simavr-pil", ["-lsimavr", "-lelf"],
-                      "build of the simavr PIL runner (needs libsimavr-dev, libelf-dev)")
-
-
-def _symbol(elf: Path, name: str, tool: str) -> int:
-    for line in run_tool([tool, str(elf)], f"{tool} of the PIL firmware").stdout.splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[2] == name:
-            return int(parts[0], 16)
-    raise ToolchainError(f"the PIL firmware has no {name} symbol")
+#: The boards with a PIL firmware (``Target.pil_firmware``).
+PIL_TARGETS = tuple(name for name, t in TARGETS.items() if t.pil_firmware)
 
 
 def _check_pil_target(target: str) -> None:
-    if target not in PIL_TARGETS:
-        raise TargetError(f"processor-in-the-loop runs on {', '.join(PIL_TARGETS)}; "
+    if target not in TARGETS or not TARGETS[target].pil_firmware:
+        boards = [name for name, t in TARGETS.items() if t.pil_firmware]
+        raise TargetError(f"processor-in-the-loop runs on {', '.join(boards)}; "
                           f"{target!r} is not one of them")
 
 
@@ -101,7 +68,7 @@ class FirmwareTorque:
         self.dof = int(next(line.split()[-1] for line in
                             sources.files["penndyn_model.h"].splitlines()
                             if line.startswith("#define PENNDYN_DOF")))
-        self.channel = CHANNELS[target]
+        self.channel = self.target.pil_channel
         self.instructions: list[float] = []
         self.cycles: list[float] = []
         self._timeout = timeout
@@ -117,46 +84,13 @@ class FirmwareTorque:
     def _start(self, sources, folder: Path) -> None:
         t = self.target
         # bytes after tau in the reply, and how a call's count is read
-        self._tail, self._count = {"stm32f4": (4, self._count_systick),
-                                   "arduino-mega": (8, self._count_cycles)
-                                   }.get(t.name, (0, self._count_plugin))
-        if t.simulator == "simavr":
-            elf = _build_avr(sources, t, folder)
-            mark = _symbol(elf, "pd_pil_mark", "avr-nm") - 0x800000  # AVR data addresses
-            io = _symbol(elf, "pd_pil_io", "avr-nm") - 0x800000
-            self._pipe([str(_simavr_pil()), t.machine, str(int(t.clock_hz)), str(elf),
-                        str(mark), str(io), str(self.dof)])
-            return
-        if t.simulator == "qemu-user":
-            elf = _build_linux_arm(sources, t, folder)
-            self._pipe(["qemu-arm", "-cpu", t.machine, "-plugin", self._plugin(elf, folder),
-                        str(elf)])
-            return
-        main = "pil_cortexm.c" if t.name == "stm32f4" else "pil_nrf51.c"
-        elf = _build_cortexm(sources, t, folder, main)
-        extra = (["-icount", f"shift={ICOUNT_SHIFT}"] if t.name == "stm32f4"
-                 else ["-plugin", self._plugin(elf, folder)])
-        path = str(folder / "uart.sock")
-        server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            server.bind(path)
-            server.listen(1)
-            server.settimeout(self._timeout)
-            self._proc = subprocess.Popen(
-                ["qemu-system-arm", "-M", t.machine, "-nographic", "-monitor", "none", *extra,
-                 "-serial", f"unix:{path}", "-kernel", str(elf)],
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-            try:
-                self._sock, _ = server.accept()
-            except TimeoutError:
-                raise ToolchainError("QEMU did not connect to the UART socket") from None
-        finally:
-            server.close()
-        self._sock.settimeout(self._timeout)
-        if self._receive(1) != b"R":  # the firmware's receiver is on
-            raise ToolchainError("the PIL firmware did not report ready")
+        self._tail, self._count = {"systick": (4, self._count_systick),
+                                   "cycles": (8, self._count_cycles),
+                                   "plugin": (0, self._count_plugin)}[t.pil_counter]
+        simulator(t).start_pil(self, sources, t, folder, self.dof)
 
-    def _pipe(self, cmd: list[str]) -> None:
+    # -- the channel a simulator opens (``embedded._simulators.Channel``) -----------------
+    def open_pipe(self, cmd: list[str]) -> None:
         """Run ``cmd`` with fd 0 and fd 1 on one end of a socket pair (a timeout on reads)."""
         ours, theirs = socket.socketpair()
         try:
@@ -171,9 +105,30 @@ class FirmwareTorque:
         self._sock = ours
         self._sock.settimeout(self._timeout)
 
-    def _plugin(self, elf: Path, folder: Path) -> str:
-        tool = "arm-none-eabi-nm"
-        start, stop = (_symbol(elf, name, tool) & ~1 for name in ("pd_pil_start", "pd_pil_stop"))
+    def open_socket(self, cmd: list[str], path: str) -> None:
+        """Run ``cmd``, which connects to the Unix socket ``path`` (a board's UART), and
+        wait for the firmware's ready byte."""
+        server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            server.bind(path)
+            server.listen(1)
+            server.settimeout(self._timeout)
+            self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.PIPE)
+            try:
+                self._sock, _ = server.accept()
+            except TimeoutError:
+                raise ToolchainError("QEMU did not connect to the UART socket") from None
+        finally:
+            server.close()
+        self._sock.settimeout(self._timeout)
+        if self._receive(1) != b"R":  # the firmware's receiver is on
+            raise ToolchainError("the PIL firmware did not report ready")
+
+    def plugin(self, elf: Path, folder: Path) -> str:
+        """The plugin argument counting each call between the firmware's two markers."""
+        start, stop = (symbol(elf, name, self.target) & ~1
+                       for name in ("pd_pil_start", "pd_pil_stop"))
         steps = folder / "steps.txt"
         steps.touch()
         self._steps = steps.open()
@@ -190,11 +145,12 @@ class FirmwareTorque:
         return tau
 
     def _count_systick(self, tail: bytes) -> None:
-        """stm32f4: the SysTick ticks the firmware sent, under -icount instructions."""
-        self.instructions.append(struct.unpack("<I", tail)[0] / TICKS_PER_INSTRUCTION)
+        """The SysTick ticks the firmware sent (stm32f4); under -icount, instructions."""
+        ticks_per_instruction = self.target.systick_hz * 2**ICOUNT_SHIFT * 1e-9
+        self.instructions.append(struct.unpack("<I", tail)[0] / ticks_per_instruction)
 
     def _count_cycles(self, tail: bytes) -> None:
-        """arduino-mega: the exact cycles the simavr runner sent."""
+        """The exact cycles the simavr runner sent (arduino-mega)."""
         self.cycles.append(float(struct.unpack("<Q", tail)[0]))
 
     def _count_plugin(self, tail: bytes) -> None:
@@ -242,38 +198,6 @@ class FirmwareTorque:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _build_cortexm(sources, target: Target, folder: Path, main: str) -> Path:
-    flags, obj = compile_model(sources, target, folder)
-    for name in (main, "pil_markers.h", "nrf51_uart.h", *START_HEADERS):
-        (folder / name).write_text(_support(name))
-    (folder / "image.ld").write_text(_linker_script(target))
-    elf = folder / "pil.elf"
-    run_tool(["arm-none-eabi-gcc", *flags, "-nostdlib", "-nostartfiles", "-T",
-              str(folder / "image.ld"), "-o", str(elf), str(folder / main), str(obj),
-              "-lgcc"], "link of the PIL firmware", cwd=folder)
-    return elf
-
-
-def _build_linux_arm(sources, target: Target, folder: Path) -> Path:
-    flags, obj = compile_model(sources, target, folder)
-    for name in ("pil_linux_arm.c", "pil_markers.h"):
-        (folder / name).write_text(_support(name))
-    elf = folder / "pil.elf"
-    run_tool(["arm-none-eabi-gcc", *flags, "-nostdlib", "-nostartfiles", "-static", "-o",
-              str(elf), str(folder / "pil_linux_arm.c"), str(obj), "-lgcc"],
-             "link of the PIL program", cwd=folder)
-    return elf
-
-
-def _build_avr(sources, target: Target, folder: Path) -> Path:
-    flags, obj = compile_model(sources, target, folder)
-    (folder / "pil_avr.c").write_text(_support("pil_avr.c"))
-    elf = folder / "pil.elf"
-    run_tool(["avr-gcc", *flags, "-o", str(elf), str(folder / "pil_avr.c"), str(obj)],
-             "link of the PIL firmware", cwd=folder)
-    return elf
 
 
 @dataclass
@@ -335,7 +259,7 @@ def pil_control(model, robot: Robot, target: str = "stm32f4", int8: bool = False
     return PILResult({
         "target": target, "board": t.board, "int8": int8, "rate_hz": rate,
         "period_ms": period_ms, "seconds": seconds, "steps": steps,
-        "channel": CHANNELS[target],
+        "channel": get_target(target).pil_channel,
         "tracking_rms_rad": {k: r.tracking_rms_rad for k, r in runs.items()},
         "tracking_rms_per_joint_rad": {k: r.tracking_rms_per_joint_rad
                                        for k, r in runs.items()},

@@ -17,18 +17,18 @@ from typing import Any
 import numpy as np
 
 from penndyn.embedded._codegen import Sources
-from penndyn.embedded._measure import START_HEADERS, _support
+from penndyn.embedded._simulators import START_HEADERS, support
+from penndyn.embedded._targets import TARGETS
 from penndyn.errors import PenndynError
 
 FORMATS = ("files", "arduino", "platformio", "cmake")
 LIBRARY = "penndyn_model"
-#: Formats and the targets each is for.
-FORMAT_TARGETS = {"arduino": ("arduino-mega", "mkr1000", "stm32f4"),
-                  "platformio": ("arduino-mega", "mkr1000", "stm32f4"),
-                  "cmake": ("stm32f4",)}
-PLATFORMIO_BOARDS = {"arduino-mega": ("atmelavr", "megaatmega2560"),
-                     "mkr1000": ("atmelsam", "mkr1000USB"),
-                     "stm32f4": ("ststm32", "disco_f407vg")}
+#: Formats and the targets each is for: those whose ``Target`` names what the format needs.
+FORMAT_TARGETS = {
+    "arduino": tuple(n for n, t in TARGETS.items() if t.arduino_arch),
+    "platformio": tuple(n for n, t in TARGETS.items() if t.platformio_board),
+    "cmake": tuple(n for n, t in TARGETS.items() if t.cmake_project),
+}
 
 
 def check_format(fmt: str, target: str) -> None:
@@ -116,7 +116,7 @@ void loop() {{
 def _arduino(c_files: dict[str, bytes], info: dict[str, Any]) -> dict[str, bytes]:
     dof = info["dof"]
     files = {f"src/{name}": data for name, data in c_files.items()}
-    arch = {"arduino-mega": "avr", "mkr1000": "samd", "stm32f4": "stm32"}[info["target"]]
+    arch = TARGETS[info["target"]].arduino_arch
     files["library.properties"] = "\n".join([
         f"name={LIBRARY}", "version=1.0.0", "author=penndyn", "maintainer=penndyn",
         f"sentence=The learned Lagrangian torque of a {dof}-DoF arm (penndyn).",
@@ -167,7 +167,7 @@ def _zip(files: dict[str, bytes]) -> bytes:
 def _platformio(c_files: dict[str, bytes], target: str, info: dict[str, Any]
                 ) -> dict[str, bytes]:
     dof = info["dof"]
-    platform, board = PLATFORMIO_BOARDS[target]
+    platform, board = TARGETS[target].platformio_board
     files = {f"src/{name}": data for name, data in c_files.items()}
     files["library.json"] = (json.dumps({
         "name": LIBRARY, "version": "1.0.0",
@@ -352,7 +352,7 @@ def _cmake(c_files: dict[str, bytes], info: dict[str, Any]) -> dict[str, bytes]:
     files.update({"CMakeLists.txt": CMAKE_LISTS.encode(), "arm-none-eabi.cmake":
                   TOOLCHAIN.encode(), "stm32f4.ld": LINKER.encode(),
                   "startup.c": STARTUP.encode(), "main.c": main.encode(),
-                  **{name: _support(name).encode() for name in START_HEADERS}})
+                  **{name: support(name).encode() for name in START_HEADERS}})
     files["README.md"] = f"""# penndyn_demo: the model on an STM32F4 (CMake, arm-none-eabi)
 
 {_summary(info)}

@@ -39,11 +39,27 @@ class Target:
     sim_ram_bytes: int = 0
     cycles: dict[str, float] = field(default_factory=dict)  # per instruction class
     assumptions: str = ""
+    # Processor in the loop: the firmware's main source (embedded/c), how a call's cost
+    # is counted (``cycles``: the simavr runner's; ``systick``: SysTick ticks under QEMU's
+    # -icount, at ``systick_hz``; ``plugin``: penndyn's QEMU plugin), and the channel in
+    # words.
+    pil_firmware: str = ""
+    pil_counter: str = "plugin"
+    systick_hz: float = 0.0
+    pil_channel: str = ""
+    # Deployable projects: PlatformIO's (platform, board), the Arduino core's
+    # architecture, and whether the CMake project (STM32F4 start-up, USART1) is for it.
+    platformio_board: tuple[str, str] | None = None
+    arduino_arch: str | None = None
+    cmake_project: bool = False
+    #: the simulator counts cycles (simavr); else they are estimated from instructions
+    cycles_exact: bool = False
 
-    @property
-    def cycles_exact(self) -> bool:
-        return self.simulator == "simavr"
 
+#: QEMU's -icount shift for SysTick-counted processor-in-the-loop runs: each instruction
+#: takes 2^shift ns of virtual time.
+ICOUNT_SHIFT = 3
+_FRAMES = "binary little-endian float32 frames (3 n in, n out"
 
 _M0PLUS = {"alu": 1, "load": 2, "store": 2, "multiple_base": 1, "multiple_reg": 1,
            "branch": 2, "call": 3, "mul": 1, "div": 1, "fp": 1, "fdiv": 1}
@@ -56,27 +72,46 @@ TARGETS: dict[str, Target] = {
     "arduino-mega": Target(
         "arduino-mega", "Arduino Mega 2560", "ATmega2560 (AVR8)", 16e6, 256 * 1024, 8 * 1024,
         "avr", ("-mmcu=atmega2560", "-Werror=addr-space-convert"), "simavr", "atmega2560",
-        assumptions="exact cycles from simavr"),
+        assumptions="exact cycles from simavr", cycles_exact=True, pil_firmware="pil_avr.c",
+        pil_counter="cycles",
+        pil_channel=("memory shared with penndyn's simavr runner (state written into the "
+                     "firmware's RAM, tau read back); exact cycles between two marker stores"),
+        platformio_board=("atmelavr", "megaatmega2560"), arduino_arch="avr"),
     "mkr1000": Target(
         "mkr1000", "Arduino MKR1000", "SAMD21 (Cortex-M0+)", 48e6, 256 * 1024, 32 * 1024,
         "arm-none-eabi", ("-mcpu=cortex-m0plus", "-mthumb", "-mfloat-abi=soft"),
         "qemu-system", "microbit", 0x0, 0x20000000, 256 * 1024, 16 * 1024, _M0PLUS,
         "Cortex-M0+ timings (single-cycle multiplier), zero wait states, branches taken; "
-        "run on QEMU's micro:bit (Cortex-M0, ARMv6-M: the same instruction set)"),
+        "run on QEMU's micro:bit (Cortex-M0, ARMv6-M: the same instruction set)",
+        pil_firmware="pil_nrf51.c",
+        pil_channel=(f"the UART of QEMU's micro:bit (nRF51, Cortex-M0) on a Unix socket, "
+                     f"{_FRAMES}); instructions counted by penndyn's QEMU plugin between "
+                     "two markers"),
+        platformio_board=("atmelsam", "mkr1000USB"), arduino_arch="samd"),
     "stm32f4": Target(
         "stm32f4", "STM32F4 (STM32F407)", "Cortex-M4F", 168e6, 1024 * 1024, 128 * 1024,
         "arm-none-eabi",
         ("-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"),
         "qemu-system", "netduinoplus2", 0x08000000, 0x20000000, 1024 * 1024, 128 * 1024, _M4,
         "Cortex-M4 timings, zero flash wait states, branches taken (1 + P, P = 2), loads "
-        "not pipelined; run on QEMU's netduinoplus2 (STM32F405)"),
+        "not pipelined; run on QEMU's netduinoplus2 (STM32F405)",
+        pil_firmware="pil_cortexm.c", pil_counter="systick",
+        systick_hz=168e6,  # QEMU's netduinoplus2 clocks the SysTick from the 168 MHz SYSCLK
+        pil_channel=(f"USART1 of QEMU's netduinoplus2 on a Unix socket, {_FRAMES} and one "
+                     f"uint32 of SysTick ticks); qemu -icount shift={ICOUNT_SHIFT}, "
+                     "instructions from the ticks"),
+        platformio_board=("ststm32", "disco_f407vg"), arduino_arch="stm32",
+        cmake_project=True),
     "rpi-zero": Target(
         "rpi-zero", "Raspberry Pi Zero", "ARM1176JZF-S", 1e9, 512 * 1024 * 1024,
         512 * 1024 * 1024, "arm-none-eabi",
         ("-mcpu=arm1176jzf-s", "-marm", "-mfloat-abi=hard", "-mfpu=vfp"), "qemu-user",
         "arm1176", cycles=_ARM1176,
         assumptions="ARM1176 timings, single issue, branches predicted, no cache misses "
-        "(bare-metal code, no operating system); run in qemu-arm -cpu arm1176"),
+        "(bare-metal code, no operating system); run in qemu-arm -cpu arm1176",
+        pil_firmware="pil_linux_arm.c",
+        pil_channel=(f"fd 0 / fd 1 of the program in qemu-arm -cpu arm1176, {_FRAMES}); "
+                     "instructions counted by penndyn's QEMU plugin between two markers")),
 }
 
 

@@ -25,6 +25,7 @@ from penndyn.embedded import (
     get_target,
     load_latency_models,
     measure,
+    measure_reps,
 )
 from penndyn.metrics import torque_error_percent
 from penndyn.models import ModelConfig, NumpyTorque
@@ -126,7 +127,7 @@ def _board_row(model, calibration, name: str, int8: bool, fitted) -> dict[str, A
                            "mode": "int8" if int8 else "float32"}
     try:
         check_fits(sources, name)
-        m = measure(sources, target, reps=2 if (not int8 and name == "arduino-mega") else 3)
+        m = measure(sources, target, reps=measure_reps(target, int8))
     except Exception as exc:  # noqa: BLE001 - a board that cannot hold it is a row
         row.update({"error": str(exc), "fits": False})
         return row
