@@ -41,7 +41,7 @@ from penndyn.models import LNN, ModelConfig, NumpyTorque, build
 
 # -- the two references, written plainly ---------------------------------------------------
 def cholesky_from_raw(model, raw):
-    return model._cholesky(raw)[0]
+    return model.mass.cholesky(raw)[0]
 
 
 def torque_autograd(model, q, qd, qdd):
@@ -74,7 +74,7 @@ def torque_full_jacobian(model, q, qd, qdd):
     out = last(x)
     jac_out = torch.matmul(last.weight, jac)  # (B, outputs, n)
     m = model.n_entries
-    L, ddiag = model._cholesky(out[:, :m])
+    L, ddiag = model.mass.cholesky(out[:, :m])
     dentries = torch.cat([ddiag.unsqueeze(2) * jac_out[:, :n], jac_out[:, n:m]], dim=1)
     dL = torch.einsum("bek,ef->bfk", dentries, model._scatter).reshape(-1, n, n, n)
     dL_k = dL.permute(0, 3, 1, 2)  # (B, k, n, n): dL/dq_k

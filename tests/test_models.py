@@ -89,7 +89,7 @@ def test_mass_matrix_positive_definite_even_for_large_weights():
     H = model.mass_matrix(q)
     assert torch.allclose(H, H.transpose(1, 2))
     assert torch.linalg.eigvalsh(H)[:, 0].min() > 0
-    L, _ = model._cholesky(model.mass_net(q)[:, : model.n_entries])
+    L, _ = model.mass.cholesky(model.mass_net(q)[:, : model.n_entries])
     assert torch.diagonal(L, dim1=1, dim2=2).min() >= model.config.diagonal_epsilon
 
 

@@ -254,7 +254,8 @@ class Writing:
 
     @property
     def replaces(self) -> bool:
-        return self.path != _absolute(self.folder) and self.path != Path(self.folder)
+        """The work is built beside ``folder`` and swapped in when it ends."""
+        return self.path != self.folder
 
 
 @contextlib.contextmanager
@@ -325,14 +326,16 @@ def recover(folder: Path, kind: str, whole: bool) -> None:
     """After a kill, what ``writing`` or ``swap_in`` left of a replacement of ``folder``:
     a staged copy that ``whole`` says is complete is renamed in where the cut came
     between the renames (``folder`` gone), else dropped; an old folder left by a swap
-    (empty, or penndyn's of ``kind``) is removed. Anything else is left alone."""
+    (empty, or penndyn's of ``kind``) is removed. Anything else is left alone. For a
+    ``folder`` inside an output folder penndyn owns and holds the lock of (the search's
+    ``best/``): there its hidden staging name is penndyn's alone."""
     folder = _absolute(folder)
     staging = staging_path(folder)
     if staging.exists():
         if not folder.exists() and whole:
             os.replace(staging, folder)
         elif (read_manifest(staging) or {}).get("kind") in (kind, None):
-            shutil.rmtree(staging)
+            shutil.rmtree(staging)  # a copy cut short may not have its manifest yet
     for old in folder.parent.glob(f".{folder.name}.old-*"):  # swap_in's names
         manifest = read_manifest(old) if old.is_dir() else None
         if old.is_dir() and (not any(old.iterdir()) or (manifest or {}).get("kind") == kind):

@@ -93,10 +93,6 @@ class LagrangianModel(nn.Module):
                                 else NetworkMass(self))
 
     # -- pieces ----------------------------------------------------------------------------
-    def _cholesky(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """L (B, n, n) from raw entries of the mass network, and d diag/d raw (B, n)."""
-        return NetworkMass(self).cholesky(raw)
-
     def _virtual_friction(self, qd: torch.Tensor) -> torch.Tensor:
         f = None if self.friction_net is None else self.friction_net(qd)
         if self.friction_head is not None:

@@ -41,8 +41,6 @@ class ChildBudget:
     patience: int = 15
 
 
-
-
 #: prctl(2) option: the signal a process gets when its parent dies (Linux).
 PR_SET_PDEATHSIG = 1
 

@@ -54,10 +54,11 @@ def training_data(name: str, budget: Budget, seed: int = 0) -> Dataset:
 
 
 def write_outputs(out: Path, stem: str, payload: dict[str, Any], rows: list[dict[str, Any]],
-                  markdown: str) -> None:
-    """``stem``.json, .csv (one row per entry) and .md, each written atomically."""
+                  markdown: str, indent: int | None = 2) -> None:
+    """``stem``.json, .csv (one row per entry) and .md, each written atomically;
+    ``indent`` None writes the JSON on one line (a payload of long arrays)."""
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / f"{stem}.json", json.dumps(payload, indent=2) + "\n")
+    atomic_write_text(out / f"{stem}.json", json.dumps(payload, indent=indent) + "\n")
     buffer = io.StringIO()
     if rows:
         writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))

@@ -458,7 +458,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
              "train_nmse": row["train"]["nmse"] if "test" in row else None,
              "train_seconds": row.get("train_seconds")}
             for r in results for row in r["rows"]]
-    write_outputs(out, "real", payload, flat, _markdown(payload))
+    # one line: the plotted test stretches, one number a line, would make it 2 MB
+    write_outputs(out, "real", payload, flat, _markdown(payload), indent=None)
     _plot_bars(out / "real.png", results)
     for s in sets:
         _plot_stretch(out / f"real-{s.name}.png", [r for r in results if r["data"] == s.name])
@@ -494,13 +495,11 @@ def _timed(fn, *args):
 
 def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise;
-    the widths tried: of the network PENN, TS-PENN and the MLP only)."""
-    widths = settings["budget"].get("widths")
-    settings = {k: v for k, v in settings.items() if k != "budget"} | {
-        "budget": {k: v for k, v in settings["budget"].items() if k != "widths"}}
-    heads = settings["budget"].get("friction_heads")
-    settings = {**settings, "budget": {k: v for k, v in settings["budget"].items()
-                                       if k != "friction_heads"}}
+    the widths tried: of the network PENN, TS-PENN and the MLP only; the friction models
+    tried: of the network PENN and TS-PENN only)."""
+    budget = dict(settings["budget"])
+    widths, heads = budget.pop("widths", None), budget.pop("friction_heads", None)
+    settings = {**settings, "budget": budget}
     if method in ("penn", "tspenn", "mlp"):
         settings = {**settings, "widths": list(widths)}
     if method in ("penn", "tspenn"):
