@@ -50,6 +50,16 @@ def friction_data(friction_robot):
     return sim.simulate(friction_robot, refs, 8.0, rate=250.0, seed=3)
 
 
+@pytest.fixture(scope="session")
+def search_data(tmp_path_factory):
+    """A small robot-friction data set the search tests' children train on."""
+    robot = robots.load("robot-friction")
+    refs = sim.random_trajectories(robot, 3, 6.0, "mixed", seed=2)
+    path = tmp_path_factory.mktemp("nas") / "data.npz"
+    sim.simulate(robot, refs, 6.0, 40.0, seed=2).save(path)
+    return path
+
+
 def random_states(robot, count, seed=0):
     rng = np.random.default_rng(seed)
     q = rng.uniform(robot.lower_limits, robot.upper_limits, (count, robot.dof))

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-from penndyn import robots, sim
 from penndyn.cli import main
 from penndyn.errors import PenndynError
 from penndyn.nas import (
     Architecture,
+    ChildBudget,
     Constraint,
     Reward,
     RLController,
@@ -33,6 +33,7 @@ from penndyn.nas import (
     read_journal,
     search,
 )
+from penndyn.nas._run import read_journal_file
 
 SMALL_SPACE = SearchSpace(widths=(0, 8, 16), max_layers=2, alphas=(1.0, 10.0))
 
@@ -205,19 +206,14 @@ def test_searchers_do_not_repeat_before_the_space_is_exhausted(method):
         assert set(seen[:len(every)]) == every  # each exactly once, then repeats
 
 
-@pytest.fixture(scope="module")
-def search_data(tmp_path_factory):
-    robot = robots.load("robot-friction")
-    refs = sim.random_trajectories(robot, 3, 6.0, "mixed", seed=2)
-    path = tmp_path_factory.mktemp("nas") / "data.npz"
-    sim.simulate(robot, refs, 6.0, 40.0, seed=2).save(path)
-    return path
+#: Every child trained to its (epoch) budget: the searches before multi-fidelity.
+ONE_RUNG = ChildBudget(steps=None, rungs=1)
 
 
 def test_search_journal_counts_and_caches(search_data, tmp_path):
     c = Constraint("stm32f4", 3, 5e-3)
     r = search(search_data, tmp_path / "s", constraint=c, space=SMALL_SPACE, method="random",
-               trials=30, child_fn=fake_child)
+               trials=30, child_fn=fake_child, budget=ONE_RUNG)
     journal = read_journal(tmp_path / "s")
     assert [t["trial"] for t in journal] == list(range(30))
     trained = [Architecture.from_dict(t) for t in journal if t["trained"]]
@@ -304,7 +300,7 @@ def test_a_pool_broken_between_trials_is_rebuilt(search_data, tmp_path, monkeypa
     search(search_data, tmp_path / "a", constraint=c, space=SMALL_SPACE, method="random",
            trials=8, workers=2, child_fn=fake_child)
     journal = read_journal(tmp_path / "a")
-    assert len(journal) == 8 and all(t["status"] == "ok" for t in journal)
+    assert len(journal) == 8 and all(t["status"] in ("ok", "stopped") for t in journal)
     assert len(calls) > 8  # the refused trial was submitted again
 
 
@@ -513,6 +509,41 @@ def test_search_on_a_local_ray_cluster(ray_cluster, search_data, tmp_path):
                          text=True, timeout=3600)
     assert run.returncode == 2 and "Ray cluster" in run.stderr
     assert read_journal(tmp_path / "bad") == []
+
+
+@pytest.mark.slow
+def test_ray_trains_the_same_multi_fidelity_children_as_the_local_pool(ray_cluster,
+                                                                       search_data, tmp_path):
+    """Every rung of a child is a Tune trial proposed and promoted by penndyn: the same
+    architectures per trial, the same rung errors (child trainings are deterministic) and
+    the same promotion rule as the local pool."""
+    address, env = ray_cluster
+    args = ["search", str(search_data), "--trials", "8", "--method", "random",
+            "--child-steps", "32", "--rungs", "2", "--eta", "4", "--widths", "0,8,16",
+            "--max-layers", "2", "--alphas", "1,10", "--noise-seeds", "0"]
+    local = tmp_path / "local"
+    run = subprocess.run([sys.executable, "-m", "penndyn", *args, "--workers", "2", "--out",
+                          str(local)], capture_output=True, text=True, timeout=3600)
+    assert run.returncode == 0, run.stderr[-800:]
+    remote = tmp_path / "ray"
+    run = subprocess.run([sys.executable, "-m", "penndyn", *args, "--ray", address, "--out",
+                          str(remote)], env=env, capture_output=True, text=True, timeout=3600)
+    assert run.returncode == 0, run.stderr[-800:]
+
+    def rungs(folder):
+        lines = read_journal_file(folder / "rungs.jsonl")
+        return {(x["trial"], tuple(x["hidden"]), x["alpha"]): x["error_percent"]
+                for x in lines if x["rung"] == 0}
+
+    def trials(folder):
+        return {t["trial"]: (tuple(t["hidden"]), t["alpha"]) for t in read_journal(folder)}
+
+    assert trials(remote) == trials(local) and len(trials(local)) == 8
+    assert rungs(remote) == rungs(local) and len(rungs(local)) == 8
+    journal = read_journal(remote)
+    assert {t["status"] for t in journal} <= {"ok", "stopped"}
+    assert all(t["steps"] in (8, 8 + 32) for t in journal)
+    assert (remote / "best" / "weights.safetensors").exists()
 
 
 def test_random_search_exact_median_matches_sampling():

@@ -32,15 +32,20 @@ TRACKING_SEED_OFFSET = 4242
 
 @dataclass(frozen=True)
 class RunSettings:
-    """What the main job does. Times in s, rates in Hz; ``epochs`` per TS-PENN step."""
+    """What the main job does. Times in s, rates in Hz; ``epochs`` per TS-PENN step;
+    ``learning_rate`` (Adam, the networks' steps 1 and 2) and ``refine_learning_rate``
+    (step 3): 75 epochs from 0.01 reach a lower error than 150 from 0.003 in half the
+    steps (docs/models.md)."""
 
     robot: str = robots.DEFAULT_ROBOT
     seconds: float = 20.0
     trajectories: int = 40
     rate: float = 50.0
-    epochs: int = 150
+    epochs: int = 75
     eval_seconds: float = 20.0
     seed: int = 0
+    learning_rate: float = 1e-2
+    refine_learning_rate: float = 1e-3
 
     def __post_init__(self) -> None:
         number("seconds", self.seconds, low=0, low_open=True)
@@ -49,6 +54,8 @@ class RunSettings:
         number("epochs", self.epochs, low=1, integer=True)
         number("eval_seconds", self.eval_seconds, low=0, low_open=True)
         number("seed", self.seed, low=0, integer=True)
+        number("learning_rate", self.learning_rate, low=0, low_open=True)
+        number("refine_learning_rate", self.refine_learning_rate, low=0, low_open=True)
 
 
 def run(out: str | Path, settings: RunSettings = RunSettings(), force: bool = False,
@@ -83,7 +90,8 @@ def _run_into(s: RunSettings, work: Path, say: Callable[[str], None], progress: 
     say(f"{summary['samples']} samples, {summary['static_samples']} static, tracking RMS "
         f"{summary['tracking_rms_rad']:.3g} rad; training TS-PENN ({s.epochs} epochs)")
     tc = train.TrainConfig(epochs=s.epochs, static_epochs=s.epochs,
-                           refine_epochs=s.epochs, seed=s.seed)
+                           refine_epochs=s.epochs, seed=s.seed, learning_rate=s.learning_rate,
+                           refine_learning_rate=s.refine_learning_rate)
     result = train.train(data, ModelConfig("tspenn", robot.dof), tc, out=work / "model",
                          progress=progress)
     # the model's lock file: the run's own lock (beside --out) already covers this folder

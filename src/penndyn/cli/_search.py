@@ -41,8 +41,18 @@ def add_parsers(sub) -> None:
     p.add_argument("--widths", default=_listed(_SPACE.widths), help="neurons per layer (0 ends)")
     p.add_argument("--max-layers", type=count(1, 64), default=_SPACE.max_layers)
     p.add_argument("--alphas", default=_listed(_SPACE.alphas))
-    p.add_argument("--epochs", type=count(1), default=_BUDGET.epochs,
-                   help="child training epochs")
+    p.add_argument("--child-steps", type=count(1), default=_BUDGET.steps,
+                   help="a child's full training budget (optimizer steps)")
+    p.add_argument("--rungs", type=count(1, 10), default=_BUDGET.rungs,
+                   help="multi-fidelity: a child trains steps / eta^(rungs-1) steps first, "
+                   "the best 1/eta of each rung eta times more (1: every child the full "
+                   "budget)")
+    p.add_argument("--eta", type=count(2, 100), default=_BUDGET.eta)
+    p.add_argument("--epochs", type=count(1), help="a budget of epochs instead of steps "
+                   "(single fidelity, the budget of searches before steps)")
+    p.add_argument("--noise-seeds", type=count(0, 100), default=2, help="after the search, "
+                   "train the best architecture with this many more seeds and report the "
+                   "spread against the gaps between the best architectures")
     p.add_argument("--lam", type=real(0), default=Reward().lam,
                    help="reward: 100 - lam * error")
     p.add_argument("--seed", type=count(0), default=0)
@@ -74,6 +84,12 @@ def add_parsers(sub) -> None:
                    "of training them again")
     p.add_argument("--train-over-deadline", action="store_true", help="train the "
                    "architectures over the deadline too (a search never does)")
+    p.add_argument("--child-steps", type=count(1), help="train every child this many "
+                   "optimizer steps as a search's full budget does (batch, learning rate "
+                   "and patience of the search's children); default: the shipped tables' "
+                   "80 epochs")
+    p.add_argument("--trajectories", type=count(1), default=8, help="trajectories of 10 s at "
+                   "50 Hz the children learn")
     p.set_defaults(handler=cmd_bench_build)
     p = bsub.add_parser("compare", help="trials each search method needs on the table")
     p.add_argument("--table", type=Path, help="table file (default: the one penndyn ships)")
@@ -109,7 +125,8 @@ def _resume_settings(args: argparse.Namespace) -> None:
         args.widths = ",".join(str(w) for w in space["widths"])
         args.max_layers = space["max_layers"]
         args.alphas = ",".join(repr(a) for a in space["alphas"])
-        args.epochs, args.lam = budget["epochs"], saved["reward"]["lam"]
+        args.lam = saved["reward"]["lam"]
+        args.budget = budget
     except (KeyError, TypeError, ValueError) as exc:
         raise PenndynError(f"{path}: a setting is missing or mistyped ({exc!r}); it is not "
                            "a search's settings") from None
@@ -117,8 +134,22 @@ def _resume_settings(args: argparse.Namespace) -> None:
     args.resume = True
 
 
+def _budget(args: argparse.Namespace):
+    """The child budget: saved (--resume), epochs (single fidelity) or steps and rungs."""
+    from penndyn.nas import ChildBudget  # noqa: PLC0415
+
+    saved = getattr(args, "budget", None)
+    if saved is not None:
+        known = ChildBudget.__dataclass_fields__
+        return ChildBudget(**{"steps": None, "rungs": 1,
+                              **{k: v for k, v in saved.items() if k in known}})
+    if args.epochs is not None:
+        return ChildBudget(epochs=args.epochs, steps=None, rungs=1)
+    return ChildBudget(steps=args.child_steps, rungs=args.rungs, eta=args.eta)
+
+
 def cmd_search(args: argparse.Namespace) -> int:
-    from penndyn.nas import ChildBudget, Constraint, Reward, SearchSpace, search  # noqa: PLC0415
+    from penndyn.nas import Constraint, Reward, SearchSpace, search  # noqa: PLC0415
 
     if isinstance(args.resume, str):
         _resume_settings(args)
@@ -157,18 +188,36 @@ def cmd_search(args: argparse.Namespace) -> int:
 
     result = search(args.data, args.out, constraint=constraint, space=space,
                     method=args.method, trials=args.trials, workers=args.workers,
-                    seed=args.seed, budget=ChildBudget(epochs=args.epochs), reward=reward,
+                    seed=args.seed, budget=_budget(args), reward=reward,
                     resume=args.resume, progress=show, ray_address=args.ray,
-                    force=args.force)
+                    force=args.force, noise_seeds=args.noise_seeds)
     summary = result.summary()
     best = summary["best"]
-    print(f"{summary['trials']} trials ({summary['trained']} trained, "
+    print(f"{summary['trials']} trials ({summary['trained']} trained: "
+          f"{summary['full_budget']} to the full budget, {summary['stopped']} stopped early; "
           f"{summary['over_deadline']} over the deadline and not trained, "
           f"{summary['cached']} repeats answered from the journal, {summary['failed']} failed)")
+    fidelity = summary["fidelity"]
+    if fidelity:
+        quality = "; ".join(
+            f"rung {q['rung']}: {q['median_error_percent']:.0f} % median"
+            for q in fidelity["estimate"] if q["median_error_percent"] is not None)
+        print(f"multi-fidelity: steps {fidelity['steps']}, trainings per rung "
+              f"{fidelity['trainings_per_rung']}, {fidelity['child_steps']} child steps "
+              f"({fidelity['saving']:.1f}x fewer than every child at the full budget); "
+              f"full-budget error estimated from a lower rung within "
+              f"{quality or 'n/a (too few children reached the top)'}")
     if best:
         print(f"best: {'x'.join(map(str, best['hidden']))} alpha {best['alpha']:g}: error "
               f"{best['error_percent']:.3f} %, {best['latency_ms']:.3f} ms on {args.target}; "
               f"model in {args.out / 'best'}")
+    noise = summary.get("noise")
+    if noise:
+        print(f"noise: the best architecture over {len(noise['errors'])} seeds "
+              f"{min(noise['errors']):.3f}-{max(noise['errors']):.3f} % (spread "
+              f"{noise['spread']:.3f}); best to tenth-best architecture "
+              + ("n/a" if noise["gap_to_tenth"] is None else f"{noise['gap_to_tenth']:.3f}")
+              + f": the search ranks {noise['verdict']}")
     write_json(args.json, summary)
     return 0
 
@@ -185,10 +234,15 @@ def cmd_bench_build(args: argparse.Namespace) -> int:
             reuse = read_json(args.reuse, "a nas-bench table", TABLE_KEYS)
         except OSError as err:
             raise PenndynError(f"--reuse {args.reuse}: not a readable table ({err})") from None
+    from penndyn.nas import BENCH_BUDGET, ChildBudget  # noqa: PLC0415
+
+    budget = (BENCH_BUDGET if args.child_steps is None
+              else ChildBudget(steps=args.child_steps, rungs=1))
     table = build_table(out, robot=args.robot, workers=args.workers, seed=args.seed,
                         repeats=args.repeats, space=space, reuse=reuse,
                         train_over_deadline=args.train_over_deadline,
-                        progress=_show_build)
+                        progress=_show_build, budget=budget,
+                        trajectories=args.trajectories)
     entries = table["entries"]
     trained = sum(e["trained"] for e in entries)
     print(f"\n{len(entries)} architectures, {trained} trained {args.repeats} times "

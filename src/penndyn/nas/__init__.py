@@ -8,10 +8,13 @@ Searchers share ``propose() -> Architecture`` and ``observe(arch, reward)``: the
 controller (REINFORCE), random search, the controller without the latency term, and
 Optuna's TPE; none proposes an architecture twice before the space is exhausted.
 Counting rule: every proposal is a trial; proposals over the deadline are known from the
-latency model before training, get reward -penalty and are not trained.
+latency model before training, get reward -penalty and are not trained. Children train
+by successive halving (``ChildBudget``: most stop after a short budget, the best go on to
+the full one); a stopped child is rewarded with its calibrated full-budget estimate.
 """
 
 from penndyn.nas._bench import (
+    BENCH_BUDGET,
     BENCH_SPACE,
     DEFAULT_TABLE,
     TABLE_KEYS,
@@ -32,7 +35,8 @@ from penndyn.nas._searchers import (
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 
 __all__ = [
-    "BENCH_SPACE", "DEFAULT_TABLE", "METHODS", "Architecture", "ChildBudget", "Constraint",
+    "BENCH_BUDGET", "BENCH_SPACE", "DEFAULT_TABLE", "METHODS", "Architecture", "ChildBudget",
+    "Constraint",
     "RLController", "RandomSearch", "Reward", "SearchError", "SearchResult", "SearchSpace",
     "Searcher", "StatefulSearcher", "TABLE_KEYS",
     "TPESearch", "build_table", "check_reachable", "compare_methods", "make_searcher",

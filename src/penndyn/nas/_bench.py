@@ -40,7 +40,11 @@ from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, Se
 from penndyn.progress import Progress, Task
 
 BENCH_SPACE = SearchSpace()  # the search space: the paper's widths, depths and alphas
-BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, patience=20)
+#: The shipped tables' children: 80 epochs (single fidelity, as before steps existed).
+BENCH_BUDGET = ChildBudget(epochs=80, batch_size=256, learning_rate=3e-3, patience=20,
+                           steps=None, rungs=1)
+#: Trajectories of 10 s at 50 Hz the children learn (the shipped tables: 8, 4000 samples).
+BENCH_TRAJECTORIES = 8
 BENCH_REPEATS = 1
 BENCH_ROBOT = "robot-f"
 DEFAULT_TABLE = Path(__file__).with_name("bench_robot-f-paper4.json")
@@ -67,7 +71,8 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
                 budget: ChildBudget = BENCH_BUDGET, repeats: int = BENCH_REPEATS,
                 progress: bool | Progress = False, space: SearchSpace = BENCH_SPACE,
                 child_fn=train_child, reuse: dict | None = None,
-                train_over_deadline: bool = False) -> dict:
+                train_over_deadline: bool = False,
+                trajectories: int = BENCH_TRAJECTORIES) -> dict:
     """Train every architecture of ``space`` within the deadline ``repeats`` times (child
     seeds ``seed`` .. ``seed + repeats - 1``, one data set) and write the table to ``out``.
 
@@ -80,16 +85,23 @@ def build_table(out: str | Path, robot: str = BENCH_ROBOT, target: str = "stm32f
     ``space`` are taken, not trained again (the runs are deterministic).
     ``progress`` (see ``penndyn.progress``): task ``nas-bench build``, in trainings;
     ``info`` has the run's ``record`` (architecture, repeat, error_percent).
+    ``budget`` must train every child to its full budget (one rung: a table holds the
+    error each architecture reaches); ``trajectories``: of 10 s at 50 Hz.
     """
-    if repeats < 1 or workers < 1:
-        raise SearchError("repeats and workers must be >= 1")
+    if repeats < 1 or workers < 1 or trajectories < 1:
+        raise SearchError("repeats, workers and trajectories must be >= 1")
+    if budget.rungs != 1:
+        raise SearchError("a table trains every child to the full budget: give a budget "
+                          "of one rung")
     _check_table_file(Path(out))
     r = robots.load(robot)
     settings = {"robot": robot, "target": target, "deadline_ms": deadline_ms, "seed": seed,
-                "budget": asdict(budget), "space": asdict(space),
+                "budget": budget.settings(), "space": asdict(space),
                 "train_over_deadline": train_over_deadline}
+    if trajectories != BENCH_TRAJECTORIES:  # the shipped tables do not record it
+        settings["data"] = {"trajectories": trajectories, "seconds": 10.0, "rate_hz": 50.0}
     settings = json.loads(json.dumps(settings))  # as it reads back
-    work = _open_build(Path(out), settings, r, seed)
+    work = _open_build(Path(out), settings, r, seed, trajectories)
     data_path = work / "data.npz"
     samples = len(Dataset.load(data_path).q)
     constraint = Constraint(target, r.dof, deadline_ms / 1e3, int8=False)
@@ -151,7 +163,7 @@ def _trials_to_goal(searcher, lookup, deadline: float, goal: float, reward: Rewa
     return max_trials + 1
 
 
-def _open_build(out: Path, settings: dict, robot, seed: int) -> Path:
+def _open_build(out: Path, settings: dict, robot, seed: int, trajectories: int) -> Path:
     """The build's work folder beside ``out`` (penndyn's unfinished build with the same
     settings, or new), holding the settings and the data set the children train on."""
     work = out.parent / f".{out.name}.work"
@@ -166,7 +178,7 @@ def _open_build(out: Path, settings: dict, robot, seed: int) -> Path:
     atomic_write_text(settings_path, json.dumps(settings) + "\n")
     data_path = work / "data.npz"
     if not data_path.exists():
-        refs = sim.random_trajectories(robot, 8, 10.0, "mixed", seed,
+        refs = sim.random_trajectories(robot, trajectories, 10.0, "mixed", seed,
                                        **sim.MANY_STATIC_POSES)
         sim.simulate(robot, refs, 10.0, 50.0, seed=seed).save(data_path)
     return work
@@ -180,7 +192,7 @@ def _train_runs(todo, done, journal, work, data_path, dof, constraint, budget, s
                              initializer=_worker_init,
                              initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(child_fn, str(data_path), a.to_dict(), dof,
-                               list(constraint.friction_hidden), asdict(budget), seed + k,
+                               list(constraint.friction_hidden), budget.settings(), seed + k,
                                str(work / f"child{i}")): (a, k)
                    for i, (a, k) in enumerate(todo)}
         for fut in as_completed(futures):
@@ -196,8 +208,8 @@ def _train_runs(todo, done, journal, work, data_path, dof, constraint, budget, s
 def _reusable_runs(table: dict, settings: dict, repeats: int,
                    wanted: set[Architecture]) -> list[dict]:
     """The runs of ``table`` that a build with ``settings`` would make itself."""
-    keys = ("robot", "target", "deadline_ms", "seed", "budget")
-    differ = [k for k in keys if table.get(k) != settings[k]]
+    keys = ("robot", "target", "deadline_ms", "seed", "budget", "data")
+    differ = [k for k in keys if table.get(k) != settings.get(k)]
     if table.get("space", {}).get("alphas") != settings["space"]["alphas"]:
         differ.append("alphas")
     if table.get("repeats", 1) != repeats:

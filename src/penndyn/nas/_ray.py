@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import socket
 
-from penndyn.nas._space import Architecture, SearchError
+from penndyn.nas._space import SearchError
 
 
 def check_reachable(address: str, timeout: float = 3.0) -> None:
@@ -26,7 +26,10 @@ def check_reachable(address: str, timeout: float = 3.0) -> None:
 
 
 def run_on_ray(address: str, run, child_fn, child_args, children: str) -> None:
-    """Train the children of ``run`` (a ``_SearchRun``) on the Ray cluster at ``address``."""
+    """Train the children of ``run`` (a ``_SearchRun``) on the Ray cluster at ``address``:
+    every rung of a child is a Tune trial, proposed and promoted by ``run`` as the local
+    pool's are, so the Ray path trains the same children and writes the same journal."""
+    from penndyn.nas._run import Work  # noqa: PLC0415
     check_reachable(address)
     try:
         import ray  # noqa: PLC0415
@@ -35,39 +38,38 @@ def run_on_ray(address: str, run, child_fn, child_args, children: str) -> None:
     except ImportError:
         raise SearchError("--ray needs Ray Tune: pip install 'penndyn[ray]'") from None
 
-    data_path, dof, friction_hidden, budget, seed = child_args
+    data_path, dof, friction_hidden, seed = child_args
 
     class CentralSearcher(Searcher):
         """Proposals come from penndyn's searcher; results go back to it and the journal."""
 
         def __init__(self):
             super().__init__(metric="error_percent", mode="min")
-            self.running: dict[str, tuple[int, Architecture, float]] = {}
+            self.running: dict[str, Work] = {}
 
         def suggest(self, trial_id: str):
-            nxt = run.next_trial()
-            if nxt is None:
-                return Searcher.FINISHED
-            self.running[trial_id] = nxt
-            run.in_flight = len(self.running)
-            number, arch, _ = nxt
-            return {"arch": arch.to_dict(), "number": number}
+            work = run.next_work()
+            if work is None:
+                # promotions come from results still running: ask again later
+                return None if self.running else Searcher.FINISHED
+            self.running[trial_id] = work
+            return {"arch": work.arch.to_dict(), "number": work.trial,
+                    "budget": run.child_budget(work.rung)}
 
         def on_trial_complete(self, trial_id: str, result=None, error: bool = False):
-            number, arch, latency = self.running.pop(trial_id)
-            run.in_flight = len(self.running)
+            work = self.running.pop(trial_id)
             if error or not result or "error_percent" not in result:
-                run.finish(number, arch, latency, None, "the trial failed on Ray (after a retry)")
+                run.finish(work, None, "the trial failed on Ray (after a retry)")
             else:
-                run.finish(number, arch, latency, {"error_percent": result["error_percent"],
-                                               "seconds": result.get("seconds", 0.0)})
+                run.finish(work, {"error_percent": result["error_percent"],
+                                  "seconds": result.get("seconds", 0.0)})
 
     def trainable(config):
         import torch  # noqa: PLC0415
 
         torch.set_num_threads(1)
         number = config["number"]
-        return child_fn(data_path, config["arch"], dof, friction_hidden, budget,
+        return child_fn(data_path, config["arch"], dof, friction_hidden, config["budget"],
                         seed + number, f"{children}/{number:05d}")
 
     try:

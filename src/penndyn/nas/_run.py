@@ -17,10 +17,11 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from penndyn import _folders
 from penndyn._io import append_json_line, atomic_write_text, read_json_lines
+from penndyn.nas._fidelity import Calibration, ChildBudget, promoted
 from penndyn.nas._searchers import Searcher, StatefulSearcher, make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 from penndyn.progress import Progress, Task
@@ -29,16 +30,7 @@ SUMMARY = "summary.json"
 JOURNAL = "journal.jsonl"
 SETTINGS = "search.json"
 CONTROLLER = "controller.safetensors"
-
-
-@dataclass(frozen=True)
-class ChildBudget:
-    """The short, fixed training of every child."""
-
-    epochs: int = 40
-    batch_size: int = 512
-    learning_rate: float = 3e-3
-    patience: int = 15
+RUNGS = "rungs.jsonl"
 
 
 #: prctl(2) option: the signal a process gets when its parent dies (Linux).
@@ -78,8 +70,8 @@ def train_child(data_path: str, arch: dict, dof: int, friction_hidden: list[int]
     a = Architecture.from_dict(arch)
     tc = TrainConfig(epochs=budget["epochs"], batch_size=budget["batch_size"],
                      learning_rate=budget["learning_rate"], patience=budget["patience"],
-                     seed=seed, split_seed=budget.get("split_seed"), threads=1,
-                     checkpoint_every=10**6)
+                     steps=budget.get("steps"), seed=seed, split_seed=budget.get("split_seed"),
+                     threads=1, checkpoint_every=10**6)
     start = time.time()
     # force: a child folder left by a killed run is penndyn's own and is replaced
     result = train(data, a.config(dof, tuple(friction_hidden)), tc, out=folder, alpha=None,
@@ -93,14 +85,22 @@ class SearchResult:
     trials: list[dict] = field(default_factory=list)
     best: dict | None = None
     folder: Path | None = None
+    #: Multi-fidelity: steps per rung, trainings per rung, steps spent, the estimate's
+    #: accuracy (``_SearchRun.fidelity``); None for a single-fidelity search.
+    fidelity: dict | None = None
+    #: The best architecture's error over seeds against the gaps between the best
+    #: architectures (``_seed_noise``); None when not measured.
+    noise: dict | None = None
 
     def summary(self) -> dict:
         trained = [t for t in self.trials if t["trained"]]
         return {"trials": len(self.trials), "trained": len(trained),
+                "full_budget": sum(t["status"] == "ok" for t in self.trials),
+                "stopped": sum(t["status"] == "stopped" for t in self.trials),
                 "over_deadline": sum(t["status"] == "over_deadline" for t in self.trials),
                 "failed": sum(t["status"] == "failed" for t in self.trials),
                 "cached": sum(t["status"] == "cached" for t in self.trials),
-                "best": self.best}
+                "best": self.best, "fidelity": self.fidelity, "noise": self.noise}
 
 
 def append_line(path: Path, record: dict) -> None:
@@ -159,67 +159,74 @@ def _load_controller(searcher, out: Path, trials: int) -> bool:
 
 
 def _is_better(trial: dict, best: dict | None) -> bool:
-    return trial["status"] in ("ok", "cached") and (
+    return trial["status"] in ("ok", "cached") and not trial.get("estimated") and (
         best is None or trial["error_percent"] < best["error_percent"])
+
+
+class Work(NamedTuple):
+    """One training a runner does: trial ``trial``'s child at ``rung`` of the budget."""
+
+    trial: int
+    arch: Architecture
+    latency: float
+    rung: int = 0
 
 
 def _run_local(workers, run: _SearchRun, child_fn, child_args, children) -> None:
     """Spawned worker processes (one torch thread each, reused). A worker that dies takes
-    the pool with it: every trial running then is retried once, then marked failed."""
-    data_path, dof, friction_hidden, budget, seed = child_args
+    the pool with it: every training running then is retried once, then marked failed."""
+    data_path, dof, friction_hidden, seed = child_args
     context = get_context("spawn")
     pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
                                initargs=(os.getpid(),))
-    pending: dict[Any, tuple[int, Architecture, float, int]] = {}
+    pending: dict[Any, tuple[Work, int]] = {}
 
-    def submit(trial_id, arch, latency, attempt):
+    def submit(work: Work, attempt: int) -> None:
         try:
-            fut = pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden,
-                              budget, seed + trial_id, str(children / f"{trial_id:05d}"))
+            fut = pool.submit(child_fn, data_path, work.arch.to_dict(), dof, friction_hidden,
+                              run.child_budget(work.rung), seed + work.trial,
+                              str(children / f"{work.trial:05d}"))
         except BrokenProcessPool as exc:  # a worker died since the last wait: the pool
             fut = Future()  # is rebuilt below, and this trial handled as one that ran
             fut.set_exception(exc)
-        pending[fut] = (trial_id, arch, latency, attempt)
-        run.in_flight = len(pending)
+        pending[fut] = (work, attempt)
 
     try:
         while True:
             while len(pending) < workers:
-                nxt = run.next_trial()
-                if nxt is None:
+                work = run.next_work()
+                if work is None:
                     break
-                submit(*nxt, 0)
+                submit(work, 0)
             if not pending:
                 return
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             broken = []
             for fut in done:
-                trial_id, arch, latency, attempt = pending.pop(fut)
-                run.in_flight = len(pending)
+                work, attempt = pending.pop(fut)
                 try:
                     value = fut.result()
                 except BrokenProcessPool:
-                    broken.append((trial_id, arch, latency, attempt))
+                    broken.append((work, attempt))
                     continue
                 except Exception as exc:  # noqa: BLE001 - a child that fails is a result
                     if attempt == 0:
-                        submit(trial_id, arch, latency, 1)
+                        submit(work, 1)
                     else:
-                        run.finish(trial_id, arch, latency, None, str(exc))
+                        run.finish(work, None, str(exc))
                     continue
-                run.finish(trial_id, arch, latency, value)
+                run.finish(work, value)
             if broken:
                 broken += list(pending.values())
                 pending.clear()
-                run.in_flight = 0
                 pool.shutdown(wait=False, cancel_futures=True)
                 pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
                                initargs=(os.getpid(),))
-                for trial_id, arch, latency, attempt in sorted(broken, key=lambda b: b[0]):
+                for work, attempt in sorted(broken, key=lambda b: (b[0].trial, b[0].rung)):
                     if attempt == 0:
-                        submit(trial_id, arch, latency, 1)
+                        submit(work, 1)
                     else:
-                        run.finish(trial_id, arch, latency, None, "the worker process died twice")
+                        run.finish(work, None, "the worker process died twice")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -264,7 +271,8 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
            trials: int = 50, workers: int = 1, seed: int = 0,
            budget: ChildBudget | None = None, reward: Reward | None = None,
            resume: bool = False, progress: bool | Progress = False, child_fn=train_child,
-           ray_address: str | None = None, force: bool = False) -> SearchResult:
+           ray_address: str | None = None, force: bool = False,
+           noise_seeds: int = 0) -> SearchResult:
     """Search ``space`` for the most accurate child meeting ``constraint``.
 
     Counting rule: every proposal is a trial, including those over the deadline, which
@@ -275,7 +283,10 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
     One search per folder at a time (a lock beside it). ``force`` replaces an earlier
     search in ``out`` (only penndyn's, and only by a rename after the new one ended).
     ``progress`` (see ``penndyn.progress``): task ``search``, in trials; ``info`` has the
-    trial's journal ``record``, the ``result`` so far and ``best_error_percent``."""
+    trial's journal ``record``, the ``result`` so far and ``best_error_percent``.
+    ``noise_seeds``: after the trials, the best architecture trains at the full budget
+    with this many more seeds; the summary's ``noise`` sets their spread against the
+    gap between the best and the tenth-best architecture (``SearchResult.noise``)."""
     out = Path(out)
     if force and not resume and (out / SETTINGS).exists():  # replaced, after it ended
         written = _folders.writing(out, "search", force=True, resumable=True)
@@ -288,14 +299,16 @@ def search(data_path: str | os.PathLike[str], out: str | os.PathLike[str], *,
         result = _search(data_path, w.path, constraint=constraint, space=space,
                          method=method, trials=trials, workers=workers, seed=seed,
                          budget=budget, reward=reward, resume=resume, progress=progress,
-                         child_fn=child_fn, ray_address=ray_address)
+                         child_fn=child_fn, ray_address=ray_address,
+                         noise_seeds=noise_seeds)
         if w.replaces:
             result.folder = out
     return result
 
 
 def _search(data_path, out: Path, *, constraint, space, method, trials, workers, seed,
-            budget, reward, resume, progress, child_fn, ray_address) -> SearchResult:
+            budget, reward, resume, progress, child_fn, ray_address,
+            noise_seeds=0) -> SearchResult:
     space = space or SearchSpace()
     budget = budget or ChildBudget()
     if reward is None:
@@ -307,7 +320,7 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
     settings = {"method": method, "seed": seed, "space": asdict(space),
                 "target": constraint.target, "dof": constraint.dof,
                 "deadline_s": constraint.deadline_s, "int8": constraint.int8,
-                "budget": asdict(budget), "reward": asdict(reward), "data": str(data_path),
+                "budget": budget.settings(), "reward": asdict(reward), "data": str(data_path),
                 "trials": trials, "searcher": make_searcher(method, space, seed).settings(),
                 "child_split_seed": seed}
     _open_folder(out, settings, resume)
@@ -315,11 +328,10 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
     # every child of a search is validated on the same split (the search's seed); its
     # initial weights come from seed + trial: a split per trial would reward the luck of
     # the split (docs/nas.md)
-    child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden),
-                  {**asdict(budget), "split_seed": seed}, seed)
+    child_args = (str(data_path), constraint.dof, list(constraint.friction_hidden), seed)
     with Task(progress, "search", trials, "trial") as task:
         run = _SearchRun(out, constraint, reward, method, trials, task, searcher, records,
-                         replay=not restored)
+                         replay=not restored, budget=budget, split_seed=seed)
         if ray_address is not None:
             from penndyn.nas._ray import run_on_ray  # noqa: PLC0415
 
@@ -327,11 +339,46 @@ def _search(data_path, out: Path, *, constraint, space, method, trials, workers,
         else:
             _run_local(workers, run, child_fn, child_args, run.children)
     shutil.rmtree(run.children, ignore_errors=True)
+    run.result.fidelity = run.fidelity()
+    if noise_seeds and run.result.best is not None:
+        run.result.noise = _seed_noise(run, child_fn, child_args, noise_seeds, workers)
     summary = run.result.summary()
     atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2) + "\n")
     plot_search(run.result.trials, out / "search.png", 1e3 * constraint.deadline_s)
     _folders.write_manifest(out, "search", settings)  # complete: every file listed
     return run.result
+
+
+def _seed_noise(run: _SearchRun, child_fn, child_args, seeds: int, workers: int) -> dict:
+    """Train the best architecture ``seeds`` more times at the full budget (other initial
+    weights, the same split) in local workers, and compare the spread of its errors with
+    the gap between the best and the tenth-best architecture the search trained (at the
+    full budget when ten reached it, else with the estimates of the stopped ones)."""
+    data_path, dof, friction_hidden, seed = child_args
+    best = run.result.best
+    arch = Architecture.from_dict(best)
+    scratch = run.out / "noise"
+    with ProcessPoolExecutor(min(workers, seeds), mp_context=get_context("spawn"),
+                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
+        futures = [pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden,
+                               run.child_budget(run.budget.top), seed + 1_000_000 + k,
+                               str(scratch / f"{k:02d}")) for k in range(seeds)]
+        errors = [best["error_percent"]] + [float(f.result()["error_percent"])
+                                            for f in futures]
+    shutil.rmtree(scratch, ignore_errors=True)
+    full = sorted(t["error_percent"] for t in run.result.trials if t["status"] == "ok")
+    ranked, basis = full, "full budget"
+    if len(full) < 10:
+        ranked = sorted(t["error_percent"] for t in run.result.trials
+                        if t["status"] in ("ok", "stopped"))
+        basis = "full budget and estimates"
+    gap = ranked[9] - ranked[0] if len(ranked) >= 10 else None
+    spread = max(errors) - min(errors)
+    verdict = ("merit: the spread over seeds is smaller than the gap" if gap is not None
+               and spread < gap else "noise: the spread over seeds is not smaller than the "
+               "gap" if gap is not None else "n/a (fewer than ten architectures trained)")
+    return {"architecture": arch.to_dict(), "errors": errors, "spread": spread,
+            "gap_to_tenth": gap, "ranked_on": basis, "verdict": verdict}
 
 
 def _open_folder(out: Path, settings: dict, resume: bool) -> None:
@@ -368,87 +415,176 @@ def _restored_searcher(out: Path, method: str, space: SearchSpace, seed: int
 class _SearchRun:
     """One run of a search: the searcher, the journal, the trials so far and the best.
 
-    The runners (``_run_local``, ``run_on_ray``) ask ``next_trial()`` for work, report
-    with ``finish(...)`` and keep ``in_flight`` (trials being trained) up to date; every
-    trial, trained or not, goes through ``record``, which appends it to the journal first.
+    The runners (``_run_local``, ``run_on_ray``) ask ``next_work()`` for a training (a
+    new trial's first rung, or a promoted child's next one), train the child on
+    ``child_budget(work.rung)`` and report with ``finish(work, value)``; every trial,
+    trained or not, goes through ``record``, which appends it to the journal first. A
+    lower rung's result goes to ``rungs.jsonl`` first (a resumed search reuses it).
     """
 
     def __init__(self, out: Path, constraint: Constraint, reward: Reward, method: str,
                  trials: int, task: Task, searcher: Searcher, records: list[dict],
-                 replay: bool):
+                 replay: bool, budget: ChildBudget | None = None, split_seed: int = 0):
         """``records``: the journal so far; ``replay``: feed them to ``searcher`` (whose
         saved state could not be restored)."""
         self.out, self.constraint, self.reward, self.method = out, constraint, reward, method
         self.trials, self.task, self.searcher = trials, task, searcher
+        self.budget, self.split_seed = budget or ChildBudget(), split_seed
         self.result = SearchResult(folder=out)
         self.journal = out / JOURNAL
+        self.rung_journal = out / RUNGS
         self.children = out / "children"
         self.seen: dict[Architecture, dict] = {}
-        self.in_flight = 0
+        self.open: set[int] = set()  # proposed trials not journaled yet
+        self.promoted: list[Work] = []
+        self.at_rung: list[list[float]] = [[] for _ in range(self.budget.rungs)]
+        self.history: dict[int, dict[int, float]] = {}
+        self.calibration = Calibration(self.budget.rungs)
         for record in records:
             arch = Architecture.from_dict(record)
             if replay:
                 self.searcher.replay(arch, record["reward"])
             self._remember(record, arch)
+        journaled = {(int(r["trial"]), Architecture.from_dict(r)) for r in records}
+        self.rung_cache: dict[tuple[int, Architecture, int], dict] = {}
+        for line in read_journal_file(self.rung_journal):
+            key = (int(line["trial"]), Architecture.from_dict(line), int(line["rung"]))
+            if key[:2] in journaled:
+                self._rung_result(key[0], key[2], line["error_percent"])
+            else:  # in training when the search stopped: reused, not trained again
+                self.rung_cache[key] = line
+        for record in records:
+            if record.get("status") == "ok" and int(record["trial"]) in self.history:
+                self.calibration.add(self.history[int(record["trial"])],
+                                     record["error_percent"])
         _restore_best(out, self.children, self.result.best)
         # ids after the largest journaled one: a skipped line never makes two trials
         # share one
         self.next_id = max((int(r.get("trial", -1)) for r in self.result.trials),
                            default=-1) + 1
 
+    def fidelity(self) -> dict | None:
+        """What multi-fidelity spent and how well it estimated (None with one rung)."""
+        b = self.budget
+        if b.rungs == 1:
+            return None
+        trained = [t for t in self.result.trials if t["trained"]]
+        spent = sum(int(t.get("steps") or 0) for t in trained)
+        return {"rungs": b.rungs, "eta": b.eta,
+                "steps": [b.rung_steps(k) for k in range(b.rungs)],
+                "trainings_per_rung": [len(e) for e in self.at_rung[:-1]]
+                + [sum(t["status"] == "ok" for t in trained)],
+                "child_steps": spent,
+                "child_steps_at_full_budget": len(trained) * b.steps,
+                "saving": len(trained) * b.steps / spent if spent else None,
+                "estimate": self.calibration.quality()}
+
+    def child_budget(self, rung: int) -> dict:
+        return {**self.budget.for_rung(rung), "split_seed": self.split_seed}
+
+    def _rung_result(self, trial: int, rung: int, error: float) -> None:
+        self.at_rung[rung].append(error)
+        self.history.setdefault(trial, {})[rung] = error
+
     def _remember(self, rec: dict, arch: Architecture) -> bool:
         """Add a trial to the result; True when it is the new best."""
         self.result.trials.append(rec)
-        if rec["status"] == "ok":
+        if rec["status"] in ("ok", "stopped"):
             self.seen[arch] = rec
-        if _is_better(rec, self.result.best):  # only a trained child can be better
+        if _is_better(rec, self.result.best):  # only a fully trained child can be better
             self.result.best = rec
             return True
         return False
 
-    def record(self, trial_id, arch, status, error, latency, seconds=0.0) -> None:
+    def record(self, trial_id, arch, status, error, latency, seconds=0.0, **extra) -> None:
         over = latency > self.constraint.deadline_s
         r = self.reward(error, over) if status != "failed" else -self.reward.penalty
         rec = {"trial": trial_id, **arch.to_dict(), "latency_ms": 1e3 * latency,
                "over_deadline": over, "error_percent": error, "reward": r,
-               "trained": status == "ok", "status": status, "seconds": seconds,
-               "method": self.method}
+               "trained": status in ("ok", "stopped"), "status": status, "seconds": seconds,
+               "method": self.method, **extra}
         append_line(self.journal, rec)
+        self.open.discard(trial_id)
         self.searcher.observe(arch, r)
         best = self._remember(rec, arch)
         _save_controller(self.searcher, self.out, len(self.result.trials))
         if best:
             _install_best(self.out, self.children, trial_id)
-        if status == "ok":
+        if status in ("ok", "stopped"):
             shutil.rmtree(self.children / f"{trial_id:05d}", ignore_errors=True)
         leader = self.result.best
         self.task.step(len(self.result.trials), record=rec, result=self.result,
                        best_error_percent=None if leader is None else leader["error_percent"])
 
-    def next_trial(self):
-        """The next proposal that needs training, recording over-deadline and repeated
-        proposals on the way; None when the trial budget is spent."""
-        while len(self.result.trials) + self.in_flight < self.trials:
-            arch = self.searcher.propose()
-            latency = self.constraint.latency(arch)
-            trial_id = self.next_id
-            self.next_id += 1
-            if self.reward.use_latency and latency > self.constraint.deadline_s:
-                self.record(trial_id, arch, "over_deadline", None, latency)
-            elif arch in self.seen:
-                self.record(trial_id, arch, "cached", self.seen[arch]["error_percent"],
-                            latency)
+    def next_work(self) -> Work | None:
+        """The next training: a promoted child's next rung first, else the next proposal
+        that needs training (recording over-deadline and repeated proposals on the way,
+        and finishing rungs a stopped search had trained already); None when there is
+        none now."""
+        while True:
+            if self.promoted:
+                work = self.promoted.pop(0)
+            elif len(self.result.trials) + len(self.open) < self.trials:
+                work = self._propose()
+                if work is None:
+                    continue
             else:
-                return trial_id, arch, latency
+                return None
+            cached = self.rung_cache.pop((work.trial, work.arch, work.rung), None)
+            if cached is None:
+                return work
+            self.finish(work, {"error_percent": cached["error_percent"],
+                               "seconds": cached.get("seconds", 0.0)}, cached=cached)
+
+    def _propose(self) -> Work | None:
+        arch = self.searcher.propose()
+        latency = self.constraint.latency(arch)
+        trial_id = self.next_id
+        self.next_id += 1
+        if self.reward.use_latency and latency > self.constraint.deadline_s:
+            self.record(trial_id, arch, "over_deadline", None, latency)
+        elif arch in self.seen:
+            seen = self.seen[arch]
+            self.record(trial_id, arch, "cached", seen["error_percent"], latency,
+                        **({"estimated": True} if seen.get("estimated") else {}))
+        else:
+            self.open.add(trial_id)
+            return Work(trial_id, arch, latency, 0)
         return None
 
-    def finish(self, trial_id, arch, latency, value=None, error=None) -> None:
-        err = None if value is None else value["error_percent"]
+    def finish(self, work, value=None, error=None, cached: dict | None = None) -> None:
+        """The result of one training (``value``: the child function's dict, None when it
+        failed with ``error``)."""
+        err = None if value is None else float(value["error_percent"])
+        steps = self.budget.rung_steps(work.rung) or 0
         if err is None or not math.isfinite(err):
-            self.record(trial_id, arch, "failed", None, latency)
+            self.record(work.trial, work.arch, "failed", None, work.latency)
             self.result.trials[-1]["error"] = (error or "non-finite error")[:200]
-        else:
-            self.record(trial_id, arch, "ok", err, latency, value["seconds"])
+            return
+        if work.rung < self.budget.top:
+            self._rung_result(work.trial, work.rung, err)
+            if cached is None:
+                up = promoted(self.at_rung[work.rung], err, self.budget.eta)
+                append_line(self.rung_journal, {
+                    "trial": work.trial, **work.arch.to_dict(), "rung": work.rung,
+                    "steps": steps, "error_percent": err, "promoted": up,
+                    "seconds": value["seconds"]})
+            else:
+                up = bool(cached["promoted"])
+            if up:
+                self.promoted.append(work._replace(rung=work.rung + 1))
+                return
+            spent = sum(self.budget.rung_steps(k) or 0 for k in range(work.rung + 1))
+            self.record(work.trial, work.arch, "stopped",
+                        self.calibration.estimate(work.rung, err), work.latency,
+                        value["seconds"], estimated=True, rung=work.rung,
+                        rung_error_percent=err, steps=spent)
+            return
+        self.calibration.add(self.history.pop(work.trial, {}), err)
+        spent = sum(self.budget.rung_steps(k) or 0 for k in range(work.rung + 1))
+        extra = {"rung": work.rung, "steps": spent} if self.budget.steps is not None else {}
+        self.record(work.trial, work.arch, "ok", err, work.latency, value["seconds"],
+                    **extra)
 
 
 def plot_search(trials: list[dict], path: Path, deadline_ms: float) -> None:

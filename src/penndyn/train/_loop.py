@@ -200,7 +200,8 @@ def _epoch(model, optimizer, loss, batches: PhaseTensors, config, p_index: int,
         if batches.anchor is not None:
             pick = torch.randint(0, batches.anchor[0].shape[0], (config.batch_size,),
                                  generator=gen)
-            value = value + gravity_loss(*(x.index_select(0, pick) for x in batches.anchor))
+            value = value + gravity_loss(*(x if x is None else x.index_select(0, pick)
+                                           for x in batches.anchor))
         value.backward()
         optimizer.step()
         total += float(value.detach()) * min(config.batch_size, n - i)

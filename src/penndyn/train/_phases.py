@@ -104,7 +104,8 @@ class PhaseTensors:
     ``train``, ``val`` and ``anchor`` (step 3's static samples, whose g' is fitted)
     (q, qd, qdd, tau'), and for a chain model whose regressors fit
     ``REGRESSOR_BUDGET_BYTES`` the two regressors (Y without gravity, Y of gravity)
-    after them (``regressed``)."""
+    after them (``regressed``); the anchor's gravity loss needs no Y without gravity,
+    which it holds as None."""
 
     train: tuple[torch.Tensor, ...]
     val: tuple[torch.Tensor, ...] | None
@@ -120,15 +121,20 @@ class PhaseTensors:
             _regressor_bytes(d, dtype) for d in parts) <= REGRESSOR_BUDGET_BYTES
         cache = {} if cache is None else cache
 
-        def scaled(data: Dataset | None) -> tuple[torch.Tensor, ...] | None:
+        def scaled(data: Dataset | None, gravity_only: bool = False
+                   ) -> tuple[torch.Tensor, ...] | None:
             if data is None:
                 return None
             q, qd, qdd, tau = _tensors(data, dtype)
             out = (q, qd, qdd, tau * scale)
-            return (*out, *_chain_regressors(model, data, dtype, cache)) if regressed else out
+            if not regressed:
+                return out
+            if gravity_only:
+                return (*out, None, _gravity_regressor(model, data, dtype, cache))
+            return (*out, *_chain_regressors(model, data, dtype, cache))
 
-        return PhaseTensors(scaled(phase.train), scaled(phase.val), scaled(phase.anchor),
-                             regressed)
+        return PhaseTensors(scaled(phase.train), scaled(phase.val),
+                            scaled(phase.anchor, gravity_only=True), regressed)
 
 
 def _tensors(data: Dataset, dtype) -> tuple[torch.Tensor, ...]:
@@ -155,6 +161,22 @@ def _chain_regressors(model: LagrangianModel, data: Dataset, dtype, cache: dict
                                     gravity=False)
         cache[key] = (data, (torch.from_numpy(dynamics), torch.from_numpy(
             gravity_regressor(pin_model, data.q, dtype=as_held))))
+    return cache[key][1]
+
+
+def _gravity_regressor(model: LagrangianModel, data: Dataset, dtype, cache: dict
+                       ) -> torch.Tensor:
+    """Yg (B, n, 4 n) at ``data``'s states (``_chain_regressors``' second, computed
+    alone when the data set needs no other)."""
+    key = id(data)
+    if key in cache:
+        return cache[key][1][1]
+    key = ("gravity", id(data))
+    if key not in cache:
+        as_held = np.dtype(torch.empty((), dtype=dtype).numpy().dtype)
+        pin_model = chain_model(*model.chain.kinematic_rows())
+        cache[key] = (data, torch.from_numpy(gravity_regressor(pin_model, data.q,
+                                                               dtype=as_held)))
     return cache[key][1]
 
 
