@@ -168,7 +168,7 @@ def test_a_search_stopped_between_its_rung_and_journal_lines_resumes_to_the_same
     assert whole - done_before <= len(trained) <= whole - done_before + 1
 
 
-def test_the_search_reports_its_seed_noise_against_the_gaps(data, tmp_path):
+def test_the_search_reports_its_seed_noise_against_the_gaps(data, tmp_path, monkeypatch):
     c = Constraint("stm32f4", 3, 5e-3)
     r = search(data, tmp_path / "s", constraint=c, space=SPACE, method="random", trials=24,
                child_fn=budget_child, budget=BUDGET, noise_seeds=2)
@@ -179,6 +179,18 @@ def test_the_search_reports_its_seed_noise_against_the_gaps(data, tmp_path):
     saved = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert saved["noise"]["errors"] == noise["errors"]
     assert not (tmp_path / "s" / "noise").exists()
+    # a search resumed after it ended reuses its measurement: nothing is trained again
+    count = tmp_path / "trainings"
+    monkeypatch.setenv("PENNDYN_TEST_COUNT", str(count))
+    again = search(data, tmp_path / "s", constraint=c, space=SPACE, method="random",
+                   trials=24, child_fn=counting_child, budget=BUDGET, noise_seeds=2,
+                   resume=True)
+    assert not count.exists() and again.summary()["noise"] == noise
+    # more seeds than measured: trained
+    more = search(data, tmp_path / "s", constraint=c, space=SPACE, method="random",
+                  trials=24, child_fn=counting_child, budget=BUDGET, noise_seeds=3,
+                  resume=True)
+    assert len(count.read_text().split()) == 3 and len(more.noise["errors"]) == 4
 
 
 def test_search_cli_takes_the_child_budget_and_resumes_with_it(data, tmp_path, capsys):

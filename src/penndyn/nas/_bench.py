@@ -18,12 +18,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +32,13 @@ from penndyn._checks import output_file
 from penndyn._io import atomic_write_text, read_json
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
-from penndyn.nas._run import ChildBudget, _worker_init, append_line, read_journal_file, train_child
+from penndyn.nas._run import (
+    ChildBudget,
+    append_line,
+    read_journal_file,
+    train_child,
+    worker_pool,
+)
 from penndyn.nas._searchers import make_searcher
 from penndyn.nas._space import Architecture, Constraint, Reward, SearchError, SearchSpace
 from penndyn.progress import Progress, Task
@@ -188,9 +192,7 @@ def _train_runs(todo, done, journal, work, data_path, dof, constraint, budget, s
                 workers, child_fn, task: Task) -> None:
     """Train the (architecture, repeat) pairs of ``todo`` on ``workers`` processes; each
     finished run goes to the journal and ``done`` as it comes."""
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                             initializer=_worker_init,
-                             initargs=(os.getpid(),)) as pool:
+    with worker_pool(workers) as pool:
         futures = {pool.submit(child_fn, str(data_path), a.to_dict(), dof,
                                list(constraint.friction_hidden), budget.settings(), seed + k,
                                str(work / f"child{i}")): (a, k)

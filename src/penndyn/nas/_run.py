@@ -50,6 +50,13 @@ def _worker_init(parent: int | None = None) -> None:
             os._exit(1)
 
 
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """Spawned worker processes for children: one torch thread each, killed with the
+    search (``_worker_init``)."""
+    return ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                               initializer=_worker_init, initargs=(os.getpid(),))
+
+
 @functools.lru_cache(maxsize=2)
 def _load_data(path: str, mtime_ns: int, size: int):
     """The data set at ``path`` as it is now (the key holds its time and size, so a file
@@ -176,9 +183,7 @@ def _run_local(workers, run: _SearchRun, child_fn, child_args, children) -> None
     """Spawned worker processes (one torch thread each, reused). A worker that dies takes
     the pool with it: every training running then is retried once, then marked failed."""
     data_path, dof, friction_hidden, seed = child_args
-    context = get_context("spawn")
-    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
-                               initargs=(os.getpid(),))
+    pool = worker_pool(workers)
     pending: dict[Any, tuple[Work, int]] = {}
 
     def submit(work: Work, attempt: int) -> None:
@@ -220,8 +225,7 @@ def _run_local(workers, run: _SearchRun, child_fn, child_args, children) -> None
                 broken += list(pending.values())
                 pending.clear()
                 pool.shutdown(wait=False, cancel_futures=True)
-                pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init,
-                               initargs=(os.getpid(),))
+                pool = worker_pool(workers)
                 for work, attempt in sorted(broken, key=lambda b: (b[0].trial, b[0].rung)):
                     if attempt == 0:
                         submit(work, 1)
@@ -354,18 +358,12 @@ def _seed_noise(run: _SearchRun, child_fn, child_args, seeds: int, workers: int)
     weights, the same split) in local workers, and compare the spread of its errors with
     the gap between the best and the tenth-best architecture the search trained (at the
     full budget when ten reached it, else with the estimates of the stopped ones)."""
-    data_path, dof, friction_hidden, seed = child_args
     best = run.result.best
     arch = Architecture.from_dict(best)
-    scratch = run.out / "noise"
-    with ProcessPoolExecutor(min(workers, seeds), mp_context=get_context("spawn"),
-                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden,
-                               run.child_budget(run.budget.top), seed + 1_000_000 + k,
-                               str(scratch / f"{k:02d}")) for k in range(seeds)]
-        errors = [best["error_percent"]] + [float(f.result()["error_percent"])
-                                            for f in futures]
-    shutil.rmtree(scratch, ignore_errors=True)
+    errors = _measured_noise(run.out / SUMMARY, best, seeds)
+    if errors is None:
+        errors = [best["error_percent"]] + _train_seeds(run, child_fn, child_args, arch,
+                                                        seeds, workers)
     full = sorted(t["error_percent"] for t in run.result.trials if t["status"] == "ok")
     ranked, basis = full, "full budget"
     if len(full) < 10:
@@ -379,6 +377,34 @@ def _seed_noise(run: _SearchRun, child_fn, child_args, seeds: int, workers: int)
                "gap" if gap is not None else "n/a (fewer than ten architectures trained)")
     return {"architecture": arch.to_dict(), "errors": errors, "spread": spread,
             "gap_to_tenth": gap, "ranked_on": basis, "verdict": verdict}
+
+
+def _measured_noise(summary: Path, best: dict, seeds: int) -> list[float] | None:
+    """The errors an earlier run of this search measured for the same best child with
+    ``seeds`` more seeds (a resumed search that had ended), else None."""
+    try:
+        noise = json.loads(summary.read_text()).get("noise") or {}
+    except (OSError, ValueError):
+        return None
+    errors = noise.get("errors") or []
+    if (noise.get("architecture") == Architecture.from_dict(best).to_dict()
+            and len(errors) == seeds + 1 and errors[0] == best["error_percent"]):
+        return [float(e) for e in errors]
+    return None
+
+
+def _train_seeds(run: _SearchRun, child_fn, child_args, arch: Architecture, seeds: int,
+                 workers: int) -> list[float]:
+    """``arch``'s validation errors at the full budget for child seeds 1,000,000 on."""
+    data_path, dof, friction_hidden, seed = child_args
+    scratch = run.out / "noise"  # penndyn's, inside its own search folder
+    with worker_pool(min(workers, seeds)) as pool:
+        futures = [pool.submit(child_fn, data_path, arch.to_dict(), dof, friction_hidden,
+                               run.child_budget(run.budget.top), seed + 1_000_000 + k,
+                               str(scratch / f"{k:02d}")) for k in range(seeds)]
+        errors = [float(f.result()["error_percent"]) for f in futures]
+    shutil.rmtree(scratch, ignore_errors=True)
+    return errors
 
 
 def _open_folder(out: Path, settings: dict, resume: bool) -> None:
