@@ -298,9 +298,10 @@ def test_reproduce_real_quick(capsys, real_root):
     assert [r["split"] for r in payload["results"]] == ["given", "segments"]
     given = payload["results"][0]
     methods = [row["method"] for row in given["rows"]]
-    for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn+gp-blend", "penn-chain",
-              "penn-chain+knn", "penn-chain+mlp", "penn-chain+gp", "penn-chain+gp-blend",
-              "mlp", "least-squares", "knn", "gp"):
+    for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn+gp-blend", "penn+mlp+gp-blend",
+              "penn-chain", "penn-chain+knn", "penn-chain+mlp", "penn-chain+gp",
+              "penn-chain+gp-blend", "penn-chain+mlp+gp-blend", "mlp", "least-squares", "knn",
+              "gp"):
         assert m in methods
     for row in given["rows"]:
         if row["method"].endswith(("+mlp", "+gp")):
@@ -323,6 +324,14 @@ def test_reproduce_real_quick(capsys, real_root):
     # the GP row and the GP blends share one GP: the blend's b = 0 would be the GP itself
     blend = next(r for r in given["rows"] if r["method"] == "penn+gp-blend")
     assert len(blend["gp_blend"]) == 2 and all(0 <= b <= 1 for b in blend["gp_blend"])
+    # the residual MLP: each width the alternative MLP is tried at, the best on validation
+    residual = next(r for r in given["rows"] if r["method"] == "penn+mlp")
+    tried = residual["residual_width_validation_nmse"]
+    assert set(tried) == {"8", "16"}
+    assert residual["residual_as_large_as_penn_of"] == [int(min(tried, key=tried.get))] * 4
+    assert residual["selection_nmse"] == pytest.approx(min(tried.values()))
+    chained = next(r for r in given["rows"] if r["method"] == "penn+mlp+gp-blend")
+    assert len(chained["gp_blend"]) == 2 and chained["train_seconds"] >= residual["train_seconds"]
     assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:

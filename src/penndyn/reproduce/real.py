@@ -7,9 +7,11 @@ metric of the inverse-dynamics literature) and error % (100 ||tau_hat - tau|| / 
 
 * penndyn's models: PENN with the network mass model, TS-PENN where the log has static
   samples, both with the chain mass model where the folder has a URDF, and each of them
-  plus k nearest neighbours on its residual (``train.fit_residual``), and plus an MLP or
+  plus k nearest neighbours on its residual (``train.fit_residual``), plus an MLP or
   a sparse GP of its residual (``train.fit_learned_residual``; the same sizes and budget
-  as the alternatives', weighted per joint on validation);
+  as the alternatives', the MLP at each of their widths, weighted per joint on
+  validation), and the GP of the torque corrected by the model or by the model plus its
+  MLP residual (``train.fit_gp_blend``);
 * the alternatives: the black-box MLP of the same size and budget, least squares on the
   URDF's regressor, k nearest neighbours and a sparse Gaussian process.
 
@@ -80,6 +82,10 @@ LEARNED_RESIDUALS = ("+mlp", "+gp")
 #: The sparse GP of the torque corrected by the physics model (``fit_gp_blend``): the GP
 #: of the alternatives (fitted once per data set and split, shared with the ``gp`` row).
 GP_BLEND = "+gp-blend"
+#: The GP blend on the model plus its learned MLP residual (``+mlp``) instead of on the
+#: model alone: on SARCOS's segments split 0.0258 against the plain blend's 0.0265, on
+#: the Barrett WAM's given split 0.0083 against 0.0213 (test nMSE, one probe each).
+CHAINED_BLEND = "+mlp+gp-blend"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
 FIT_SPLIT = (0.8, 0.15, 0.05)
@@ -236,8 +242,9 @@ def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
 def _physics(method: str, real: RealData, fit_data: Dataset, config: train.TrainConfig,
              budget: RealBudget, parts, test: Dataset, shared_gp) -> list[dict[str, Any]]:
     """The PENN fit of ``method`` and the same plus k-NN, an MLP, a sparse GP on its
-    residual and the GP blend; or one row saying why it does not apply. ``shared_gp()``:
-    the alternatives' GP of this data set and split and its fit seconds."""
+    residual, the GP blend on the model and on the model plus its MLP residual; or one
+    row saying why it does not apply. ``shared_gp()``: the alternatives' GP of this data
+    set and split and its fit seconds."""
     kind = method.split("-")[0]
     if kind == "tspenn":  # the static thresholds penndyn train chooses: from the noise
         chosen = data_mod.static_tolerances(fit_data)
@@ -284,16 +291,34 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
     both = _row(method + RESIDUAL, hybrid, seconds + time.perf_counter() - started, parts,
                 test, {**info, **extra})
     rows = [base, both]
+    learned_mlp, mlp_seconds = None, 0.0
     for suffix in LEARNED_RESIDUALS:
         started = time.perf_counter()
-        learned = train.fit_learned_residual(result.model, *parts,
-                                             _learner(suffix[1:], fit_data.dof, config, budget))
+        # the residual MLP at every width the alternative MLP is tried at, the best on
+        # validation kept (on the Barrett WAM's given split 4 x 128 took PENN plus its
+        # MLP residual from 0.040 to 0.020 on validation, 0.027 to 0.012 on test)
+        widths = budget.widths if suffix == "+mlp" else (None,)
+        tried = {w: train.fit_learned_residual(
+            result.model, *parts, _learner(suffix[1:], fit_data.dof, config, budget, w))
+            for w in widths}
+        width = min(tried, key=lambda w: tried[w].validation_nmse)
+        learned = tried[width]
+        extra = {"residual_weights": learned.weights}
+        if suffix == "+mlp":
+            learned_mlp, mlp_seconds = learned, time.perf_counter() - started
+            extra.update(residual_as_large_as_penn_of=[width] * 4,
+                         residual_width_validation_nmse={
+                             str(w): tried[w].validation_nmse for w in tried})
         rows.append(_row(method + suffix, learned, seconds + time.perf_counter() - started,
-                         parts, test, {**info, "residual_weights": learned.weights}))
+                         parts, test, {**info, **extra}))
     gp, gp_seconds = shared_gp()
-    blended = train.fit_gp_blend(result.model, *parts, gp)
-    rows.append(_row(method + GP_BLEND, blended, seconds + gp_seconds + blended.fit_seconds,
-                     parts, test, {**info, "gp_blend": blended.blend}))
+    for label, base_model, spent in ((GP_BLEND, result.model, seconds),
+                                     (CHAINED_BLEND, learned_mlp, seconds + mlp_seconds)):
+        if base_model is None:
+            continue
+        blended = train.fit_gp_blend(base_model, *parts, gp)
+        rows.append(_row(method + label, blended, spent + gp_seconds + blended.fit_seconds,
+                         parts, test, {**info, "gp_blend": blended.blend}))
     return rows
 
 
@@ -506,6 +531,7 @@ def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
         settings = {**settings, "friction_heads": list(heads)}
     if method in PHYSICS:
         settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS),
+                    "residual_widths": list(widths), "chained": [CHAINED_BLEND],
                     "gp_blend": True,
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
@@ -546,11 +572,14 @@ def _markdown(payload: dict[str, Any]) -> str:
              "k-NN); k, weighting and b chosen on validation. k-NN and the residual draw "
              "their neighbours from the training and validation rows once chosen, and are "
              "ranked by their validation nMSE before that. `+mlp`, `+gp`: plus an MLP or a "
-             "sparse GP (the alternatives' sizes and budget) fitted to the model's residual, "
+             "sparse GP (the alternatives' sizes and budget; the MLP at each of their widths, "
+             "the best on validation kept) fitted to the model's residual, "
              "weighted per joint by w_j in [0, 1] chosen on validation. `+gp-blend`: the "
              "GP of the torque corrected by the model, tau_j = gp(tau)_j + b_j (model_j - "
              "gp(model)_j), gp(model) the same GP given the model's torque at the training "
-             "states, b_j in [0, 1] chosen on validation (b = 0: the GP alone). The network "
+             "states, b_j in [0, 1] chosen on validation (b = 0: the GP alone); "
+             "`+mlp+gp-blend` the same with the model plus its MLP residual as the "
+             "model. The network "
              "PENN is fitted at each width and friction model (structured head, network "
              "f(qd)) and the one of lowest validation nMSE kept. "
              f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
@@ -582,6 +611,9 @@ def _markdown(payload: dict[str, Any]) -> str:
                 if row["method"].endswith(LEARNED_RESIDUALS):
                     notes.append("residual weights " + " ".join(
                         f"{b:.2f}" for b in row["residual_weights"]))
+                if "residual_as_large_as_penn_of" in row:
+                    notes.append(f"residual MLP as large as the PENN "
+                                 f"{row['residual_as_large_as_penn_of'][0]} wide")
                 if "gp_blend" in row:
                     notes.append("physics blend " + " ".join(
                         f"{b:.2f}" for b in row["gp_blend"]))
