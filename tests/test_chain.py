@@ -408,9 +408,12 @@ def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path
     whole = train.train(data, config, settings, out=tmp_path / "whole")
     real_append = _state.append_log
 
+    rounds = [r["epoch"] for r in whole.log if r["phase"] == "dynamics"]
+    assert rounds  # killed after the phase's first round, before its checkpoint
+
     def killed(out_dir, record):
         real_append(out_dir, record)
-        if record["phase"] == "dynamics" and record["epoch"] == 2:
+        if record["phase"] == "dynamics" and record["epoch"] == rounds[0]:
             raise KeyboardInterrupt
 
     monkeypatch.setattr(_state, "append_log", killed)
@@ -432,3 +435,82 @@ def test_an_unknown_chain_optimizer_is_refused_in_one_line():
 
     with pytest.raises(PenndynError, match="chain_optimizer must be one of adam, lbfgs, got 'sgd'"):
         train.TrainConfig(chain_optimizer="sgd")
+
+
+def test_normal_equations_loss_is_the_phase_loss_and_feasible_keeps_the_fit():
+    """The quadratic the warm start returns is the phase's torque loss at any parameters
+    (speeds held), not only at its solution; moving a consistent solution along the
+    gram's null directions until a link is indefinite and projecting it back by
+    ``_feasible`` keeps the fit, where projecting the link alone does not."""
+    from penndyn.train import _chain_fit, _phases
+
+    friction = robots.load("robot-friction")
+    data = sim.simulate(friction, sim.random_trajectories(friction, 4, 6.0, "mixed", seed=3),
+                        6.0, rate=50.0, seed=3)
+    config = dataclasses.replace(train.chain_config(ModelConfig("penn", 3), friction),
+                                 alpha=10.0, chain_scale=(1.0, 0.1))
+    model = build(config).double()
+    phase = _phases.Phase("joint", list(model.parameters()), data, None, 1)
+    batches = _phases.PhaseTensors.of(model, phase)
+    loss = _phases.loss_fn(model, "torque", False)
+    with torch.no_grad():
+        quadratic = _chain_fit.warm_start(model, batches.train, frozen_gravity=False)
+        assert quadratic is not None
+        torch.testing.assert_close(quadratic.loss(model), loss(*batches.train),
+                                   rtol=1e-7, atol=1e-12)
+        gen = torch.Generator().manual_seed(0)
+        for p in model.chain.parameters():  # elsewhere than the start
+            p.add_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+        torch.testing.assert_close(quadratic.loss(model), loss(*batches.train),
+                                   rtol=1e-7, atol=1e-12)
+    n = 3
+    with torch.no_grad():
+        x = _chain_fit._current(model, model.friction_head.coefficients(torch.float64))
+    gram, count = quadratic.gram, quadratic.count
+    norms = gram.diagonal().clamp_min(1e-6 * float(gram.diagonal().mean())).sqrt()
+    values, vectors = torch.linalg.eigh(gram / norms[:, None] / norms[None, :])
+    null = vectors[:, values < 1e-9 * float(values.max())] / norms[:, None]
+    assert null.shape[1] > 0  # the chain has combinations no torque sees
+    floor = 1e-6 * float(model.chain._armature_scale)
+
+    def indefinite(y):
+        j = _chain_fit._pseudo_inertia(y[:10 * n].reshape(n, 10))
+        return float(torch.linalg.eigvalsh(j).min()) < -1e-3
+
+    moved = x + null @ (3.0 * null.T @ torch.ones(len(x), dtype=torch.float64)) / float(
+        (null.T @ torch.ones(len(x), dtype=torch.float64)).norm())
+    step = 1.0
+    while not indefinite(moved) and step < 1e6:  # far enough that a link is indefinite
+        step *= 4
+        moved = x + step * (moved - x)
+    assert indefinite(moved)
+
+    def increase(z):
+        d = z - moved
+        return float(d @ gram @ d) / count
+
+    plain = moved.clone()
+    plain[:10 * n] = _chain_fit._consistent(moved[:10 * n].reshape(n, 10), floor).reshape(-1)
+    kept = _chain_fit._feasible(moved, gram, n, floor, 0.0)
+    assert not indefinite(kept)
+    assert increase(kept) < 1e-3 * increase(plain), (increase(kept), increase(plain))
+
+
+def test_a_chain_tspenn_refines_without_the_static_anchor():
+    """TS-PENN's step 3 anchors g to the static samples' torque only where g and the
+    friction could trade (a friction network); a chain beside the structured head is
+    separated by its form, and the anchor would pull g toward static friction."""
+    from penndyn.train import _phases
+
+    robot = robots.load("robot-friction")
+    data = sim.simulate(robot, sim.random_trajectories(robot, 3, 4.0, "mixed", seed=2),
+                        4.0, rate=50.0, seed=2)
+    settings = train.TrainConfig(speed_tol=0.05, accel_tol=0.5, min_static=10)
+    train_set, val_set, _ = data.split((0.4, 0.3, 0.3), seed=0)
+    chain = build(train.chain_config(ModelConfig("tspenn", 3), robot))
+    network = build(dataclasses.replace(train.chain_config(ModelConfig("tspenn", 3), robot),
+                                        friction_head="structured+network"))
+    refine = _phases.phases_for(chain, train_set, val_set, settings)[-1]
+    assert refine.name == "refine" and refine.anchor is None
+    refine = _phases.phases_for(network, train_set, val_set, settings)[-1]
+    assert refine.anchor is not None and len(refine.anchor) >= 10

@@ -113,6 +113,13 @@ def arm(name: str, budget: ArmBudget, seed: int = 0) -> Robot:
     return robot.with_friction(law)
 
 
+#: How the chain's L-BFGS phases start (journaled, so that rows of an older start are
+#: refitted): ``least-squares`` (the consistent projection of the least-squares fit, and
+#: TS-PENN's step 3 anchored to the static samples) or ``polished`` (the fit's null
+#: directions used to reach consistency, L-BFGS on the normal equations, no anchor).
+CHAIN_START = "polished"
+
+
 def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a fit of ``method`` depends on: TS-PENN's own scaling threshold only
     for TS-PENN, the mass model and the physical parameters' learning rate only for the
@@ -126,13 +133,17 @@ def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
         out.pop("mass_model", None)
         out.pop("physical_lr_gain", None)
         out.pop("chain_optimizer", None)
+        out.pop("chain_start", None)
         return out
     if "mass_model" not in out:  # written before the chain: the networks, gain 1
         out.update(mass_model="network", physical_lr_gain=1.0)
     if out["mass_model"] != "chain":  # the networks train by Adam whatever it says
         out.pop("chain_optimizer", None)
-    elif "chain_optimizer" not in out:  # written before L-BFGS: Adam
-        out["chain_optimizer"] = "adam"
+        out.pop("chain_start", None)
+    else:
+        if "chain_optimizer" not in out:  # written before L-BFGS: Adam
+            out["chain_optimizer"] = "adam"
+        out.setdefault("chain_start", "least-squares")  # written before the polish
     return out
 
 
@@ -238,6 +249,7 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                 "friction_head": friction_head, "threads": threads, "mass_model": mass_model,
                 "physical_lr_gain": train.TrainConfig.physical_lr_gain,
                 "chain_optimizer": train.TrainConfig.chain_optimizer,
+                "chain_start": CHAIN_START,
                 "auto_scaling": {"spread": train.AUTO_SPREAD,
                                  "spread_tspenn": train.AUTO_SPREAD_TSPENN,
                                  "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}

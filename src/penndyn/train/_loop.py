@@ -33,6 +33,13 @@ LBFGS_HISTORY = 200
 LBFGS_ROUNDS = 100
 LBFGS_TOLERANCE = 1e-3
 LBFGS_PATIENCE = 5
+#: A stage also ends once its training loss is under this fraction of the mean squared
+#: target: an RMS error under 0.001 % of the RMS torque, below any bar and any sensor's
+#: noise (robot-coulomb's TS-PENN crept on from 1.6e-9 to 1.8e-10 over 95 rounds, 18 s;
+#: at 1e-8, 0.01 %, the UR5's PENN stopped at 0.012 % where it had reached 0.006 %).
+LBFGS_RESOLVED = 1e-10
+#: The most iterations of the polish on the normal equations (``_polish``).
+POLISH_ITERATIONS = 2000
 
 
 def run_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int,
@@ -96,16 +103,20 @@ def _run_lbfgs_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int
     """A chain model's phase through its regressors: full-batch L-BFGS (strong Wolfe line
     search) on the phase's loss over all its training samples, in rounds of
     ``LBFGS_ITERATIONS`` iterations (one log record each; at most the phase's epochs and
-    ``LBFGS_ROUNDS`` in all), keeping the round of best validation loss. Two stages: the
-    friction head's speeds (vc, vs) held at their start until a round lowers the training
-    loss by less than ``LBFGS_TOLERANCE`` (relative), then everything until the same;
-    either also ends when the validation loss has not improved for ``LBFGS_PATIENCE``
-    rounds. (Free from the start, L-BFGS's first long steps can drop a joint's Stribeck
-    term to zero, where its speed has no gradient left: robot-coulomb's joint 3 ended at
-    1.3 % so.) A round costs about an epoch of Adam, and the optimum of a few hundred
-    link parameters takes tens of rounds where Adam takes hundreds of epochs
-    (docs/models.md). The checkpoint is written when the phase ends, so a run killed
-    inside it repeats the phase whole: a resumed run gives the same weights."""
+    ``LBFGS_ROUNDS`` in all), keeping the round of best validation loss. A torque phase
+    starts from the consistent least-squares fit (``warm_start``) and, with the speeds
+    held, L-BFGS on its normal equations (``_polish``: the same loss, exact, at a gram
+    product per iteration). Two stages: the friction head's speeds (vc, vs) held at their
+    start until a round lowers the training loss by less than ``LBFGS_TOLERANCE``
+    (relative), then everything until the same; either also ends when the validation
+    loss has not improved for ``LBFGS_PATIENCE`` rounds, or once the training loss is
+    under ``LBFGS_RESOLVED`` of the mean squared target. (Free from the start, L-BFGS's
+    first long steps can drop a joint's Stribeck term to zero, where its speed has no
+    gradient left: robot-coulomb's joint 3 ended at 1.3 % so.) A round costs about an
+    epoch of Adam, and the optimum of a few hundred link parameters takes tens of rounds
+    where Adam takes hundreds of epochs (docs/models.md). The checkpoint is written when
+    the phase ends, so a run killed inside it repeats the phase whole: a resumed run
+    gives the same weights."""
     model = run.model
     for p in model.gravity_parameters():
         p.requires_grad_(not phase.frozen_gravity)
@@ -134,9 +145,15 @@ def _run_lbfgs_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int
     if phase.target == "torque" and first_epoch == 0:
         with torch.no_grad():
             before, weights = float(objective()), copy.deepcopy(model.state_dict())
-            warm_start(model, batches.train, phase.frozen_gravity)
-            if not float(objective()) < before:  # a start only where it helps
+            quadratic = warm_start(model, batches.train, phase.frozen_gravity,
+                                   anchored=batches.anchor is not None)
+            started = float(objective())
+            if not started < before:  # a start only where it helps
                 model.load_state_dict(weights)
+                quadratic = None
+        if quadratic is not None:
+            iterations = _polish(model, quadratic, stages[0], objective, started)
+    resolved = LBFGS_RESOLVED * float(torch.square(batches.train[3]).mean())
     model.train()
     with Task(run.progress, f"train {run.model_config.kind} ({phase.name}, L-BFGS)", rounds,
               "round") as task:
@@ -173,12 +190,49 @@ def _run_lbfgs_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int
                 task.step(epoch + 1, train_loss=train_loss, val_loss=val_loss)
                 epoch += 1
                 gain = (before - train_loss) / before if before > 0 else 0.0
-                if gain < LBFGS_TOLERANCE or best.bad >= LBFGS_PATIENCE:
+                if gain < LBFGS_TOLERANCE or best.bad >= LBFGS_PATIENCE or \
+                        train_loss < resolved:
                     break
             if best.weights is not None:  # the next stage starts from the best round
                 model.load_state_dict(best.weights)
     if run.out_dir is not None:  # phase done: the next one starts from here
         write_checkpoint(run, None, Best(weights=best.weights), p_index + 1, 0)
+
+
+def _polish(model, quadratic, params, objective, started: float) -> int:
+    """L-BFGS on the phase's loss as the normal equations give it (speeds held: exact,
+    and an iteration costs a product with a gram of a few hundred columns instead of a
+    pass over every sample's regressor), from the least-squares start made consistent,
+    in float64 (the model cast for it and back: in float32 the line search stalled on
+    the UR5's PENN at a mean squared loss of 7e-7, 0.012 %), to where L-BFGS stops
+    (``POLISH_ITERATIONS`` at most); kept where the phase's own loss fell. The
+    iterations it took."""
+    weights = copy.deepcopy(model.state_dict())
+    dtype = next(model.parameters()).dtype
+    model.double()
+    try:
+        optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=POLISH_ITERATIONS,
+                                      history_size=LBFGS_HISTORY,
+                                      line_search_fn="strong_wolfe",
+                                      tolerance_grad=0.0, tolerance_change=0.0)
+
+        def closure() -> torch.Tensor:
+            optimizer.zero_grad(set_to_none=True)
+            value = quadratic.loss(model)
+            value.backward()
+            return value
+
+        optimizer.step(closure)
+        taken = int(optimizer.state[params[0]].get("n_iter", 0))
+    finally:
+        model.to(dtype)
+        for p in params:
+            p.grad = None
+    with torch.no_grad():
+        if not float(objective()) < started:
+            model.load_state_dict(weights)
+            return 0
+    return taken
 
 
 def _epoch(model, optimizer, loss, batches: PhaseTensors, config, p_index: int,

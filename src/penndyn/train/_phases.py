@@ -29,7 +29,8 @@ class Phase:
     target: ``torque`` (the virtual torque of every sample) or ``gravity`` (g' on static
     samples, TS-PENN's step 1). ``frozen_gravity``: the gravity network gets no gradient
     (TS-PENN's step 2). ``anchor``: static samples whose gravity loss is added to every
-    batch (step 3 keeps step 1's separation of g and f).
+    batch (step 3 keeps step 1's separation of g and f; None where the model's form
+    separates them, ``_separated_by_form``).
     """
 
     name: str
@@ -77,6 +78,7 @@ def phases_for(model: LagrangianModel, train_set, val_set, config) -> list[Phase
         )
     val_static = val_set.static_mask(config.speed_tol, config.accel_tol)
     gravity_val = val_set.select(val_static) if val_static.sum() >= 10 else None
+    anchor = None if _separated_by_form(model) else train_set.select(static)
     return [
         _phase("gravity", model.gravity_parameters(), train_set.select(static),
                gravity_val, config.static_epochs, config, target="gravity"),
@@ -84,8 +86,17 @@ def phases_for(model: LagrangianModel, train_set, val_set, config) -> list[Phase
                train_set, val_set, config.epochs, config, frozen_gravity=True),
         _phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
                config, learning_rate=config.refine_learning_rate,
-               anchor=train_set.select(static)),
+               anchor=anchor),
     ]
+
+
+def _separated_by_form(model: LagrangianModel) -> bool:
+    """Whether the model's g and friction cannot trade against each other whatever the
+    torque loss: a chain's g(q) (linear in its links' first moments) beside a structured
+    friction head, which vanishes at rest (f(0) = 0). There step 3 needs no anchor on
+    the static samples; with one, g is pulled toward their torque, Coulomb friction at
+    |qd| <= speed_tol included."""
+    return model.chain is not None and model.friction_net is None
 
 
 def param_groups(model: LagrangianModel, params, config: TrainConfig) -> list[dict]:
