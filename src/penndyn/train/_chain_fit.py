@@ -120,7 +120,7 @@ def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
             best = (loss, x, vc, gram, right)
     if best is None:
         return None
-    loss, x, vc, gram, right = best
+    _, x, vc, gram, right = best
     count = target.numel()
     fit = NormalEquations(gram, right, x, _squared_residual(
         x, y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
