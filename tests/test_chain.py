@@ -514,3 +514,40 @@ def test_a_chain_tspenn_refines_without_the_static_anchor():
     assert refine.name == "refine" and refine.anchor is None
     refine = _phases.phases_for(network, train_set, val_set, settings)[-1]
     assert refine.anchor is not None and len(refine.anchor) >= 10
+
+
+def test_weighted_normal_equations_are_the_weighted_phase_loss():
+    """With a weight per joint (``TrainConfig.joint_weighting``) the warm start solves the
+    weighted loss: its quadratic equals the weighted torque loss at the start and at
+    other parameters, and its start fits the weighted loss at least as well as the
+    unweighted start does."""
+    from penndyn.train import _chain_fit, _phases
+
+    friction = robots.load("robot-friction")
+    data = sim.simulate(friction, sim.random_trajectories(friction, 4, 6.0, "mixed", seed=3),
+                        6.0, rate=50.0, seed=3)
+    config = dataclasses.replace(train.chain_config(ModelConfig("penn", 3), friction),
+                                 alpha=10.0, chain_scale=(1.0, 0.1))
+    weights = (0.2, 1.1, 1.7)
+    model, plain = build(config).double(), build(config).double()
+    plain.load_state_dict(model.state_dict())
+    phase = _phases.Phase("joint", list(model.parameters()), data, None, 1,
+                          joint_weights=weights)
+    batches = _phases.PhaseTensors.of(model, phase)
+    weighted = _phases.loss_fn(model, "torque", False, weights)
+    with torch.no_grad():
+        quadratic = _chain_fit.warm_start(model, batches.train, frozen_gravity=False,
+                                          weights=weights)
+        torch.testing.assert_close(quadratic.loss(model), weighted(*batches.train),
+                                   rtol=1e-7, atol=1e-12)
+        gen = torch.Generator().manual_seed(1)
+        for p in model.chain.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+        torch.testing.assert_close(quadratic.loss(model), weighted(*batches.train),
+                                   rtol=1e-7, atol=1e-12)
+        _chain_fit.warm_start(plain, batches.train, frozen_gravity=False)
+        assert not torch.allclose(weighted(*batches.train),
+                                  _phases.loss_fn(model, "torque", False)(*batches.train))
+        _chain_fit.warm_start(model, batches.train, frozen_gravity=False, weights=weights)
+        assert float(weighted(*batches.train)) <= float(
+            _phases.loss_fn(plain, "torque", False, weights)(*batches.train)) * (1 + 1e-9)

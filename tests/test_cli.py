@@ -148,6 +148,18 @@ def test_train_evaluate_control(capsys, tmp_path):
                          "--hidden", "8", "--out", str(tmp_path / "y"))
     assert status == 0 and "(auto (joint torque spread inf): scalar:" in out
     assert "test error per joint" in out
+    # the per-joint scale weighs the joints by their torque's variation, and says so
+    status, out, _ = run(capsys, "train", str(data), "--model", "penn", "--epochs", "1",
+                         "--hidden", "8", "--alpha", "per-joint", "--out", str(tmp_path / "w"),
+                         "--json", str(tmp_path / "w.json"))
+    weights = json.loads((tmp_path / "w.json").read_text())["joint_weights"]
+    assert status == 0 and "loss weight per joint" in out and len(weights) == 3
+    assert np.mean(weights) == pytest.approx(1.0, rel=1e-4)
+    status, out, _ = run(capsys, "train", str(data), "--model", "penn", "--epochs", "1",
+                         "--hidden", "8", "--alpha", "per-joint", "--joint-weighting", "none",
+                         "--out", str(tmp_path / "w2"), "--json", str(tmp_path / "w2.json"))
+    assert status == 0 and "loss weight per joint" not in out
+    assert json.loads((tmp_path / "w2.json").read_text())["joint_weights"] is None
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text("{not json")

@@ -76,3 +76,11 @@ def test_the_cli_takes_the_main_jobs_defaults_from_the_library():
     settings = pipeline.RunSettings()
     for name in ("robot", "seconds", "trajectories", "rate", "epochs", "eval_seconds", "seed"):
         assert getattr(args, name) == getattr(settings, name), name
+
+
+def test_documented_joint_weighting_matches_the_code():
+    from penndyn.train._config import JOINT_WEIGHT_CAP
+
+    flat = " ".join(DOC.split())
+    assert f"`{train.TrainConfig.joint_weighting}` (the default)" in flat
+    assert f"capped at {JOINT_WEIGHT_CAP:g}" in flat

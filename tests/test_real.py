@@ -33,6 +33,17 @@ def _table(rows: int, dof: int, seed: int = 0, noise: float = 0.0,
     return Dataset(t=t, q=q, qd=qd, qdd=qdd, tau_m=tau)
 
 
+class _SineModel:
+    """A model whose torque is gains * sin(q) (N m), for ``_table``'s logs."""
+
+    def __init__(self, gains):
+        self.gains = np.array(gains)
+
+    def latents(self, q, qd, qdd):
+        total = np.sin(q) * self.gains
+        return {"total": total, "gravity": total, "friction": 0 * total}
+
+
 # -- metric -----------------------------------------------------------------------------------
 def test_nmse_is_mse_over_each_joints_variance():
     rng = np.random.default_rng(1)
@@ -197,6 +208,54 @@ def test_mlp_residual_learns_what_the_physics_misses_and_only_there():
         np.mean(test.tau_m[:, 1] ** 2))
 
 
+def test_pick_per_joint_takes_each_joints_best_model_on_validation():
+    """Two models each right on one joint: the per-joint pick is right on both, takes its
+    columns from the right model, and ranks a k-NN residual by the validation scores it
+    was chosen by (not by the validation rows it has since memorized)."""
+    data = _table(1500, 2)
+    tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
+
+    first, second = _SineModel([1.0, 0.5]), _SineModel([0.3, 2.0])  # right on joint 0, on joint 1
+    picked = train.pick_per_joint({"first": first, "second": second}, val)
+    assert picked.picks == [0, 1] and picked.names == ["first", "second"]
+    pred = picked.latents(test.q, test.qd, test.qdd)["total"]
+    np.testing.assert_allclose(pred, test.tau_m, atol=1e-9)
+    assert picked.validation_nmse < 1e-12
+    knn = train.fit_knn(tr, val)  # its validation rows are now its neighbours
+    assert knn.validation_nmse_per_joint is not None
+    assert min(knn.validation_nmse_per_joint) > 0
+    picked = train.pick_per_joint({"knn": knn, "second": second}, val)
+    assert picked.validation_nmse_per_joint[0] == pytest.approx(
+        knn.validation_nmse_per_joint[0])
+    with pytest.raises(DataError, match="at least one candidate"):
+        train.pick_per_joint({}, val)
+
+
+def test_the_benchmarks_per_joint_row_scores_the_per_joint_model():
+    """The report's per-joint row, composed from the candidates' rows, has the scores of
+    ``pick_per_joint``'s model on every part (error % overall included)."""
+    from penndyn.metrics import joint_scores
+    from penndyn.reproduce import real
+
+    data = _table(900, 3, noise=0.05)
+    tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
+
+    models = {"penn": _SineModel([1.0, 1.5, 3.3]), "penn+mlp": _SineModel([0.9, 2.0, 2.5]),
+              "penn+gp": _SineModel([1.2, 1.0, 3.0])}
+    seconds = {"penn": 1.0, "penn+mlp": 1.5, "penn+gp": 2.0}  # each includes the PENN's
+    rows = [real._row(name, m, seconds[name], (tr, val), test) for name, m in models.items()]
+    (composite,) = real._per_joint_rows(rows, (tr, val), test)
+    picked = train.pick_per_joint(models, val)
+    assert composite["per_joint_picks"] == picked.names
+    assert len(set(picked.names)) > 1  # a real mix of models
+    for part, d in (("train", tr), ("validation", val), ("test", test)):
+        want = joint_scores(picked.latents(d.q, d.qd, d.qdd)["total"], d.tau_m)
+        assert composite[part]["error_percent"] == pytest.approx(want["error_percent"],
+                                                                 rel=1e-9)
+        np.testing.assert_allclose(composite[part]["nmse_per_joint"], want["nmse_per_joint"])
+    assert composite["train_seconds"] == pytest.approx(2.5)  # the PENN once, each hybrid
+
+
 def test_sparse_gp_fits_a_smooth_function():
     data = _table(600, 2, noise=0.01)
     tr, val, test = train.split_for_training(data, train.TrainConfig(validation="rows"))
@@ -299,9 +358,9 @@ def test_reproduce_real_quick(capsys, real_root):
     given = payload["results"][0]
     methods = [row["method"] for row in given["rows"]]
     for m in ("penn", "penn+knn", "penn+mlp", "penn+gp", "penn+gp-blend", "penn+mlp+gp-blend",
-              "penn-chain", "penn-chain+knn", "penn-chain+mlp", "penn-chain+gp",
-              "penn-chain+gp-blend", "penn-chain+mlp+gp-blend", "mlp", "least-squares", "knn",
-              "gp"):
+              "penn+mlp+knn", "penn-chain", "penn-chain+knn", "penn-chain+mlp", "penn-chain+gp",
+              "penn-chain+gp-blend", "penn-chain+mlp+gp-blend", "penn-chain+mlp+knn", "mlp",
+              "least-squares", "knn", "gp"):
         assert m in methods
     for row in given["rows"]:
         if row["method"].endswith(("+mlp", "+gp")):
@@ -332,6 +391,22 @@ def test_reproduce_real_quick(capsys, real_root):
     assert residual["selection_nmse"] == pytest.approx(min(tried.values()))
     chained = next(r for r in given["rows"] if r["method"] == "penn+mlp+gp-blend")
     assert len(chained["gp_blend"]) == 2 and chained["train_seconds"] >= residual["train_seconds"]
+    # k-NN on PENN plus its MLP residual: the neighbours' torque corrected by that model
+    knn_chained = next(r for r in given["rows"] if r["method"] == "penn+mlp+knn")
+    assert knn_chained["train_seconds"] >= residual["train_seconds"]
+    assert knn_chained["residual_k"] is None or len(knn_chained["blend"]) == 2
+    # the per-joint pick: each joint from the candidate of lowest validation nMSE there
+    for base in ("penn", "penn-chain"):
+        composite = next(r for r in given["rows"] if r["method"] == base + "+per-joint")
+        group = {r["method"]: r for r in given["rows"] if r["method"] in composite["candidates"]}
+        assert base in group and len(group) >= 5
+        for j, name in enumerate(composite["per_joint_picks"]):
+            scores = {m: r["selection_nmse_per_joint"][j] for m, r in group.items()}
+            assert scores[name] == min(scores.values())
+            assert composite["test"]["nmse_per_joint"][j] == group[name]["test"][
+                "nmse_per_joint"][j]
+        assert composite["selection_nmse"] <= min(r["selection_nmse"] for r in group.values()
+                                                  if "+knn" not in r["method"]) + 1e-12
     assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:

@@ -148,8 +148,8 @@ def test_divergence_stops_with_a_clear_message(small_data, tmp_path, monkeypatch
     real = _loop.loss_fn
     calls = {"n": 0}
 
-    def poisoned(model, target, compiled):
-        fn = real(model, target, compiled)
+    def poisoned(model, target, compiled, weights=None):
+        fn = real(model, target, compiled, weights)
 
         def loss(*a):
             calls["n"] += 1
@@ -354,3 +354,46 @@ def test_the_model_configuration_a_caller_gets_is_the_clis():
                        (True, "> 0"), ("-1", "> 0")):
         with pytest.raises(PenndynError, match=match):
             train.alpha_option(bad)
+
+
+def test_variance_joint_weighting_makes_the_loss_the_joints_mean_nmse():
+    """With the per-joint scale (exponent 1: every joint's virtual RMS alike) the
+    ``variance`` weights make the torque loss 100 / mean(ratio) times the mean over the
+    joints of their nMSE on the training rows (ratio: mean square over variance), so a
+    joint whose torque is mostly a constant counts by its variation; without the per-joint
+    scale, or with ``none``, the loss is unweighted."""
+    from penndyn.metrics import nmse_per_joint
+    from penndyn.models import build
+    from penndyn.train import _phases
+    from penndyn.train._scaling import scale_model
+
+    robot = robots.load("robot-7dof")
+    data = sim.simulate(robot, sim.random_trajectories(robot, 3, 4.0, "mixed", seed=5), 4.0,
+                        rate=50.0, seed=5)
+    mc, source = scale_model(ModelConfig("penn", 7), data, "auto")
+    assert "per joint" in source and "^1" in source  # exponent 1: virtual RMS alike
+    model = build(mc).double()
+    weights = _phases.joint_weights(model, data, train.TrainConfig())
+    tau = data.tau_m.astype(np.float64)
+    ratio = np.mean(tau * tau, axis=0) / np.var(tau, axis=0)
+    np.testing.assert_allclose(weights, ratio / ratio.mean(), rtol=1e-5)
+    assert max(weights) / min(weights) > 2  # the arm's joints differ: a real test
+    phase = _phases.Phase("joint", list(model.parameters()), data, None, 1)
+    batches = _phases.PhaseTensors.of(model, phase)
+    with torch.no_grad():
+        loss = float(_phases.loss_fn(model, "torque", False, weights)(*batches.train))
+        pred = model.torque(*(torch.tensor(a, dtype=torch.float64)
+                              for a in (data.q, data.qd, data.qdd))).numpy()
+    expected = 100.0 / ratio.mean() * float(np.mean(nmse_per_joint(pred, tau)))
+    assert loss == pytest.approx(expected, rel=5e-3)  # alpha and k kept to 3-4 digits
+    assert _phases.joint_weights(model, data, train.TrainConfig(joint_weighting="none")) \
+        is None
+    scalar, _ = scale_model(ModelConfig("penn", 7), data, "scalar")
+    assert _phases.joint_weights(build(scalar), data, train.TrainConfig()) is None
+    # auto: the chain is not weighted unless asked
+    chain = train.chain_config(mc, robot)
+    assert _phases.joint_weights(build(chain), data, train.TrainConfig()) is None
+    assert _phases.joint_weights(build(chain), data,
+                                 train.TrainConfig(joint_weighting="variance")) == weights
+    with pytest.raises(PenndynError, match="joint_weighting must be one of auto, variance, none"):
+        train.TrainConfig(joint_weighting="rms")

@@ -69,6 +69,13 @@ def add_parsers(sub) -> None:
                    default="trajectories", help="how validation and test samples are cut: "
                    "whole trajectories (unseen motion), segments of equal duration (unseen "
                    "stretches) or random rows (interpolation between training states)")
+    p.add_argument("--joint-weighting", choices=list(train.JOINT_WEIGHTINGS),
+                   default=train.TrainConfig.joint_weighting,
+                   help="with a per-joint torque scale: variance weighs each joint's squared "
+                   "error by its torque's mean square over its variance (the loss is the "
+                   "joints' mean nMSE: a joint whose torque is mostly a constant counts by "
+                   "its variation); none: one unweighted MSE; auto (the default): variance "
+                   "for the network mass model, none for the chain")
     p.add_argument("--static-epochs", type=count(0), default=train.TrainConfig.static_epochs)
     p.add_argument("--refine-epochs", type=count(0), default=train.TrainConfig.refine_epochs,
                    help="tspenn: epochs of joint refinement after the two steps (0: the "
@@ -327,6 +334,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         refine_epochs=args.refine_epochs, batch_size=args.batch_size,
         learning_rate=args.lr, patience=args.patience, speed_tol=speed_tol,
         accel_tol=accel_tol, seed=args.seed, threads=args.threads, compile=args.compile,
+        joint_weighting=args.joint_weighting,
     )
     result = train.train(data, config, tc, out=args.out, alpha=alpha, resume=args.resume,
                          progress=progress(), force=args.force)
@@ -344,6 +352,10 @@ def cmd_train(args: argparse.Namespace) -> int:
              "--steps)", None: "convergence not judged"}[m.get("converged")]
     print(f"  {budget}, validation by {m['validation_split']}: {state}; on its own training "
           f"rows {m['train_error_percent']:.3f} %, nMSE {_nmse(m['train_nmse_per_joint'])}")
+    if m.get("joint_weights"):
+        print("  loss weight per joint (mean square over variance of each joint's "
+              "torque): " + " ".join(f"{w:.3g}"
+                                                               for w in m["joint_weights"]))
     if m.get("friction_law"):
         law = robots.JointFriction.make(data.dof, **m["friction_law"])
         print(f"  identified friction: {law.describe()}")

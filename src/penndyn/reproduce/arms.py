@@ -123,20 +123,22 @@ CHAIN_START = "polished"
 def _row_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
     """The settings a fit of ``method`` depends on: TS-PENN's own scaling threshold only
     for TS-PENN, the mass model and the physical parameters' learning rate only for the
-    PENNs, the chain's optimizer only for the chain (a journal from before these settings
-    existed keeps the rows they leave)."""
+    PENNs (and the torque loss's joint weighting), the chain's optimizer only for the
+    chain (a journal from before these settings existed keeps the rows they leave)."""
     auto = dict(settings.get("auto_scaling") or {})
     if method != "tspenn":
         auto.pop("spread_tspenn", None)
     out = {**settings, "auto_scaling": auto}
     if method not in ("tspenn", "penn"):
         out.pop("mass_model", None)
+        out.pop("joint_weighting", None)
         out.pop("physical_lr_gain", None)
         out.pop("chain_optimizer", None)
         out.pop("chain_start", None)
         return out
     if "mass_model" not in out:  # written before the chain: the networks, gain 1
         out.update(mass_model="network", physical_lr_gain=1.0)
+    out.setdefault("joint_weighting", "none")  # written before the loss's joint weights
     if out["mass_model"] != "chain":  # the networks train by Adam whatever it says
         out.pop("chain_optimizer", None)
         out.pop("chain_start", None)
@@ -250,6 +252,9 @@ def reproduce_arms(out: Path, quick: bool = False, arms=ARMS, methods=METHODS,
                 "physical_lr_gain": train.TrainConfig.physical_lr_gain,
                 "chain_optimizer": train.TrainConfig.chain_optimizer,
                 "chain_start": CHAIN_START,
+                # what the default weighting is for this mass model (auto: none for the chain)
+                "joint_weighting": train.effective_joint_weighting(train.TrainConfig(),
+                                                                   mass_model),
                 "auto_scaling": {"spread": train.AUTO_SPREAD,
                                  "spread_tspenn": train.AUTO_SPREAD_TSPENN,
                                  "exponent": train.AUTO_JOINT_SCALE_EXPONENT}}

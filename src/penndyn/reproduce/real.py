@@ -10,8 +10,8 @@ metric of the inverse-dynamics literature) and error % (100 ||tau_hat - tau|| / 
   plus k nearest neighbours on its residual (``train.fit_residual``), plus an MLP or
   a sparse GP of its residual (``train.fit_learned_residual``; the same sizes and budget
   as the alternatives', the MLP at each of their widths, weighted per joint on
-  validation), and the GP of the torque corrected by the model or by the model plus its
-  MLP residual (``train.fit_gp_blend``);
+  validation), the GP of the torque corrected by the model or by the model plus its
+  MLP residual (``train.fit_gp_blend``) and k-NN on the model plus its MLP residual;
 * the alternatives: the black-box MLP of the same size and budget, least squares on the
   URDF's regressor, k nearest neighbours and a sparse Gaussian process.
 
@@ -86,6 +86,15 @@ GP_BLEND = "+gp-blend"
 #: model alone: on SARCOS's segments split 0.0258 against the plain blend's 0.0265, on
 #: the Barrett WAM's given split 0.0083 against 0.0213 (test nMSE, one probe each).
 CHAINED_BLEND = "+mlp+gp-blend"
+#: k-NN on the model plus its learned MLP residual (``fit_residual`` with ``+mlp`` as the
+#: base): the neighbours' torque corrected by the smoother model, where the test states
+#: lie between training states.
+CHAINED_KNN = "+mlp+knn"
+#: Per joint, the model of lowest validation nMSE among a physics model and its hybrids
+#: (``train.pick_per_joint``), composed from their rows (every score is per joint or
+#: follows from the per-joint ones). Rows ranked by validation rows they had memorized
+#: (k-NN residuals journaled without their selection scores) are not candidates.
+PER_JOINT = "+per-joint"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
 FIT_SPLIT = (0.8, 0.15, 0.05)
@@ -232,9 +241,12 @@ def _row(method: str, model: Any, seconds: float, parts, test: Dataset,
     # the nMSE a model was chosen by: k-NN and the residual score their choice on the
     # validation rows before they join the neighbours
     chosen = getattr(model, "validation_nmse", validation["nmse"])
+    per_joint = getattr(model, "validation_nmse_per_joint", None)
     return {"method": method, "train_seconds": seconds,
             "train": _scores(total["train"], fit_rows),
             "validation": validation, "selection_nmse": chosen,
+            "selection_nmse_per_joint": (validation["nmse_per_joint"] if per_joint is None
+                                         else per_joint),
             "test": _scores(total["test"], test),
             "stretch": np.round(total["test"][:STRETCH], 5).tolist(), **(extra or {})}
 
@@ -319,7 +331,62 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
         blended = train.fit_gp_blend(base_model, *parts, gp)
         rows.append(_row(method + label, blended, spent + gp_seconds + blended.fit_seconds,
                          parts, test, {**info, "gp_blend": blended.blend}))
+    if learned_mlp is not None:
+        hybrid = train.fit_residual(learned_mlp, *parts)
+        rows.append(_row(method + CHAINED_KNN, hybrid,
+                         seconds + mlp_seconds + hybrid.fit_seconds, parts, test,
+                         {**info, "residual_k": hybrid.k, "residual_weights": hybrid.weights,
+                          "blend": hybrid.blend}))
     return rows
+
+
+def _selection_per_joint(row: dict[str, Any]) -> list[float] | None:
+    """The per-joint validation nMSE a row was chosen by; None where it is not known (a
+    k-NN residual journaled before it was kept: its validation rows are its neighbours)."""
+    if "selection_nmse_per_joint" in row:
+        return row["selection_nmse_per_joint"]
+    return None if row["method"].endswith(RESIDUAL) else row["validation"]["nmse_per_joint"]
+
+
+def _per_joint_rows(rows: list[dict[str, Any]], parts, test: Dataset) -> list[dict[str, Any]]:
+    """For every physics model among ``rows``, the row of ``train.pick_per_joint`` over it
+    and its hybrids: per joint the candidate of lowest validation nMSE, its scores on
+    every part (error % overall from the per-joint ones and each joint's torque norm)."""
+    out = []
+    norms = {name: np.linalg.norm(np.asarray(d.tau_m, np.float64), axis=0)
+             for name, d in (("train", parts[0]), ("validation", parts[1]), ("test", test))}
+    for method in PHYSICS:
+        group = [r for r in rows if "test" in r and r["method"].split("+")[0] == method
+                 and not r["method"].endswith(PER_JOINT) and _selection_per_joint(r)]
+        if len(group) < 2:
+            continue
+        table = np.array([_selection_per_joint(r) for r in group])
+        picks = [int(i) for i in np.argmin(table, axis=0)]
+
+        def composed(part: str, picks=picks, group=group) -> dict[str, Any]:
+            nmse = [group[i][part]["nmse_per_joint"][j] for j, i in enumerate(picks)]
+            error = np.array([group[i][part]["error_percent_per_joint"][j]
+                              for j, i in enumerate(picks)])
+            n = norms[part]
+            total = 100.0 * float(np.linalg.norm(error / 100.0 * n) / np.linalg.norm(n))
+            return {"nmse": float(np.mean(nmse)), "nmse_per_joint": nmse,
+                    "error_percent": total, "error_percent_per_joint": error.tolist()}
+
+        base = next((r for r in group if r["method"] == method), group[0])
+        seconds = base["train_seconds"] + sum(r["train_seconds"] - base["train_seconds"]
+                                              for r in group if r is not base)
+        chosen = [float(table[i, j]) for j, i in enumerate(picks)]
+        out.append({"method": method + PER_JOINT, "train_seconds": seconds,
+                    "train": composed("train"), "validation": composed("validation"),
+                    "selection_nmse": float(np.mean(chosen)),
+                    "selection_nmse_per_joint": chosen,
+                    "test": composed("test"),
+                    "stretch": [[group[i]["stretch"][t][j] for j, i in enumerate(picks)]
+                                for t in range(len(base["stretch"]))],
+                    "per_joint_picks": [group[i]["method"] for i in picks],
+                    "candidates": [r["method"] for r in group],
+                    **{k: base[k] for k in ("converged", "optimizer_steps") if k in base}})
+    return out
 
 
 def _learner(kind: str, dof: int, config: train.TrainConfig, budget: RealBudget,
@@ -461,6 +528,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                         done[key] = fitted
                     rows += done[key]
                     task.step(task.done + 1, fit=f"{real.name} {split} {method}")
+                own = [r for r in rows if r["method"].split("+")[0] in PHYSICS]
+                rows = own + _per_joint_rows(rows, parts, test) + rows[len(own):]
                 results.append({
                     "data": real.name, "split": split, "dof": real.train.dof,
                     "validation": cfg.validation,
@@ -531,7 +600,10 @@ def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
         settings = {**settings, "friction_heads": list(heads)}
     if method in PHYSICS:
         settings = {**settings, "learned_residuals": list(LEARNED_RESIDUALS),
-                    "residual_widths": list(widths), "chained": [CHAINED_BLEND],
+                    "residual_widths": list(widths), "chained": [CHAINED_BLEND, CHAINED_KNN],
+                    "joint_weighting": train.effective_joint_weighting(
+                        train.TrainConfig(), "chain" if method.endswith("-chain")
+                        else "network"),
                     "gp_blend": True,
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
@@ -578,8 +650,15 @@ def _markdown(payload: dict[str, Any]) -> str:
              "GP of the torque corrected by the model, tau_j = gp(tau)_j + b_j (model_j - "
              "gp(model)_j), gp(model) the same GP given the model's torque at the training "
              "states, b_j in [0, 1] chosen on validation (b = 0: the GP alone); "
-             "`+mlp+gp-blend` the same with the model plus its MLP residual as the "
-             "model. The network "
+             "`+mlp+gp-blend` and `+mlp+knn` the same with the model plus its MLP "
+             "residual as the model. `+per-joint`: per joint, the one of the model and "
+             "its hybrids with the lowest validation nMSE on that joint "
+             "(`train.pick_per_joint`; a k-NN residual journaled without the validation "
+             "scores it was chosen by is not a candidate). The PENNs' torque loss weighs "
+             "each joint by its torque's mean square over its variance "
+             "(`--joint-weighting`'s default for the network mass model where the joints "
+             "are scaled one by one): the loss is the joints' mean "
+             "nMSE. The network "
              "PENN is fitted at each width and friction model (structured head, network "
              "f(qd)) and the one of lowest validation nMSE kept. "
              f"Budget: {payload['budget']['steps']} optimizer steps for PENN and MLP; GP "
@@ -614,6 +693,10 @@ def _markdown(payload: dict[str, Any]) -> str:
                 if "residual_as_large_as_penn_of" in row:
                     notes.append(f"residual MLP as large as the PENN "
                                  f"{row['residual_as_large_as_penn_of'][0]} wide")
+                if "per_joint_picks" in row:
+                    notes.append("per joint: " + " ".join(
+                        m.split("+", 1)[1] if "+" in m else "alone"
+                        for m in row["per_joint_picks"]))
                 if "gp_blend" in row:
                     notes.append("physics blend " + " ".join(
                         f"{b:.2f}" for b in row["gp_blend"]))

@@ -20,10 +20,12 @@ from penndyn.train._baselines import (
 )
 from penndyn.train._config import (
     DEFAULT_STEPS,
+    JOINT_WEIGHTINGS,
     VALIDATION_SPLITS,
     TrainConfig,
     TrainingDiverged,
     TrainResult,
+    effective_joint_weighting,
 )
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._nonparametric import (
@@ -31,6 +33,7 @@ from penndyn.train._nonparametric import (
     GPBlendModel,
     KNNModel,
     LearnedResidualModel,
+    PerJointModel,
     ResidualModel,
     SparseGPModel,
     base_latents,
@@ -39,6 +42,7 @@ from penndyn.train._nonparametric import (
     fit_learned_residual,
     fit_residual,
     fit_sparse_gp,
+    pick_per_joint,
 )
 from penndyn.train._phases import budget_epochs
 from penndyn.train._scaling import (
@@ -72,12 +76,15 @@ __all__ = [
     "AUTO_SPREAD",
     "AUTO_SPREAD_TSPENN",
     "DEFAULT_STEPS",
+    "JOINT_WEIGHTINGS",
+    "effective_joint_weighting",
     "VALIDATION_SPLITS",
     "JOINT_SCALE_EXPONENT",
     "JointScaling",
     "KNN_KS",
     "KNNModel",
     "LearnedResidualModel",
+    "PerJointModel",
     "ResidualModel",
     "SparseGPModel",
     "LeastSquaresModel",
@@ -93,6 +100,7 @@ __all__ = [
     "choose_alpha",
     "choose_joint_scaling",
     "fit_knn",
+    "pick_per_joint",
     "is_baseline",
     "load_baseline",
     "save_baseline",

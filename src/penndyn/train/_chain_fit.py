@@ -68,7 +68,8 @@ class NormalEquations:
 
 
 def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
-               anchored: bool = False) -> NormalEquations | None:
+               anchored: bool = False, weights: tuple[float, ...] | None = None
+               ) -> NormalEquations | None:
     """Set ``model``'s chain (and friction head) to the consistent least-squares fit of the
     regressed batch ``train`` = (q, qd, qdd, tau', Y without gravity, Yg) (see
     ``_train._PhaseTensors``); with ``frozen_gravity`` (TS-PENN's step 2) the gravity
@@ -76,6 +77,7 @@ def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
     step 3 (two chains, g free) is fitted whole, the gravity chain's masses and first
     moments beside the rest, unless it is ``anchored`` (a gravity loss on static samples
     besides the torque's, which the least squares does not see): then nothing is set.
+    ``weights``: the loss's weight per joint (each joint's rows scaled by its root).
     Returns the phase's loss as the quadratic it solved (for the Coulomb speed it chose),
     None where it set nothing."""
     chain = model.chain
@@ -85,6 +87,7 @@ def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
         return None
     qd, qdd, tau, y_dyn, y_grav = (t.double() for t in train[1:])
     scale = (1.0 / model.torque_output_scale()).double()  # S = alpha k (n,)
+    root = None if weights is None else torch.tensor(weights, dtype=torch.float64).sqrt()
     separate = model.gravity_chain is not None
     own_gravity = separate and not frozen_gravity  # the gravity chain's columns too
     if own_gravity and anchored:
@@ -103,7 +106,7 @@ def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
     best = None
     for vc in candidates:
         gram, right = _normal_equations(y_dyn, y_grav, qd, qdd, target, scale, separate,
-                                        vc, coefficients, own_gravity)
+                                        vc, coefficients, own_gravity, root)
         # each column's ridge in units of its own squared norm, and at least of the mean
         # column's: a column the data hardly reach (a first moment along its joint's
         # axis, nonzero by rounding) stays where it is instead of running off to 1e7
@@ -124,7 +127,7 @@ def warm_start(model, train: tuple[torch.Tensor, ...], frozen_gravity: bool,
     count = target.numel()
     fit = NormalEquations(gram, right, x, _squared_residual(
         x, y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
-        own_gravity) / count, count, own_gravity)
+        own_gravity, root) / count, count, own_gravity)
     x = _feasible(x, gram, n, FLOOR * float(chain._armature_scale), 2 * chain._floor())
     if vc is not None:
         coefficients = {**coefficients, "coulomb_velocity": vc}
@@ -180,13 +183,13 @@ def _feasible(x: torch.Tensor, gram: torch.Tensor, n: int, floor: float,
 
 
 def _normal_equations(y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
-                      own_gravity=False):
+                      own_gravity=False, root=None):
     """(A^T A, A^T b) of the linear problem, accumulated over chunks of samples; columns:
     the chain's theta (10 n), its armatures (n), with ``own_gravity`` the gravity chain's
     masses and first moments (4 n), with ``vc`` the friction coefficients (4 n)."""
     gram = right = None
     for a, b in _design(y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
-                        own_gravity):
+                        own_gravity, root):
         if gram is None:
             gram = torch.zeros(a.shape[1], a.shape[1], dtype=torch.float64)
             right = torch.zeros(a.shape[1], dtype=torch.float64)
@@ -201,9 +204,9 @@ def _squared_residual(x, *design) -> float:
 
 
 def _design(y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
-            own_gravity=False):
+            own_gravity=False, root=None):
     """The linear problem's (A, b) in chunks of ``CHUNK`` samples (``_normal_equations``'
-    columns)."""
+    columns), each joint's rows times ``root`` (the root of its loss weight) if given."""
     n = qd.shape[1]
     columns = 11 * n + (4 * n if own_gravity else 0) + (4 * n if vc is not None else 0)
     gravity_index = _gravity_index(n)
@@ -220,7 +223,10 @@ def _design(y_dyn, y_grav, qd, qdd, target, scale, separate, vc, coefficients,
             s = torch.tanh(v / vc)
             e = torch.exp(-(v / coefficients["stribeck_velocity"]) ** 2)
             blocks += [torch.diag_embed(f) for f in (v, s, s * s, e * s)]
-        yield torch.cat(blocks, dim=2).reshape(-1, columns), target[part].reshape(-1)
+        a, b = torch.cat(blocks, dim=2), target[part]
+        if root is not None:
+            a, b = a * root[:, None], b * root
+        yield a.reshape(-1, columns), b.reshape(-1)
 
 
 def _gravity_index(n: int) -> torch.Tensor:

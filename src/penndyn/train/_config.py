@@ -14,6 +14,16 @@ from penndyn.models import LagrangianModel
 CHAIN_OPTIMIZERS = ("adam", "lbfgs")
 
 
+#: How the torque loss weighs the joints (``TrainConfig.joint_weighting``).
+JOINT_WEIGHTINGS = ("auto", "variance", "none")
+
+
+#: ``joint_weighting="variance"``: the largest weight a joint gets (its torque's mean
+#: square over its variance, the weights then divided by their mean), so that a joint
+#: whose torque barely varies in the log is not fitted to its noise alone.
+JOINT_WEIGHT_CAP = 1000.0
+
+
 #: How ``TrainConfig.validation`` may cut the validation and test parts.
 VALIDATION_SPLITS = ("trajectories", "segments", "rows")
 
@@ -64,6 +74,16 @@ class TrainConfig:
     trains through them by ``lbfgs`` (a least-squares start, then full-batch L-BFGS:
     ``_run_lbfgs_phase``) or ``adam`` (the same mini-batch steps as through the
     recursion, each a matrix product instead); docs/models.md compares them.
+    ``joint_weighting``: with a per-joint scale (``alpha="per-joint"``, or ``auto`` on
+    joints whose RMS torques differ widely) every joint's virtual torque has the same
+    RMS, so a joint whose torque is mostly a constant (an elbow holding the forearm up)
+    has little variation left in the loss and is fitted worst in nMSE. ``variance``
+    weighs each joint's squared error by its torque's mean square over its variance on
+    the training part (capped at ``JOINT_WEIGHT_CAP``, divided by the weights' mean):
+    the loss is then the mean over the joints of their nMSE, the metric a real log is
+    judged by. ``none``: one unweighted MSE (the scalar alpha's loss is always this).
+    ``auto`` (the default): ``variance`` for the network mass model, ``none`` for the
+    chain (``effective_joint_weighting``; measured in docs/models.md).
     """
 
     epochs: int = 300
@@ -88,8 +108,12 @@ class TrainConfig:
     steps: int | None = None
     validation: str = "trajectories"
     chain_optimizer: str = "lbfgs"
+    joint_weighting: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.joint_weighting not in JOINT_WEIGHTINGS:
+            raise PenndynError(f"joint_weighting must be one of {', '.join(JOINT_WEIGHTINGS)}"
+                               f", got {self.joint_weighting!r}")
         object.__setattr__(self, "split", tuple(float(v) for v in self.split))
         if self.chain_optimizer not in CHAIN_OPTIMIZERS:
             raise PenndynError(f"chain_optimizer must be one of {', '.join(CHAIN_OPTIMIZERS)}, "
@@ -112,9 +136,22 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """The configuration a checkpoint or model folder recorded; one written before
-        ``physical_lr_gain`` existed trained at gain 1, and resumes so."""
+        ``physical_lr_gain`` existed trained at gain 1, one before ``joint_weighting``
+        without weights, and resumes so."""
         known = {f.name for f in fields(cls)}
-        return cls(**{"physical_lr_gain": 1.0, **{k: v for k, v in d.items() if k in known}})
+        return cls(**{"physical_lr_gain": 1.0, "joint_weighting": "none",
+                      **{k: v for k, v in d.items() if k in known}})
+
+
+def effective_joint_weighting(config: TrainConfig, mass_model: str) -> str:
+    """``variance`` or ``none``: what ``config.joint_weighting`` means for a model of
+    ``mass_model``. ``auto`` weighs the network mass model's joints: on the real logs its
+    capacity is traded between the joints, and the weights make the trade the joints'
+    mean nMSE; the chain, whose model class holds the simulated arms, fitted them no
+    better weighted and up to 3 times slower (robot-7dof's TS-PENN 18 -> 60 s)."""
+    if config.joint_weighting != "auto":
+        return config.joint_weighting
+    return "none" if mass_model == "chain" else "variance"
 
 
 @dataclass

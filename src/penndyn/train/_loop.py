@@ -63,7 +63,7 @@ def run_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int,
         load_optimizer(optimizer, state)
         best = Best.of(state)
     compiled = config.compile and phase.target == "torque" and not batches.regressed
-    loss = loss_fn(model, phase.target, compiled)
+    loss = loss_fn(model, phase.target, compiled, phase.joint_weights)
     compile_seconds = 0.0
     if compiled:
         t0 = time.perf_counter()
@@ -79,7 +79,8 @@ def run_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int,
             val_loss = train_loss
             if batches.val is not None:
                 with torch.no_grad():
-                    val_loss = float(loss_fn(model, phase.target, False)(*batches.val))
+                    val_loss = float(loss_fn(model, phase.target, False,
+                                                 phase.joint_weights)(*batches.val))
             if not (math.isfinite(train_loss) and math.isfinite(val_loss)):
                 _diverged(run, best, epoch, phase)
             improved = best.offer(model, val_loss, epoch)
@@ -128,7 +129,7 @@ def _run_lbfgs_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int
     stages = [[p for p in free if id(p) not in speeds], free]
     if len(stages[0]) == len(free) or not stages[0]:
         stages = [free]
-    loss = loss_fn(model, phase.target, False)
+    loss = loss_fn(model, phase.target, False, phase.joint_weights)
     gravity_loss = loss_fn(model, "gravity", False)
 
     def objective() -> torch.Tensor:
@@ -146,14 +147,18 @@ def _run_lbfgs_phase(run: RunState, phase: Phase, p_index: int, first_epoch: int
         with torch.no_grad():
             before, weights = float(objective()), copy.deepcopy(model.state_dict())
             quadratic = warm_start(model, batches.train, phase.frozen_gravity,
-                                   anchored=batches.anchor is not None)
+                                   anchored=batches.anchor is not None,
+                                   weights=phase.joint_weights)
             started = float(objective())
             if not started < before:  # a start only where it helps
                 model.load_state_dict(weights)
                 quadratic = None
         if quadratic is not None:
             iterations = _polish(model, quadratic, stages[0], objective, started)
-    resolved = LBFGS_RESOLVED * float(torch.square(batches.train[3]).mean())
+    square = torch.square(batches.train[3])
+    if phase.joint_weights is not None:
+        square = square * torch.tensor(phase.joint_weights, dtype=square.dtype)
+    resolved = LBFGS_RESOLVED * float(square.mean())  # of the loss's own weighting
     model.train()
     with Task(run.progress, f"train {run.model_config.kind} ({phase.name}, L-BFGS)", rounds,
               "round") as task:

@@ -19,6 +19,9 @@ with a non-parametric residual.
   hyper-parameters and inducing points) given the model's torque at the training
   states: the model's detail beyond what the GP smooths, b_j in [0, 1] chosen on the
   validation part (0: the GP alone; 1: model plus the GP of its residual).
+* ``pick_per_joint``: per joint, the model of lowest validation nMSE on that joint
+  among candidates (a PENN and its hybrids, say): each joint's torque is its own
+  regression, and the best model of one joint is not always the best of another.
 * ``fit_learned_residual``: the same model plus a learned model (an MLP, a sparse GP)
   of its residual, weighted per joint by b_j in [0, 1] chosen on the validation part
   (b = 0: the physics alone on that joint): a smooth correction for test states away
@@ -103,6 +106,8 @@ class KNNModel:
     fit_seconds: float = 0.0
     rows: np.ndarray | None = None  # the scaled states the neighbours are drawn from
     targets: np.ndarray | None = None  # their torques (N m)
+    #: per joint, the validation nMSE k was chosen by (before the validation rows joined)
+    validation_nmse_per_joint: list[float] | None = None
 
     def predict(self, q, qd, qdd) -> np.ndarray:
         x = self.scale(np.concatenate([q, qd, qdd], axis=1))
@@ -151,17 +156,19 @@ def fit_knn(train_set: Dataset, val_set: Dataset, ks=KNN_KS,
     scale = _Standardizer.of(_states(train_set))
     y, yv = train_set.tau_m, val_set.tau_m
     ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
-    best = (math.inf, ks[0], weights[0])
+    best = (math.inf, ks[0], weights[0], None)
     for k in ks:
         for w in weights:
-            score = float(np.mean(nmse_per_joint(_neighbour_mean(dist, idx, y, k, w), yv)))
+            per_joint = nmse_per_joint(_neighbour_mean(dist, idx, y, k, w), yv)
+            score = float(np.mean(per_joint))
             if score < best[0]:
-                best = (score, k, w)
-    score, k, w = best
+                best = (score, k, w, per_joint)
+    score, k, w, per_joint = best
     rows, targets = scale(np.concatenate([_states(train_set), _states(val_set)])), \
         np.concatenate([y, yv])
     return KNNModel(_regressor(rows, targets, k, w), scale, k, w, score,
-                    time.perf_counter() - started, rows, targets)
+                    time.perf_counter() - started, rows, targets,
+                    [float(v) for v in per_joint])
 
 
 # -- sparse Gaussian process ----------------------------------------------------------------
@@ -305,6 +312,9 @@ class ResidualModel:
     base_validation_nmse: float
     validation_nmse: float
     fit_seconds: float = 0.0
+    #: per joint, the validation nMSE it was chosen by (before the validation rows joined
+    #: the neighbours)
+    validation_nmse_per_joint: list[float] | None = None
 
     def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
         """The base model's latent terms; ``total`` with the residual added, and
@@ -353,24 +363,26 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
     ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
     targets = np.concatenate([train_set.tau_m, own], axis=1)
     dof = train_set.dof
-    best = (math.inf, ks[0], weights[0], None)
+    best = (math.inf, ks[0], weights[0], None, None)
     for k in ks:
         for w in weights:
             both = _neighbour_mean(dist, idx, targets, k, w)
             blend = _blend(yv, both[:, :dof], on_val, both[:, dof:])
             pred = both[:, :dof] + blend * (on_val - both[:, dof:])
-            score = float(np.mean(nmse_per_joint(pred, yv)))
+            per_joint = nmse_per_joint(pred, yv)
+            score = float(np.mean(per_joint))
             if score < best[0]:
-                best = (score, k, w, blend)
-    score, k, w, blend = best
+                best = (score, k, w, blend, per_joint)
+    score, k, w, blend, per_joint = best
     if not score < base_score:
         return ResidualModel(base, None, None, None, None, None, base_score, base_score,
-                             time.perf_counter() - started)
+                             time.perf_counter() - started,
+                             [float(v) for v in nmse_per_joint(on_val, yv)])
     rows = np.concatenate([_states(train_set), _states(val_set)])
     reg = _regressor(scale(rows), np.concatenate([targets, np.concatenate([yv, on_val], 1)]),
                      k, w)
     return ResidualModel(base, reg, scale, k, w, [float(b) for b in blend], base_score, score,
-                         time.perf_counter() - started)
+                         time.perf_counter() - started, [float(v) for v in per_joint])
 
 
 @dataclass
@@ -462,3 +474,50 @@ def fit_gp_blend(base: Any, train_set: Dataset, val_set: Dataset, gp: SparseGPMo
                                          val_set.tau_m)))
     return GPBlendModel(base, gp, of_base, [float(b) for b in blend], base_score, score,
                         time.perf_counter() - started)
+
+
+# -- a model per joint ----------------------------------------------------------------------
+@dataclass
+class PerJointModel:
+    """Per joint j, the torque of ``models[picks[j]]`` (N m): the choice of a model per
+    joint (``pick_per_joint``); ``names`` say which."""
+
+    models: list[Any]
+    picks: list[int]
+    names: list[str]
+    validation_nmse_per_joint: list[float]
+
+    @property
+    def validation_nmse(self) -> float:
+        return float(np.mean(self.validation_nmse_per_joint))
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """``total`` only (N m): the joints come from different models."""
+        used = sorted(set(self.picks))
+        totals = {i: base_latents(self.models[i], q, qd, qdd)["total"] for i in used}
+        out = np.stack([totals[i][:, j] for j, i in enumerate(self.picks)], axis=1)
+        return _black_box(out)
+
+
+def pick_per_joint(candidates: dict[str, Any], val_set: Dataset) -> PerJointModel:
+    """Per joint, the candidate of lowest validation nMSE on that joint. A candidate that
+    has ``validation_nmse_per_joint`` (k-NN and the k-NN residual: the scores they were
+    chosen by, before their validation rows joined the neighbours) is ranked by it, the
+    others by their prediction of ``val_set``."""
+    if not candidates:
+        raise DataError("pick_per_joint needs at least one candidate model")
+    names, models = list(candidates), list(candidates.values())
+    scores = []
+    for model in models:
+        own = getattr(model, "validation_nmse_per_joint", None)
+        if own is None:
+            pred = base_latents(model, val_set.q, val_set.qd, val_set.qdd)["total"]
+            own = nmse_per_joint(pred, val_set.tau_m)
+        scores.append(np.asarray(own, np.float64))
+    table = np.stack(scores)
+    if table.shape[1] != val_set.dof:
+        raise DataError(f"the candidates score {table.shape[1]} joints, the validation part "
+                        f"has {val_set.dof}")
+    picks = [int(i) for i in np.argmin(table, axis=0)]
+    return PerJointModel(models, picks, [names[i] for i in picks],
+                         [float(table[i, j]) for j, i in enumerate(picks)])

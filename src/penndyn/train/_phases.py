@@ -13,7 +13,7 @@ from penndyn.data import Dataset
 from penndyn.errors import DataError
 from penndyn.models import LagrangianModel
 from penndyn.robots import chain_model, gravity_regressor, torque_regressor
-from penndyn.train._config import TrainConfig
+from penndyn.train._config import JOINT_WEIGHT_CAP, TrainConfig, effective_joint_weighting
 
 #: A chain model trains through joint torque regressors precomputed per sample (one
 #: matrix product per step instead of the Newton-Euler recursion) when a phase's
@@ -30,7 +30,8 @@ class Phase:
     samples, TS-PENN's step 1). ``frozen_gravity``: the gravity network gets no gradient
     (TS-PENN's step 2). ``anchor``: static samples whose gravity loss is added to every
     batch (step 3 keeps step 1's separation of g and f; None where the model's form
-    separates them, ``_separated_by_form``).
+    separates them, ``_separated_by_form``). ``joint_weights``: the torque loss's weight
+    per joint (``joint_weights``), None: unweighted.
     """
 
     name: str
@@ -43,6 +44,7 @@ class Phase:
     frozen_gravity: bool = False
     anchor: Dataset | None = None
     patience: int | None = None  # epochs without a better validation loss; None: config's
+    joint_weights: tuple[float, ...] | None = None
 
 
 def budget_epochs(config: TrainConfig, epochs: int, samples: int) -> tuple[int, int]:
@@ -62,11 +64,28 @@ def _phase(name, params, train_set, val_set, epochs, config, **kw) -> Phase:
     return Phase(name, params, train_set, val_set, count, patience=patience, **kw)
 
 
+def joint_weights(model: LagrangianModel, train_set: Dataset, config: TrainConfig
+                  ) -> tuple[float, ...] | None:
+    """The torque loss's weight per joint (``TrainConfig.joint_weighting``): with a
+    per-joint scale and ``variance`` (``auto``: for the network mass model),
+    mean(tau_j^2) / var(tau_j) on the training part
+    (at most ``JOINT_WEIGHT_CAP``), divided by the weights' mean; else None."""
+    if effective_joint_weighting(config, model.config.mass_model) == "none" or \
+            not model.scaled:
+        return None
+    tau = np.asarray(train_set.tau_m, np.float64)
+    square, variance = np.mean(tau * tau, axis=0), np.var(tau, axis=0)
+    ratio = np.where(variance * JOINT_WEIGHT_CAP > square, square / np.where(
+        variance > 0, variance, 1.0), JOINT_WEIGHT_CAP)
+    return tuple(float(f"{v:.6g}") for v in ratio / ratio.mean())
+
+
 def phases_for(model: LagrangianModel, train_set, val_set, config) -> list[Phase]:
     c = model.config
+    weights = joint_weights(model, train_set, config)
     if c.kind != "tspenn":
         return [_phase("joint", list(model.parameters()), train_set, val_set, config.epochs,
-                       config)]
+                       config, joint_weights=weights)]
     static = train_set.static_mask(config.speed_tol, config.accel_tol)
     found = int(static.sum())
     if found < config.min_static:
@@ -83,10 +102,11 @@ def phases_for(model: LagrangianModel, train_set, val_set, config) -> list[Phase
         _phase("gravity", model.gravity_parameters(), train_set.select(static),
                gravity_val, config.static_epochs, config, target="gravity"),
         _phase("dynamics", [*model.mass_parameters(), *model.friction_parameters()],
-               train_set, val_set, config.epochs, config, frozen_gravity=True),
+               train_set, val_set, config.epochs, config, frozen_gravity=True,
+               joint_weights=weights),
         _phase("refine", list(model.parameters()), train_set, val_set, config.refine_epochs,
                config, learning_rate=config.refine_learning_rate,
-               anchor=anchor),
+               anchor=anchor, joint_weights=weights),
     ]
 
 
@@ -198,9 +218,11 @@ def _virtual_torque_scale(model: LagrangianModel, dtype) -> torch.Tensor | float
     return model.config.alpha
 
 
-def loss_fn(model: LagrangianModel, target: str, compiled: bool):
+def loss_fn(model: LagrangianModel, target: str, compiled: bool,
+            weights: tuple[float, ...] | None = None):
     """The phase's loss of a batch (q, qd, qdd, tau') or, with regressors,
-    (q, qd, qdd, tau', Y without gravity, Y of gravity)."""
+    (q, qd, qdd, tau', Y without gravity, Y of gravity); a torque loss's squared errors
+    weighted per joint by ``weights`` (None: unweighted)."""
     if target == "gravity":
         def gravity_loss(q, qd, qdd, tau, *regressors):
             g = (model.regressed_virtual_gravity(regressors[1]) if regressors else
@@ -210,9 +232,12 @@ def loss_fn(model: LagrangianModel, target: str, compiled: bool):
     torque = model.virtual_torque
     if compiled:
         torque = torch.compile(torque, dynamic=False)
+    w = None if weights is None else torch.tensor(weights,
+                                                  dtype=next(model.parameters()).dtype)
 
     def torque_loss(q, qd, qdd, tau, *regressors):
         pred = (model.regressed_virtual_torque(qd, qdd, *regressors) if regressors else
                 torque(q, qd, qdd))
-        return torch.mean(torch.square(pred - tau))
+        square = torch.square(pred - tau)
+        return torch.mean(square if w is None else square * w.to(square.dtype))
     return torque_loss

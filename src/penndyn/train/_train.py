@@ -152,6 +152,9 @@ def _run(parts: _Parts, model_config: ModelConfig, config: TrainConfig, out_dir:
         "alpha_source": alpha_source,
         "samples": {"train": len(train_set), "validation": len(val_set), "test": len(test_set)},
         "joint_scale": list(model_config.joint_scale) if model_config.joint_scale else None,
+        # the torque loss's weight per joint (TrainConfig.joint_weighting); None: unweighted
+        "joint_weights": next((list(ph.joint_weights) for ph in phases
+                               if ph.joint_weights is not None), None),
         "validation_split": config.validation,
         **_errors(model, train_set, "train"),
         **_errors(model, val_set, "validation"),
