@@ -400,6 +400,7 @@ def test_reproduce_real_quick(capsys, real_root):
         composite = next(r for r in given["rows"] if r["method"] == base + "+per-joint")
         group = {r["method"]: r for r in given["rows"] if r["method"] in composite["candidates"]}
         assert base in group and len(group) >= 5
+        assert base + "+knn" in group  # a fresh k-NN residual has its selection scores
         for j, name in enumerate(composite["per_joint_picks"]):
             scores = {m: r["selection_nmse_per_joint"][j] for m, r in group.items()}
             assert scores[name] == min(scores.values())
