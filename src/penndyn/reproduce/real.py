@@ -529,7 +529,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                     rows += done[key]
                     task.step(task.done + 1, fit=f"{real.name} {split} {method}")
                 own = [r for r in rows if r["method"].split("+")[0] in PHYSICS]
-                rows = own + _per_joint_rows(rows, parts, test) + rows[len(own):]
+                rows = own + _per_joint_rows(rows, parts, test) + [
+                    r for r in rows if r["method"].split("+")[0] not in PHYSICS]
                 results.append({
                     "data": real.name, "split": split, "dof": real.train.dof,
                     "validation": cfg.validation,
