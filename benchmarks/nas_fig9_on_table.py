@@ -9,7 +9,11 @@ until it proposes an architecture within the deadline at or below that error (at
 ``--max-trials``; one more when it never does). This is `penndyn reproduce fig8`'s
 Fig. 9 comparison (random search's best, trials to reach it) with the table's errors in
 place of trained children, so that it shows what the controller does on that measure
-by itself. `penndyn nas-bench compare` measures another goal: the table's best error.
+by itself. The trial at which one run of random search found its best is conditioned on
+the best being among its trials (it is uniform over them); beside it the script reports
+random search's exact median trials to reach the same error (``random_search_median``,
+with the table's count of architectures at or below it), as `penndyn nas-bench compare`
+counts random search for its goal, the table's best error.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 import torch
 
 from penndyn.nas import Reward, SearchSpace, make_searcher
-from penndyn.nas._bench import _lookup
+from penndyn.nas._bench import _lookup, random_search_median
 
 
 def _search(method: str, space, lookup, deadline_ms: float, seed: int, trials: int,
@@ -58,6 +62,8 @@ def main() -> None:
     space = SearchSpace(**{k: tuple(v) if isinstance(v, list) else v
                            for k, v in table["space"].items()})
     lookup, deadline = _lookup(table), float(table["deadline_ms"])
+    feasible = [e["error_percent"] for e in table["entries"]
+                if e["latency_ms"] <= deadline and e["error_percent"] is not None]
     random_trials, rl_trials, goals = [], [], []
     for seed in range(args.seeds):
         best, found = _search("random", space, lookup, deadline, seed, args.trials)
@@ -71,11 +77,16 @@ def main() -> None:
            "rl": {"median": float(np.median(rl_trials)), "trials": rl_trials,
                   "unsolved": int(sum(t > args.max_trials for t in rl_trials))},
            "goals_percent": goals}
+    exact = [random_search_median(len(table["entries"]), sum(e <= g for e in feasible))
+             for g in goals]
+    out["random_exact"] = {"median": float(np.median(exact)), "trials": exact}
     out["random_over_rl"] = out["random_search"]["median"] / out["rl"]["median"]
+    out["exact_over_rl"] = out["random_exact"]["median"] / out["rl"]["median"]
     print(f"{out['table']}: random search {out['random_search']['median']:g} trials to "
           f"its best of {args.trials}, RL {out['rl']['median']:g} to reach it "
           f"({out['rl']['unsolved']} of {args.seeds} not within {args.max_trials}): "
-          f"{out['random_over_rl']:.2f} times")
+          f"{out['random_over_rl']:.2f} times; random search's exact median to that error "
+          f"{out['random_exact']['median']:g}: {out['exact_over_rl']:.2f} times")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
 
