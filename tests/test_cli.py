@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import shutil
 import subprocess
@@ -55,6 +56,13 @@ def test_data_import_csv(capsys, tmp_path, friction_data):
                        "--robot", "robot-friction", "--out", str(out_file))
     assert status == 0
     assert np.array_equal(Dataset.load(out_file).tau_m, friction_data.tau_m)
+    # gzip-compressed, as the shipped real logs are: the same data set
+    packed = tmp_path / "log.csv.gz"
+    packed.write_bytes(gzip.compress(csv.read_bytes()))
+    status, _, _ = run(capsys, "data", "import", str(packed), "--robot-dof", "3",
+                       "--robot", "robot-friction", "--out", str(tmp_path / "gz.npz"))
+    assert status == 0
+    assert np.array_equal(Dataset.load(tmp_path / "gz.npz").tau_m, friction_data.tau_m)
 
 
 def test_run_writes_a_report(capsys, tmp_path):

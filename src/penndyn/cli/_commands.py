@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = dsub.add_parser(
         "import", help="import a log of a real robot: a ROS bag (ROS 1, ROS 2 sqlite3 or "
         "MCAP) or a CSV file")
-    p.add_argument("file", type=Path, help="a .bag, a ROS 2 bag folder, .mcap, .db3 or .csv")
+    p.add_argument("file", type=Path,
+                   help="a .bag, a ROS 2 bag folder, .mcap, .db3, .csv or .csv.gz")
     p.add_argument("--out", type=Path, required=True, help="output data set (.npz)")
     bag = p.add_argument_group("bags")
     bag.add_argument("--topic", default="/joint_states",
@@ -323,7 +324,7 @@ def _print_diagnosis(report: dict[str, Any]) -> None:
 
 
 def cmd_data_import(args: argparse.Namespace) -> int:
-    if args.file.suffix.lower() == ".csv":
+    if args.file.name.lower().endswith((".csv", ".csv.gz")):  # read_csv opens both
         data = _import_csv(args)
     else:
         data = _import_bag(args)

@@ -134,6 +134,34 @@ def add_parsers(sub) -> None:
     p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_baseline)
 
+    p = sub.add_parser("hybrid", help="a trained PENN corrected by k nearest neighbours, an "
+                       "MLP or a sparse GP of what it misses (the hybrids reproduce real "
+                       "compares), fitted on the model's own training and validation parts")
+    p.add_argument("model", type=Path, help="model folder (penndyn train --out)")
+    p.add_argument("data", type=Path, help="the data set the model was trained on (.npz): "
+                   "the model's split of it is used again")
+    p.add_argument("--residual", required=True, choices=list(train.HYBRIDS),
+                   help="knn: k-NN on the residual, the physics' correction of the neighbours "
+                   "blended per joint; mlp, gp: an MLP or sparse GP fitted to the residual; "
+                   "gp-blend: the GP of the torque corrected by the model; mlp+X: X on the "
+                   "model plus its MLP residual")
+    p.add_argument("--test", type=Path, metavar="TEST.npz", help="score on this data set "
+                   "(default: the model's test part of DATA, which then the correction "
+                   "does not see; with --test it joins the correction's training part)")
+    p.add_argument("--hidden", help="the residual MLP's hidden widths (default: as many "
+                   "parameters as the PENN)")
+    p.add_argument("--steps", type=count(1), default=train.DEFAULT_STEPS,
+                   help="the residual MLP's budget in optimizer steps")
+    p.add_argument("--inducing", type=count(1), default=256, help="gp: inducing points")
+    p.add_argument("--gp-iterations", type=count(1), default=100,
+                   help="gp: Adam steps on the marginal likelihood per joint")
+    p.add_argument("--save", type=Path, metavar="DIR", help="write the hybrid to DIR (its "
+                   "PENN copied in; penndyn evaluate DIR DATA scores it)")
+    p.add_argument("--force", action="store_true", help="replace a hybrid --save holds")
+    p.add_argument("--threads", type=count(1, 1024), default=2)
+    p.add_argument("--json", type=output_file, metavar="FILE")
+    p.set_defaults(handler=cmd_hybrid)
+
     p = sub.add_parser("evaluate", help="torque error and latent errors of a model on data")
     p.add_argument("model", type=Path, help="model folder")
     p.add_argument("data", type=Path, help="data set (.npz)")
@@ -369,12 +397,87 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_hybrid(args: argparse.Namespace) -> int:
+    from penndyn.models import ModelConfigError  # noqa: PLC0415
+    from penndyn.train._folder import CONFIG, read_json  # noqa: PLC0415
+
+    if args.save is not None:
+        _folders.ownership(args.save, "hybrid")  # refused before any work
+    if train.is_baseline(args.model) or train.is_hybrid(args.model):
+        raise PenndynError(f"{args.model} is not a model folder of penndyn train (a hybrid "
+                           "corrects a trained PENN)")
+    model = train.load_model(args.model)
+    try:
+        saved = read_json(Path(args.model) / CONFIG, "model folder")
+        tc = train.TrainConfig.from_dict(saved["train"])
+        samples = int(saved["data"]["samples"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelConfigError(f"{args.model}/{CONFIG} does not record how the model was "
+                               f"trained ({type(exc).__name__}: {exc})") from None
+    data = Dataset.load(args.data)
+    if data.dof != model.config.dof or len(data) != samples:
+        raise PenndynError(f"{args.model} was trained on {samples} samples of "
+                           f"{model.config.dof} joints, {args.data} has {len(data)} of "
+                           f"{data.dof}: give the data set it was trained on")
+    train_set, val_set, test_set = train.split_for_training(data, tc)
+    if args.test is not None:  # as baseline --test: the model's test part joins training
+        from penndyn.data import join  # noqa: PLC0415
+
+        given = Dataset.load(args.test)
+        if given.dof != data.dof:
+            raise PenndynError(f"--test {args.test} has {given.dof} joints, {args.data} "
+                               f"{data.dof}")
+        train_set, test_set = (join([train_set, test_set]) if len(test_set) else train_set,
+                               given)
+    if len(test_set) == 0:
+        raise PenndynError(f"the model's split leaves no test part of {args.data}: give "
+                           "--test TEST.npz")
+    hidden = _widths(args.hidden) or train.mlp_hidden_like(model.config)
+    if any(w < 1 for w in hidden):
+        raise PenndynError(f"--hidden widths must be >= 1, got {args.hidden!r}")
+    budget = train.HybridBudget(tuple(hidden), steps=args.steps, gp_inducing=args.inducing,
+                                gp_iterations=args.gp_iterations, seed=tc.seed,
+                                threads=args.threads)
+    hybrid = train.fit_hybrid(model, train_set, val_set, args.residual, budget)
+    info: dict[str, Any] = {"residual": args.residual, "model": str(args.model),
+                            "train_samples": len(train_set),
+                            "validation_samples": len(val_set), "test_samples": len(test_set),
+                            "test": str(args.test) if args.test else "the model's test part",
+                            "validation_nmse": hybrid.validation_nmse}
+    for key, scored in (("model_alone", model), ("hybrid", hybrid)):
+        scores = train.baseline_errors(scored, test_set)
+        pred = scores.pop("predictions")
+        per_joint = nmse_per_joint(pred["total"], test_set.tau_m).tolist()
+        info[key] = {**scores, "nmse_per_joint": per_joint, "nmse": float(np.mean(per_joint))}
+    own = train.base_latents(model, val_set.q, val_set.qd, val_set.qdd)["total"]
+    info["model_validation_nmse"] = float(np.mean(nmse_per_joint(own, val_set.tau_m)))
+    h, alone = info["hybrid"], info["model_alone"]
+    print(f"{args.model} + {args.residual} on {args.test or args.data} "
+          f"({len(test_set)} test samples): test torque error "
+          f"{h['torque_error_percent']:.3f} % (the model alone "
+          f"{alone['torque_error_percent']:.3f} %), nMSE {h['nmse']:.4g} "
+          f"({alone['nmse']:.4g})")
+    print("  per joint (%): " + _per_joint(h["torque_error_percent_per_joint"]))
+    print("  nMSE per joint: " + _nmse(h["nmse_per_joint"]))
+    print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "
+          f"{info['model_validation_nmse']:.4g}), chosen on {len(val_set)} validation "
+          "samples")
+    if args.save is not None:
+        train.save_hybrid(hybrid, args.save, args.model, force=args.force,
+                          extra={"trained_on": str(args.data)})
+        print(f"  saved to {args.save}")
+    write_json(args.json, info)
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from penndyn.eval import evaluate  # noqa: PLC0415
 
     data = Dataset.load(args.data)
     if train.is_baseline(args.model):
         return _evaluate_baseline(args, train.load_baseline(args.model), data)
+    if train.is_hybrid(args.model):
+        return _evaluate_baseline(args, train.load_hybrid(args.model), data, "a hybrid")
     model = train.load_model(args.model)
     result = evaluate(model, data)
     print(f"{args.model} on {args.data} ({result['samples']} samples): torque error "
@@ -386,9 +489,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _evaluate_baseline(args: argparse.Namespace, model: Any, data: Dataset) -> int:
-    """``evaluate`` of a baseline folder: the torque only (a black box has no latents;
-    least squares' are not scored here)."""
+def _evaluate_baseline(args: argparse.Namespace, model: Any, data: Dataset,
+                       what: str = "a baseline") -> int:
+    """``evaluate`` of a baseline or hybrid folder: the torque only (a black box has no
+    latents; least squares' and a hybrid's PENN's are not scored here)."""
     if model.latents(data.q[:1], data.qd[:1], data.qdd[:1])["total"].shape[1] != data.dof:
         raise PenndynError(f"{args.model} was fitted for another number of joints than "
                            f"{args.data}'s {data.dof}")
@@ -397,7 +501,7 @@ def _evaluate_baseline(args: argparse.Namespace, model: Any, data: Dataset) -> i
     per_joint = nmse_per_joint(pred["total"], data.tau_m).tolist()
     result = {"samples": len(data), **scores, "nmse_per_joint": per_joint,
               "nmse": float(np.mean(per_joint))}
-    print(f"{args.model} (a baseline) on {args.data} ({len(data)} samples): torque error "
+    print(f"{args.model} ({what}) on {args.data} ({len(data)} samples): torque error "
           f"{result['torque_error_percent']:.3f} %")
     print("  per joint (%): " + _per_joint(result["torque_error_percent_per_joint"]))
     print("  nMSE per joint: " + _nmse(per_joint))

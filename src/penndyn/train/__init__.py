@@ -28,6 +28,15 @@ from penndyn.train._config import (
     effective_joint_weighting,
 )
 from penndyn.train._folder import load_model, save_model
+from penndyn.train._hybrid import (
+    HYBRIDS,
+    HybridBudget,
+    fit_hybrid,
+    hybrid_name,
+    is_hybrid,
+    load_hybrid,
+    save_hybrid,
+)
 from penndyn.train._nonparametric import (
     KNN_KS,
     GPBlendModel,
@@ -102,6 +111,13 @@ __all__ = [
     "fit_knn",
     "pick_per_joint",
     "is_baseline",
+    "HYBRIDS",
+    "HybridBudget",
+    "fit_hybrid",
+    "hybrid_name",
+    "is_hybrid",
+    "load_hybrid",
+    "save_hybrid",
     "load_baseline",
     "save_baseline",
     "fit_least_squares",

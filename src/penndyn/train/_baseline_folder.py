@@ -80,11 +80,25 @@ def save_baseline(model: Any, folder: str | os.PathLike[str], robot: str | None 
         if urdf:
             shutil.copyfile(robot, written.path / "robot.urdf")
             meta["robot"] = "robot.urdf"
-        atomic_write_bytes(written.path / ARRAYS, tensors_to_bytes(
-            {k: torch.as_tensor(v) for k, v in tensors.items()}))
-        write_json(written.path / BASELINE, {**meta, **(extra or {})})
+        _write_files(written.path, meta, tensors, extra)
         written.settings = {"method": meta["method"]}
     return out
+
+
+def write_baseline_into(model: Any, folder: Path) -> None:
+    """A baseline (MLP, k-NN, sparse GP) as a new folder ``folder`` inside a folder being
+    written (a hybrid's parts), with its own manifest, as ``load_baseline`` reads it."""
+    meta, tensors = _pack(model, None)
+    folder.mkdir()
+    _write_files(folder, meta, tensors, None)
+    _folders.write_manifest(folder, KIND, {"method": meta["method"]})
+
+
+def _write_files(folder: Path, meta: dict[str, Any], tensors: dict[str, Any],
+                 extra: dict[str, Any] | None) -> None:
+    atomic_write_bytes(folder / ARRAYS, tensors_to_bytes(
+        {k: torch.as_tensor(v) for k, v in tensors.items()}))
+    write_json(folder / BASELINE, {**meta, **(extra or {})})
 
 
 def is_baseline(folder: str | os.PathLike[str]) -> bool:

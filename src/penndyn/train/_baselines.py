@@ -33,6 +33,7 @@ from penndyn.data import Dataset
 from penndyn.errors import DataError
 from penndyn.metrics import joint_scores
 from penndyn.robots import Robot, torque_regressor
+from penndyn.train._nonparametric import base_latents
 
 #: Pinocchio's dynamic parameters of one body, in its order (``toDynamicParameters``).
 BODY_PARAMETERS = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_yy", "I_xz", "I_yz",
@@ -287,8 +288,8 @@ def train_mlp(train_set: Dataset, val_set: Dataset, hidden: tuple[int, ...],
 # -- scoring ------------------------------------------------------------------------------------
 def baseline_errors(model: Any, data: Dataset) -> dict[str, Any]:
     """Torque error (%) overall and per joint, and latent predictions, of any model with
-    ``latents(q, qd, qdd)`` (numpy)."""
-    pred = model.latents(data.q, data.qd, data.qdd)
+    ``latents(q, qd, qdd)`` (numpy) or a LagrangianModel."""
+    pred = base_latents(model, data.q, data.qd, data.qdd)
     scores = joint_scores(pred["total"], data.tau_m)
     per_joint = scores["error_percent_per_joint"]
     return {"torque_error_percent": scores["error_percent"],

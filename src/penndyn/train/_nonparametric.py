@@ -315,6 +315,8 @@ class ResidualModel:
     #: per joint, the validation nMSE it was chosen by (before the validation rows joined
     #: the neighbours)
     validation_nmse_per_joint: list[float] | None = None
+    rows: np.ndarray | None = None  # the scaled states the neighbours are drawn from
+    targets: np.ndarray | None = None  # their (tau_m, base torque) (N m), (rows, 2 dof)
 
     def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
         """The base model's latent terms; ``total`` with the residual added, and
@@ -378,11 +380,12 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
         return ResidualModel(base, None, None, None, None, None, base_score, base_score,
                              time.perf_counter() - started,
                              [float(v) for v in nmse_per_joint(on_val, yv)])
-    rows = np.concatenate([_states(train_set), _states(val_set)])
-    reg = _regressor(scale(rows), np.concatenate([targets, np.concatenate([yv, on_val], 1)]),
-                     k, w)
-    return ResidualModel(base, reg, scale, k, w, [float(b) for b in blend], base_score, score,
-                         time.perf_counter() - started, [float(v) for v in per_joint])
+    rows = scale(np.concatenate([_states(train_set), _states(val_set)]))
+    both = np.concatenate([targets, np.concatenate([yv, on_val], 1)])
+    return ResidualModel(base, _regressor(rows, both, k, w), scale, k, w,
+                         [float(b) for b in blend], base_score, score,
+                         time.perf_counter() - started, [float(v) for v in per_joint],
+                         rows, both)
 
 
 @dataclass

@@ -1,0 +1,204 @@
+"""Hybrids, fitted and kept: a trained PENN corrected by a model of what it misses.
+
+``fit_hybrid(base, train_set, val_set, residual, budget)`` fits one of ``HYBRIDS``, the
+hybrids ``penndyn reproduce real`` compares with the alternatives:
+
+- ``knn``: k nearest neighbours on the model's residual, the physics' correction of the
+  neighbours blended per joint (``fit_residual``);
+- ``mlp``, ``gp``: an MLP or a sparse GP fitted to the residual, weighted per joint
+  (``fit_learned_residual``);
+- ``gp-blend``: the sparse GP of the torque corrected by the model (``fit_gp_blend``);
+- ``mlp+knn``, ``mlp+gp-blend``: the same on the model plus its MLP residual.
+
+Every choice (k, weights, blends) is made on ``val_set``. A hybrid folder
+(``save_hybrid``) holds ``hybrid.json`` (what corrects what, with its blend or weights),
+``base/`` (the PENN's model folder, copied, or the inner hybrid) and the correction's
+fitted parts as baseline folders (``residual/``, ``neighbours/``, ``gp/``,
+``gp_of_base/``), under one manifest; no pickles. ``load_hybrid`` rebuilds it, and
+``penndyn evaluate DIR DATA`` scores it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from penndyn import _folders
+from penndyn.data import Dataset
+from penndyn.errors import PenndynError
+from penndyn.models import LagrangianModel, ModelConfigError
+from penndyn.train._baseline_folder import load_baseline, write_baseline_into
+from penndyn.train._baselines import MLPModel, train_mlp
+from penndyn.train._config import DEFAULT_STEPS
+from penndyn.train._folder import load_model, read_json, write_json
+from penndyn.train._nonparametric import (
+    GPBlendModel,
+    KNNModel,
+    LearnedResidualModel,
+    ResidualModel,
+    SparseGPModel,
+    fit_gp_blend,
+    fit_learned_residual,
+    fit_residual,
+    fit_sparse_gp,
+)
+
+HYBRIDS = ("knn", "mlp", "gp", "gp-blend", "mlp+knn", "mlp+gp-blend")
+HYBRID = "hybrid.json"
+KIND = "hybrid"
+
+
+@dataclass(frozen=True)
+class HybridBudget:
+    """What the corrections fit with: the residual MLP's hidden widths and optimizer
+    steps, the sparse GP's inducing points and marginal-likelihood steps per joint."""
+
+    mlp_hidden: tuple[int, ...]
+    steps: int = DEFAULT_STEPS
+    gp_inducing: int = 256
+    gp_iterations: int = 100
+    seed: int = 0
+    threads: int = 2
+
+
+def fit_hybrid(base: Any, train_set: Dataset, val_set: Dataset, residual: str,
+               budget: HybridBudget) -> Any:
+    """``base`` (a trained LagrangianModel, or a hybrid) corrected as ``residual`` says
+    (one of ``HYBRIDS``), every choice made on ``val_set``."""
+    if residual not in HYBRIDS:
+        raise PenndynError(f"unknown hybrid {residual!r}; use one of {', '.join(HYBRIDS)}")
+    inner, _, last = residual.rpartition("+")
+    if inner:
+        base = fit_hybrid(base, train_set, val_set, inner, budget)
+    if last == "knn":
+        return fit_residual(base, train_set, val_set)
+    if last == "mlp":
+        return fit_learned_residual(base, train_set, val_set, lambda a, b: train_mlp(
+            a, b, budget.mlp_hidden, steps=budget.steps, seed=budget.seed,
+            threads=budget.threads))
+
+    def gp(a: Dataset, b: Dataset) -> SparseGPModel:
+        return fit_sparse_gp(a, b, inducing=budget.gp_inducing,
+                             iterations=budget.gp_iterations, seed=budget.seed,
+                             threads=budget.threads)
+
+    if last == "gp":
+        return fit_learned_residual(base, train_set, val_set, gp)
+    return fit_gp_blend(base, train_set, val_set, gp(train_set, val_set))
+
+
+def hybrid_name(model: Any) -> str:
+    """The hybrid's name as ``HYBRIDS`` spells it (``penn`` for the model alone)."""
+    if isinstance(model, LagrangianModel):
+        return "penn"
+    own = {ResidualModel: "knn", GPBlendModel: "gp-blend"}.get(type(model))
+    if own is None:
+        own = "mlp" if isinstance(model.residual, MLPModel) else "gp"
+    inner = hybrid_name(model.base)
+    return own if inner == "penn" else f"{inner}+{own}"
+
+
+# -- the folder ---------------------------------------------------------------------------
+def save_hybrid(model: Any, folder: str | os.PathLike[str], base_folder: str | os.PathLike[str],
+                force: bool = False, extra: dict[str, Any] | None = None) -> Path:
+    """Write the hybrid ``model`` to ``folder``, its PENN copied from ``base_folder`` (the
+    model folder it was loaded from): built beside it and swapped in, a folder penndyn
+    did not write refused."""
+    if isinstance(model, LagrangianModel):
+        raise PenndynError("save_hybrid writes a hybrid; a model alone has its model folder")
+    source = Path(base_folder)
+    if not (source / "config.json").is_file():
+        raise PenndynError(f"{source} is not the model folder the hybrid's PENN came from")
+    out = Path(folder)
+    with _folders.writing(out, KIND, force=force, exists=(
+            f"{out} already holds a hybrid; use --force or another --save")) as written:
+        _write(model, written.path, source, extra)
+        written.settings = {"hybrid": hybrid_name(model)}
+    return out
+
+
+def _write(model: Any, path: Path, source: Path, extra: dict[str, Any] | None = None) -> None:
+    """``model``'s files into ``path`` (new, or the folder being written)."""
+    if isinstance(model, LagrangianModel):
+        shutil.copytree(source, path)
+        return
+    path.mkdir(exist_ok=True)
+    meta: dict[str, Any] = {"base_validation_nmse": model.base_validation_nmse,
+                            "validation_nmse": model.validation_nmse}
+    if isinstance(model, ResidualModel):
+        meta.update(hybrid="knn", k=model.k, weights=model.weights, blend=model.blend,
+                    validation_nmse_per_joint=model.validation_nmse_per_joint,
+                    corrects=model.residual is not None)
+        if model.residual is not None:
+            if model.rows is None or model.targets is None:
+                raise PenndynError("this k-NN residual does not keep its rows; fit it with "
+                                   "fit_residual")
+            write_baseline_into(KNNModel(model.residual, model.scale, model.k, model.weights,
+                                         model.validation_nmse, 0.0, model.rows,
+                                         model.targets), path / "neighbours")
+    elif isinstance(model, LearnedResidualModel):
+        meta.update(hybrid="learned", weights=model.weights)
+        write_baseline_into(model.residual, path / "residual")
+    elif isinstance(model, GPBlendModel):
+        meta.update(hybrid="gp-blend", blend=model.blend)
+        write_baseline_into(model.gp, path / "gp")
+        write_baseline_into(model.gp_of_base, path / "gp_of_base")
+    else:
+        raise PenndynError(f"cannot save a {type(model).__name__} as a hybrid")
+    _write(model.base, path / "base", source)
+    write_json(path / HYBRID, {**meta, "name": hybrid_name(model), **(extra or {})})
+
+
+def is_hybrid(folder: str | os.PathLike[str]) -> bool:
+    return (Path(folder) / HYBRID).is_file()
+
+
+def load_hybrid(folder: str | os.PathLike[str]) -> Any:
+    """The hybrid saved in ``folder``, with ``latents(q, qd, qdd)``: its files checked
+    against the manifest penndyn wrote, then every part rebuilt."""
+    source = Path(folder)
+    manifest = _folders.read_manifest(source)
+    if manifest is None or manifest.get("kind") != KIND:
+        raise ModelConfigError(f"{source} is not a penndyn hybrid folder (no {KIND} "
+                               f"{_folders.MANIFEST})")
+    listed = manifest.get("files") or {}
+    changed = [name for name, digest in listed.items()
+               if not (source / name).is_file() or _folders.sha256(source / name) != digest]
+    if changed:
+        raise ModelConfigError(f"{source}: {', '.join(changed[:3])} is not the file penndyn "
+                               "wrote (missing, changed or corrupted)")
+    return _read(source)
+
+
+def _read(path: Path) -> Any:
+    if not (path / HYBRID).is_file():
+        return load_model(path)
+    meta = read_json(path / HYBRID, "hybrid folder")
+    if not isinstance(meta, dict):
+        raise ModelConfigError(f"{path / HYBRID} must hold a JSON object")
+    try:
+        base = _read(path / "base")
+        scores = (float(meta["base_validation_nmse"]), float(meta["validation_nmse"]))
+        kind = meta["hybrid"]
+        if kind == "knn":
+            if not meta["corrects"]:
+                return ResidualModel(base, None, None, None, None, None, *scores, 0.0,
+                                     meta["validation_nmse_per_joint"])
+            knn = load_baseline(path / "neighbours")
+            return ResidualModel(base, knn.regressor, knn.scale, knn.k, knn.weights,
+                                 [float(b) for b in meta["blend"]], *scores, 0.0,
+                                 meta["validation_nmse_per_joint"], knn.rows, knn.targets)
+        if kind == "learned":
+            return LearnedResidualModel(base, load_baseline(path / "residual"),
+                                        [float(w) for w in meta["weights"]], *scores)
+        if kind == "gp-blend":
+            return GPBlendModel(base, load_baseline(path / "gp"),
+                                load_baseline(path / "gp_of_base"),
+                                [float(b) for b in meta["blend"]], *scores)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ModelConfigError(f"{path / HYBRID} is not a complete hybrid "
+                               f"({type(exc).__name__}: {exc})") from None
+    raise ModelConfigError(f"{path / HYBRID}: unknown hybrid {meta.get('hybrid')!r}")
