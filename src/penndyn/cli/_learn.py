@@ -123,9 +123,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--steps", type=count(1), help="mlp: the budget in optimizer steps "
                    f"(default {train.DEFAULT_STEPS} unless --epochs is given)")
     p.add_argument("--epochs", type=count(1), help="mlp: the budget in epochs instead")
-    p.add_argument("--inducing", type=count(1), default=256, help="gp: inducing points")
-    p.add_argument("--gp-iterations", type=count(1), default=100,
-                   help="gp: Adam steps on the marginal likelihood per joint")
+    _gp_options(p)
     p.add_argument("--save", type=Path, metavar="DIR", help="write the fitted model to DIR "
                    "(penndyn evaluate DIR DATA scores it)")
     p.add_argument("--force", action="store_true", help="replace a baseline --save holds")
@@ -152,9 +150,7 @@ def add_parsers(sub) -> None:
                    "parameters as the PENN)")
     p.add_argument("--steps", type=count(1), default=train.DEFAULT_STEPS,
                    help="the residual MLP's budget in optimizer steps")
-    p.add_argument("--inducing", type=count(1), default=256, help="gp: inducing points")
-    p.add_argument("--gp-iterations", type=count(1), default=100,
-                   help="gp: Adam steps on the marginal likelihood per joint")
+    _gp_options(p)
     p.add_argument("--save", type=Path, metavar="DIR", help="write the hybrid to DIR (its "
                    "PENN copied in; penndyn evaluate DIR DATA scores it)")
     p.add_argument("--force", action="store_true", help="replace a hybrid --save holds")
@@ -213,6 +209,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
     p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)
+
+
+def _gp_options(p: argparse.ArgumentParser) -> None:
+    """The sparse GP's settings, for baseline and hybrid."""
+    p.add_argument("--inducing", type=count(1), default=256, help="gp: inducing points")
+    p.add_argument("--gp-iterations", type=count(1), default=100,
+                   help="gp: Adam steps on the marginal likelihood per joint")
 
 
 def _widths(text: str | None) -> tuple[int, ...] | None:
