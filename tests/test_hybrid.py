@@ -10,6 +10,7 @@ import pytest
 from penndyn import sim, train
 from penndyn.cli import main
 from penndyn.data import Dataset
+from penndyn.metrics import nmse_per_joint
 from penndyn.models import ModelConfig
 
 BUDGET = train.HybridBudget((16,), steps=30, gp_inducing=32, gp_iterations=20, threads=1)
@@ -34,13 +35,23 @@ def trained(tmp_path_factory, friction_robot):
     return root, train.load_model(root / "m"), parts, held
 
 
-@pytest.mark.parametrize("residual", train.HYBRIDS)
+@pytest.mark.parametrize("residual", [*train.HYBRIDS, "per-joint"])
 def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, residual):
     root, model, (train_set, val_set, _), held = trained
     hybrid = train.fit_hybrid(model, train_set, val_set, residual, BUDGET)
     assert train.hybrid_name(hybrid) == residual
     if "+" in residual:  # the correction of the model plus its MLP residual
         assert train.hybrid_name(hybrid.base) == "mlp"
+    if residual == "per-joint":  # per joint the model or a hybrid, the best on validation
+        for j, name in enumerate(hybrid.names):
+            alone = train.fit_hybrid(model, train_set, val_set, name, BUDGET) \
+                if name != "penn" else model
+            assert train.hybrid_name(alone) == name
+            own = getattr(alone, "validation_nmse_per_joint", None)
+            if own is None:
+                pred = train.base_latents(alone, val_set.q, val_set.qd, val_set.qdd)["total"]
+                own = nmse_per_joint(pred, val_set.tau_m)
+            assert own[j] == pytest.approx(hybrid.validation_nmse_per_joint[j], rel=1e-9)
     out = train.save_hybrid(hybrid, tmp_path / "h", root / "m")
     assert train.is_hybrid(out) and not train.is_baseline(out)
     again = train.load_hybrid(out)

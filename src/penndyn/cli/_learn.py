@@ -138,11 +138,12 @@ def add_parsers(sub) -> None:
     p.add_argument("model", type=Path, help="model folder (penndyn train --out)")
     p.add_argument("data", type=Path, help="the data set the model was trained on (.npz): "
                    "the model's split of it is used again")
-    p.add_argument("--residual", required=True, choices=list(train.HYBRIDS),
+    p.add_argument("--residual", required=True, choices=[*train.HYBRIDS, "per-joint"],
                    help="knn: k-NN on the residual, the physics' correction of the neighbours "
                    "blended per joint; mlp, gp: an MLP or sparse GP fitted to the residual; "
                    "gp-blend: the GP of the torque corrected by the model; mlp+X: X on the "
-                   "model plus its MLP residual")
+                   "model plus its MLP residual; per-joint: per joint the one of the model "
+                   "and these of the lowest validation nMSE")
     p.add_argument("--test", type=Path, metavar="TEST.npz", help="score on this data set "
                    "(default: the model's test part of DATA, which then the correction "
                    "does not see; with --test it joins the correction's training part)")
@@ -462,6 +463,9 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
           f"({alone['nmse']:.4g})")
     print("  per joint (%): " + _per_joint(h["torque_error_percent_per_joint"]))
     print("  nMSE per joint: " + _nmse(h["nmse_per_joint"]))
+    if args.residual == "per-joint":
+        print("  per joint: " + " ".join(hybrid.names))
+        info["per_joint"] = hybrid.names
     print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "
           f"{info['model_validation_nmse']:.4g}), chosen on {len(val_set)} validation "
           "samples")

@@ -38,15 +38,19 @@ from penndyn.train._nonparametric import (
     GPBlendModel,
     KNNModel,
     LearnedResidualModel,
+    PerJointModel,
     ResidualModel,
     SparseGPModel,
     fit_gp_blend,
     fit_learned_residual,
     fit_residual,
     fit_sparse_gp,
+    pick_per_joint,
 )
 
 HYBRIDS = ("knn", "mlp", "gp", "gp-blend", "mlp+knn", "mlp+gp-blend")
+#: ``fit_hybrid``'s per-joint pick over the model and its ``HYBRIDS``.
+PER_JOINT = "per-joint"
 HYBRID = "hybrid.json"
 KIND = "hybrid"
 
@@ -67,33 +71,61 @@ class HybridBudget:
 def fit_hybrid(base: Any, train_set: Dataset, val_set: Dataset, residual: str,
                budget: HybridBudget) -> Any:
     """``base`` (a trained LagrangianModel, or a hybrid) corrected as ``residual`` says
-    (one of ``HYBRIDS``), every choice made on ``val_set``."""
-    if residual not in HYBRIDS:
-        raise PenndynError(f"unknown hybrid {residual!r}; use one of {', '.join(HYBRIDS)}")
-    inner, _, last = residual.rpartition("+")
-    if inner:
-        base = fit_hybrid(base, train_set, val_set, inner, budget)
-    if last == "knn":
-        return fit_residual(base, train_set, val_set)
-    if last == "mlp":
-        return fit_learned_residual(base, train_set, val_set, lambda a, b: train_mlp(
-            a, b, budget.mlp_hidden, steps=budget.steps, seed=budget.seed,
-            threads=budget.threads))
+    (one of ``HYBRIDS``, or ``per-joint``: per joint the one of the model and its
+    ``HYBRIDS`` with the lowest validation nMSE, ``pick_per_joint``), every choice made
+    on ``val_set``."""
+    if residual not in (*HYBRIDS, PER_JOINT):
+        raise PenndynError(f"unknown hybrid {residual!r}; use one of "
+                           f"{', '.join((*HYBRIDS, PER_JOINT))}")
+    fits = _Fits(base, train_set, val_set, budget)
+    if residual != PER_JOINT:
+        return fits.hybrid(residual)
+    candidates = {"penn": base, **{name: fits.hybrid(name) for name in HYBRIDS}}
+    return pick_per_joint(candidates, val_set)
 
-    def gp(a: Dataset, b: Dataset) -> SparseGPModel:
-        return fit_sparse_gp(a, b, inducing=budget.gp_inducing,
-                             iterations=budget.gp_iterations, seed=budget.seed,
-                             threads=budget.threads)
 
-    if last == "gp":
-        return fit_learned_residual(base, train_set, val_set, gp)
-    return fit_gp_blend(base, train_set, val_set, gp(train_set, val_set))
+class _Fits:
+    """The hybrids of one model, each fitted once: the MLP residual that the chained ones
+    correct, and the GP of the torque that both GP blends share."""
+
+    def __init__(self, base, train_set: Dataset, val_set: Dataset, budget: HybridBudget):
+        self.base, self.parts, self.budget = base, (train_set, val_set), budget
+        self.done: dict[str, Any] = {}
+        self.torque_gp: SparseGPModel | None = None
+
+    def hybrid(self, name: str) -> Any:
+        if name not in self.done:
+            inner, _, last = name.rpartition("+")
+            base = self.hybrid(inner) if inner else self.base
+            self.done[name] = self._correct(base, last)
+        return self.done[name]
+
+    def _gp(self, a: Dataset, b: Dataset) -> SparseGPModel:
+        c = self.budget
+        return fit_sparse_gp(a, b, inducing=c.gp_inducing, iterations=c.gp_iterations,
+                             seed=c.seed, threads=c.threads)
+
+    def _correct(self, base: Any, how: str) -> Any:
+        train_set, val_set = self.parts
+        c = self.budget
+        if how == "knn":
+            return fit_residual(base, train_set, val_set)
+        if how == "mlp":
+            return fit_learned_residual(base, train_set, val_set, lambda a, b: train_mlp(
+                a, b, c.mlp_hidden, steps=c.steps, seed=c.seed, threads=c.threads))
+        if how == "gp":
+            return fit_learned_residual(base, train_set, val_set, self._gp)
+        if self.torque_gp is None:
+            self.torque_gp = self._gp(train_set, val_set)
+        return fit_gp_blend(base, train_set, val_set, self.torque_gp)
 
 
 def hybrid_name(model: Any) -> str:
     """The hybrid's name as ``HYBRIDS`` spells it (``penn`` for the model alone)."""
     if isinstance(model, LagrangianModel):
         return "penn"
+    if isinstance(model, PerJointModel):
+        return PER_JOINT
     own = {ResidualModel: "knn", GPBlendModel: "gp-blend"}.get(type(model))
     if own is None:
         own = "mlp" if isinstance(model.residual, MLPModel) else "gp"
@@ -126,6 +158,14 @@ def _write(model: Any, path: Path, source: Path, extra: dict[str, Any] | None = 
         shutil.copytree(source, path)
         return
     path.mkdir(exist_ok=True)
+    if isinstance(model, PerJointModel):  # the candidates it uses, one folder each
+        for i, name in _candidate_names(model.picks, model.names).items():
+            _write(model.models[i], path / f"candidate-{name}", source)
+        write_json(path / HYBRID, {
+            "hybrid": PER_JOINT, "name": PER_JOINT, "names": model.names,
+            "picks": model.picks, "validation_nmse_per_joint":
+            model.validation_nmse_per_joint, **(extra or {})})
+        return
     meta: dict[str, Any] = {"base_validation_nmse": model.base_validation_nmse,
                             "validation_nmse": model.validation_nmse}
     if isinstance(model, ResidualModel):
@@ -150,6 +190,11 @@ def _write(model: Any, path: Path, source: Path, extra: dict[str, Any] | None = 
         raise PenndynError(f"cannot save a {type(model).__name__} as a hybrid")
     _write(model.base, path / "base", source)
     write_json(path / HYBRID, {**meta, "name": hybrid_name(model), **(extra or {})})
+
+
+def _candidate_names(picks: list[int], names: list[str]) -> dict[int, str]:
+    """The per-joint pick's candidates it uses (index: name); ``names`` are per joint."""
+    return {i: names[picks.index(i)] for i in sorted(set(picks))}
 
 
 def is_hybrid(folder: str | os.PathLike[str]) -> bool:
@@ -180,6 +225,13 @@ def _read(path: Path) -> Any:
     if not isinstance(meta, dict):
         raise ModelConfigError(f"{path / HYBRID} must hold a JSON object")
     try:
+        if meta["hybrid"] == PER_JOINT:
+            names, picks = [str(n) for n in meta["names"]], [int(i) for i in meta["picks"]]
+            used = _candidate_names(picks, names)
+            models = [_read(path / f"candidate-{used[i]}") if i in used else None
+                      for i in range(max(picks) + 1)]
+            return PerJointModel(models, picks, names,
+                                 [float(v) for v in meta["validation_nmse_per_joint"]])
         base = _read(path / "base")
         scores = (float(meta["base_validation_nmse"]), float(meta["validation_nmse"]))
         kind = meta["hybrid"]
