@@ -405,8 +405,11 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
     from penndyn.models import ModelConfigError  # noqa: PLC0415
     from penndyn.train._folder import CONFIG, read_json  # noqa: PLC0415
 
-    if args.save is not None:
-        _folders.ownership(args.save, "hybrid")  # refused before any work
+    if args.save is not None:  # refused before any work
+        if _folders.ownership(args.save, "hybrid") == "ours" and not args.force and \
+                train.is_hybrid(args.save):
+            raise PenndynError(f"{args.save} already holds a hybrid; use --force or another "
+                               "--save")
     if train.is_baseline(args.model) or train.is_hybrid(args.model):
         raise PenndynError(f"{args.model} is not a model folder of penndyn train (a hybrid "
                            "corrects a trained PENN)")
