@@ -138,7 +138,7 @@ def add_parsers(sub) -> None:
     p.add_argument("model", type=Path, help="model folder (penndyn train --out)")
     p.add_argument("data", type=Path, help="the data set the model was trained on (.npz): "
                    "the model's split of it is used again")
-    p.add_argument("--residual", required=True, choices=[*train.HYBRIDS, "per-joint"],
+    p.add_argument("--residual", required=True, choices=[*train.HYBRIDS, train.PER_JOINT],
                    help="knn: k-NN on the residual, the physics' correction of the neighbours "
                    "blended per joint; mlp, gp: an MLP or sparse GP fitted to the residual; "
                    "gp-blend: the GP of the torque corrected by the model; mlp+X: X on the "
@@ -466,7 +466,7 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
           f"({alone['nmse']:.4g})")
     print("  per joint (%): " + _per_joint(h["torque_error_percent_per_joint"]))
     print("  nMSE per joint: " + _nmse(h["nmse_per_joint"]))
-    if args.residual == "per-joint":
+    if args.residual == train.PER_JOINT:
         print("  per joint: " + " ".join(hybrid.names))
         info["per_joint"] = hybrid.names
     print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "

@@ -30,6 +30,7 @@ from penndyn.train._config import (
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._hybrid import (
     HYBRIDS,
+    PER_JOINT,
     HybridBudget,
     fit_hybrid,
     hybrid_name,
@@ -112,6 +113,7 @@ __all__ = [
     "pick_per_joint",
     "is_baseline",
     "HYBRIDS",
+    "PER_JOINT",
     "HybridBudget",
     "fit_hybrid",
     "hybrid_name",
