@@ -91,6 +91,7 @@ def test_one_writer_per_folder(tmp_path, data):
     assert not out.exists()
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_run_refuses_a_foreign_folder_and_needs_force_for_its_own(tmp_path, capsys):
     user = tmp_path / "report"
     user.mkdir()

@@ -35,7 +35,7 @@ def trained(tmp_path_factory, friction_robot):
     return root, train.load_model(root / "m"), parts, held
 
 
-@pytest.mark.parametrize("residual", [*train.HYBRIDS, "per-joint"])
+@pytest.mark.parametrize("residual", train.HYBRID_KINDS)
 def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, residual):
     root, model, (train_set, val_set, _), held = trained
     hybrid = train.fit_hybrid(model, train_set, val_set, residual, BUDGET)
@@ -52,6 +52,19 @@ def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, re
                 pred = train.base_latents(alone, val_set.q, val_set.qd, val_set.qdd)["total"]
                 own = nmse_per_joint(pred, val_set.tau_m)
             assert own[j] == pytest.approx(hybrid.validation_nmse_per_joint[j], rel=1e-9)
+    if residual == "stack":  # per joint a convex mix, no worse on validation than a part
+        w = np.array(hybrid.weights)
+        assert w.shape == (3, len(train.HYBRIDS) + 1 + len(train.BLACK_BOXES))
+        assert np.all(w >= 0) and np.allclose(w.sum(axis=1), 1.0)
+        assert hybrid.names[-3:] == list(train.BLACK_BOXES)
+        for j in range(3):
+            for i in np.flatnonzero(w[j] > 0):
+                own = hybrid.models[i]
+                pred = getattr(own, "validation_prediction", None)
+                if pred is None:
+                    pred = train.base_latents(own, val_set.q, val_set.qd, val_set.qdd)["total"]
+                part = nmse_per_joint(pred, val_set.tau_m)[j]
+                assert hybrid.validation_nmse_per_joint[j] <= part * 1.001 + 1e-12
     out = train.save_hybrid(hybrid, tmp_path / "h", root / "m")
     assert train.is_hybrid(out) and not train.is_baseline(out)
     again = train.load_hybrid(out)
@@ -61,6 +74,53 @@ def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, re
     np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-9)
     alone = train.base_latents(model, held.q, held.qd, held.qdd)["total"]
     assert not np.allclose(before, alone)  # it corrects the model, on every kind tried here
+
+
+class _Shifted:
+    """The true torque plus ``error(q)``: a candidate whose error a stack can cancel."""
+
+    def __init__(self, error):
+        self.error = error
+
+    def latents(self, q, qd, qdd):
+        return {"total": self.truth(q, qd, qdd) + self.error(q)}
+
+
+def test_the_stack_cancels_errors_and_scores_out_of_sample(trained, friction_robot):
+    """Two candidates whose errors are opposite (+e and -e, e a function of q) stack to the
+    truth with weights 1/2 each, and a third, worse one gets none. A k-NN candidate is
+    weighed by its prediction of the validation rows from before they joined its
+    neighbours (which it would fit exactly): the score it was chosen by."""
+    _, _, (train_set, val_set, _), held = trained
+    base = train.fit_least_squares(friction_robot, train_set)  # exact on this clean log
+
+    def truth(q, qd, qdd):
+        return train.base_latents(base, q, qd, qdd)["total"]
+
+    def e(q):
+        return 0.3 * np.sin(3.0 * q) + 0.2
+
+    plus, minus = _Shifted(e), _Shifted(lambda q: -e(q))
+    far = _Shifted(lambda q: 1.0 + 0.5 * np.cos(5.0 * q))  # not in the others' span
+    for c in (plus, minus, far):
+        c.truth = truth
+    stack = train.fit_stack({"plus": plus, "minus": minus, "far": far}, val_set)
+    np.testing.assert_allclose(stack.weights, [[0.5, 0.5, 0.0]] * 3, atol=1e-6)
+    assert stack.models[2] is None  # weighed by no joint: not kept
+    pred = train.base_latents(stack, held.q, held.qd, held.qdd)["total"]
+    np.testing.assert_allclose(pred, truth(held.q, held.qd, held.qdd), atol=1e-5)
+    knn = train.fit_knn(train_set, val_set)
+    inside = train.base_latents(knn, val_set.q, val_set.qd, val_set.qdd)["total"]
+    assert np.allclose(inside, val_set.tau_m)  # its own validation rows: fitted exactly
+    np.testing.assert_allclose(nmse_per_joint(knn.validation_prediction, val_set.tau_m),
+                               knn.validation_nmse_per_joint, rtol=1e-9)
+    stack = train.fit_stack({"plus": plus, "knn": knn}, val_set)
+    mixed = np.einsum("rjc,jc->rj", np.stack([truth(val_set.q, val_set.qd, val_set.qdd)
+                                              + e(val_set.q), knn.validation_prediction], 2),
+                      np.array(stack.weights))
+    np.testing.assert_allclose(stack.validation_nmse_per_joint,
+                               nmse_per_joint(mixed, val_set.tau_m), rtol=1e-6)
+    assert max(stack.validation_nmse_per_joint) > 1e-6  # not the in-sample exact fit
 
 
 @pytest.mark.parametrize("residual", ["mlp", "knn", "gp"])
@@ -134,3 +194,30 @@ def test_cli_hybrid_saves_evaluates_and_refuses(capsys, trained, tmp_path):
     assert main(["evaluate", str(out), str(root / "held.npz")]) == 2
     err = capsys.readouterr().err
     assert "not the file penndyn wrote" in err and "Traceback" not in err
+
+
+def test_cli_hybrid_stack_reports_its_weights_and_evaluates_the_same(capsys, trained,
+                                                                     tmp_path):
+    root, _, _, held = trained
+    out = tmp_path / "s"
+    assert main(["hybrid", str(root / "m"), str(root / "d.npz"), "--residual", "stack",
+                 "--steps", "30", "--hidden", "16", "--inducing", "16", "--gp-iterations",
+                 "5", "--threads", "1", "--test", str(root / "held.npz"), "--save", str(out),
+                 "--json", str(tmp_path / "s.json")]) == 0
+    text = capsys.readouterr().out
+    assert "weight of the model and its hybrids per joint" in text
+    info = json.loads((tmp_path / "s.json").read_text())
+    weights = np.array(list(info["stack_weights"].values()))  # (parts kept, joints)
+    np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-9)
+    physics = sum(np.array(w) for n, w in info["stack_weights"].items()
+                  if n not in train.BLACK_BOXES)
+    np.testing.assert_allclose(info["physics_share_per_joint"],
+                               physics if np.ndim(physics) else [0.0] * 3, atol=1e-9)
+    kept = {p.name for p in out.iterdir() if p.name.startswith("candidate-")}
+    assert kept == {f"candidate-{n}" for n in info["stack_weights"]}
+    assert main(["evaluate", str(out), str(root / "held.npz"), "--json",
+                 str(tmp_path / "e.json")]) == 0
+    capsys.readouterr()
+    again = json.loads((tmp_path / "e.json").read_text())
+    np.testing.assert_allclose(again["nmse_per_joint"], info["hybrid"]["nmse_per_joint"],
+                               rtol=1e-6)

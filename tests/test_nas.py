@@ -281,6 +281,7 @@ def test_a_dead_worker_is_retried_once_then_failed(search_data, tmp_path, monkey
     assert [t["status"] for t in r.trials] == ["failed"] * 3
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_a_pool_broken_between_trials_is_rebuilt(search_data, tmp_path, monkeypatch):
     """A worker can die after the last wait and before the next submit: the submit then
     raises BrokenProcessPool, and the search rebuilds the pool and goes on."""

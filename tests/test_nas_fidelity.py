@@ -128,6 +128,7 @@ def test_the_estimate_is_the_rung_error_until_two_children_calibrate_it():
     assert quality[0]["max_error_percent"] == pytest.approx(100 * max(rel))
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_a_search_stopped_between_its_rung_and_journal_lines_resumes_to_the_same_journal(
         data, tmp_path, monkeypatch):
     c = Constraint("stm32f4", 3, 5e-3)
@@ -168,6 +169,7 @@ def test_a_search_stopped_between_its_rung_and_journal_lines_resumes_to_the_same
     assert whole - done_before <= len(trained) <= whole - done_before + 1
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_the_search_reports_its_seed_noise_against_the_gaps(data, tmp_path, monkeypatch):
     c = Constraint("stm32f4", 3, 5e-3)
     r = search(data, tmp_path / "s", constraint=c, space=SPACE, method="random", trials=24,
@@ -210,6 +212,7 @@ def test_search_cli_takes_the_child_budget_and_resumes_with_it(data, tmp_path, c
     assert "cannot be cut into 3 rungs" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_a_table_trains_every_child_to_a_full_budget_of_steps(tmp_path):
     from penndyn.nas import build_table
 

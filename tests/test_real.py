@@ -348,6 +348,7 @@ def real_root(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # over 10 s on 2 idle cores
 def test_reproduce_real_quick(capsys, real_root):
     out = real_root / "report"
     argv = ["reproduce", "real", "--quick", "--data", str(real_root / "sets"), "--threads",
@@ -408,6 +409,22 @@ def test_reproduce_real_quick(capsys, real_root):
                 "nmse_per_joint"][j]
         assert composite["selection_nmse"] <= min(r["selection_nmse"] for r in group.values()
                                                   if "+knn" not in r["method"]) + 1e-12
+    # the stack: per joint convex weights over the model, its hybrids and the black boxes
+    # (the alternatives' own MLP, GP and k-NN), no worse on validation than any of them
+    for base in ("penn", "penn-chain"):
+        stack = next(r for r in given["rows"] if r["method"] == base + "+stack")
+        weights = np.array(list(stack["stack_weights"].values()))  # (parts, joints)
+        assert np.all(weights > 0) or np.all(weights.max(axis=1) > 0)
+        np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-9)
+        parts = {m: r for m, r in ((r["method"], r) for r in given["rows"])
+                 if m.split("+")[0] == base and not m.endswith(("+per-joint", "+stack"))}
+        physics = sum(np.array(w) for n, w in stack["stack_weights"].items() if n in parts)
+        np.testing.assert_allclose(stack["physics_share"], physics if np.ndim(physics)
+                                   else [0.0, 0.0], atol=1e-9)
+        assert set(stack["stack_weights"]) <= set(parts) | {"mlp", "gp", "knn"}
+        for m, r in [*parts.items(), *((m, r) for r in given["rows"] if (m := r["method"])
+                                       in ("mlp", "gp"))]:
+            assert stack["selection_nmse"] <= r["selection_nmse"] * 1.001 + 1e-12, m
     assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:

@@ -133,17 +133,20 @@ def add_parsers(sub) -> None:
     p.set_defaults(handler=cmd_baseline)
 
     p = sub.add_parser("hybrid", help="a trained PENN corrected by k nearest neighbours, an "
-                       "MLP or a sparse GP of what it misses (the hybrids reproduce real "
-                       "compares), fitted on the model's own training and validation parts")
+                       "MLP or a sparse GP of what it misses, or stacked with black-box "
+                       "models of the torque (the hybrids reproduce real compares), fitted "
+                       "on the model's own training and validation parts")
     p.add_argument("model", type=Path, help="model folder (penndyn train --out)")
     p.add_argument("data", type=Path, help="the data set the model was trained on (.npz): "
                    "the model's split of it is used again")
-    p.add_argument("--residual", required=True, choices=[*train.HYBRIDS, train.PER_JOINT],
+    p.add_argument("--residual", required=True, choices=train.HYBRID_KINDS,
                    help="knn: k-NN on the residual, the physics' correction of the neighbours "
                    "blended per joint; mlp, gp: an MLP or sparse GP fitted to the residual; "
                    "gp-blend: the GP of the torque corrected by the model; mlp+X: X on the "
                    "model plus its MLP residual; per-joint: per joint the one of the model "
-                   "and these of the lowest validation nMSE")
+                   "and these of the lowest validation nMSE; stack: per joint the convex "
+                   "combination of those and black-box models of the torque (MLP, GP, "
+                   "k-NN) that fits the validation part best")
     p.add_argument("--test", type=Path, metavar="TEST.npz", help="score on this data set "
                    "(default: the model's test part of DATA, which then the correction "
                    "does not see; with --test it joins the correction's training part)")
@@ -469,6 +472,17 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
     if args.residual == train.PER_JOINT:
         print("  per joint: " + " ".join(hybrid.names))
         info["per_joint"] = hybrid.names
+    if args.residual == train.STACK:
+        info["stack_weights"] = {name: [row[i] for row in hybrid.weights]
+                                 for i, name in enumerate(hybrid.names)
+                                 if hybrid.models[i] is not None}
+        share = [sum(w for n, w in zip(hybrid.names, row, strict=True)
+                     if n not in train.BLACK_BOXES) for row in hybrid.weights]
+        info["physics_share_per_joint"] = share
+        print("  weight of the model and its hybrids per joint (the rest: black boxes of "
+              "the torque): " + " ".join(f"{v:.2f}" for v in share))
+        for name, ws in info["stack_weights"].items():
+            print(f"    {name}: " + " ".join(f"{v:.2f}" for v in ws))
     print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "
           f"{info['model_validation_nmse']:.4g}), chosen on {len(val_set)} validation "
           "samples")

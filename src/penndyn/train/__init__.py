@@ -29,8 +29,11 @@ from penndyn.train._config import (
 )
 from penndyn.train._folder import load_model, save_model
 from penndyn.train._hybrid import (
+    BLACK_BOXES,
+    HYBRID_KINDS,
     HYBRIDS,
     PER_JOINT,
+    STACK,
     HybridBudget,
     fit_hybrid,
     hybrid_name,
@@ -46,12 +49,14 @@ from penndyn.train._nonparametric import (
     PerJointModel,
     ResidualModel,
     SparseGPModel,
+    StackModel,
     base_latents,
     fit_gp_blend,
     fit_knn,
     fit_learned_residual,
     fit_residual,
     fit_sparse_gp,
+    fit_stack,
     pick_per_joint,
 )
 from penndyn.train._phases import budget_epochs
@@ -114,6 +119,11 @@ __all__ = [
     "is_baseline",
     "HYBRIDS",
     "PER_JOINT",
+    "STACK",
+    "BLACK_BOXES",
+    "HYBRID_KINDS",
+    "StackModel",
+    "fit_stack",
     "HybridBudget",
     "fit_hybrid",
     "hybrid_name",

@@ -10,6 +10,11 @@ hybrids ``penndyn reproduce real`` compares with the alternatives:
 - ``gp-blend``: the sparse GP of the torque corrected by the model (``fit_gp_blend``);
 - ``mlp+knn``, ``mlp+gp-blend``: the same on the model plus its MLP residual.
 
+``per-joint`` picks, per joint, the best of the model and these on the validation part
+(``pick_per_joint``); ``stack`` mixes them per joint, and black-box models of the torque
+(an MLP as large as the residual's, the sparse GP the blends share, k-NN), in the convex
+combination that fits the validation part best (``fit_stack``).
+
 Every choice (k, weights, blends) is made on ``val_set``. A hybrid folder
 (``save_hybrid``) holds ``hybrid.json`` (what corrects what, with its blend or weights),
 ``base/`` (the PENN's model folder, copied, or the inner hybrid) and the correction's
@@ -30,7 +35,7 @@ from penndyn import _folders
 from penndyn.data import Dataset
 from penndyn.errors import PenndynError
 from penndyn.models import LagrangianModel, ModelConfigError
-from penndyn.train._baseline_folder import load_baseline, write_baseline_into
+from penndyn.train._baseline_folder import is_baseline, load_baseline, write_baseline_into
 from penndyn.train._baselines import MLPModel, train_mlp
 from penndyn.train._config import DEFAULT_STEPS
 from penndyn.train._folder import load_model, read_json, write_json
@@ -41,16 +46,26 @@ from penndyn.train._nonparametric import (
     PerJointModel,
     ResidualModel,
     SparseGPModel,
+    StackModel,
     fit_gp_blend,
+    fit_knn,
     fit_learned_residual,
     fit_residual,
     fit_sparse_gp,
+    fit_stack,
     pick_per_joint,
 )
 
 HYBRIDS = ("knn", "mlp", "gp", "gp-blend", "mlp+knn", "mlp+gp-blend")
 #: ``fit_hybrid``'s per-joint pick over the model and its ``HYBRIDS``.
 PER_JOINT = "per-joint"
+#: ``fit_hybrid``'s per-joint convex stack of the model, its ``HYBRIDS`` and ``BLACK_BOXES``.
+STACK = "stack"
+#: The black-box models of the torque a stack may mix in (``black-box-gp``: the GP of
+#: the torque the GP blends correct).
+BLACK_BOXES = ("black-box-mlp", "black-box-gp", "black-box-knn")
+#: What ``fit_hybrid`` fits.
+HYBRID_KINDS = (*HYBRIDS, PER_JOINT, STACK)
 HYBRID = "hybrid.json"
 KIND = "hybrid"
 
@@ -71,17 +86,20 @@ class HybridBudget:
 def fit_hybrid(base: Any, train_set: Dataset, val_set: Dataset, residual: str,
                budget: HybridBudget) -> Any:
     """``base`` (a trained LagrangianModel, or a hybrid) corrected as ``residual`` says
-    (one of ``HYBRIDS``, or ``per-joint``: per joint the one of the model and its
-    ``HYBRIDS`` with the lowest validation nMSE, ``pick_per_joint``), every choice made
-    on ``val_set``."""
-    if residual not in (*HYBRIDS, PER_JOINT):
-        raise PenndynError(f"unknown hybrid {residual!r}; use one of "
-                           f"{', '.join((*HYBRIDS, PER_JOINT))}")
+    (one of ``HYBRIDS``; ``per-joint``: per joint the one of the model and its
+    ``HYBRIDS`` with the lowest validation nMSE, ``pick_per_joint``; ``stack``: per
+    joint the convex combination of those and ``BLACK_BOXES`` that fits the validation
+    part best, ``fit_stack``), every choice made on ``val_set``."""
+    if residual not in HYBRID_KINDS:
+        raise PenndynError(f"unknown hybrid {residual!r}; use one of {', '.join(HYBRID_KINDS)}")
     fits = _Fits(base, train_set, val_set, budget)
-    if residual != PER_JOINT:
+    if residual not in (PER_JOINT, STACK):
         return fits.hybrid(residual)
     candidates = {"penn": base, **{name: fits.hybrid(name) for name in HYBRIDS}}
-    return pick_per_joint(candidates, val_set)
+    if residual == PER_JOINT:
+        return pick_per_joint(candidates, val_set)
+    return fit_stack({**candidates, **{name: fits.black_box(name) for name in BLACK_BOXES}},
+                     val_set)
 
 
 class _Fits:
@@ -99,6 +117,19 @@ class _Fits:
             base = self.hybrid(inner) if inner else self.base
             self.done[name] = self._correct(base, last)
         return self.done[name]
+
+    def black_box(self, name: str) -> Any:
+        """One of ``BLACK_BOXES``, fitted to the torque itself."""
+        train_set, val_set = self.parts
+        c = self.budget
+        if name == "black-box-mlp":
+            return train_mlp(train_set, val_set, c.mlp_hidden, steps=c.steps, seed=c.seed,
+                             threads=c.threads)
+        if name == "black-box-knn":
+            return fit_knn(train_set, val_set)
+        if self.torque_gp is None:
+            self.torque_gp = self._gp(train_set, val_set)
+        return self.torque_gp
 
     def _gp(self, a: Dataset, b: Dataset) -> SparseGPModel:
         c = self.budget
@@ -126,6 +157,8 @@ def hybrid_name(model: Any) -> str:
         return "penn"
     if isinstance(model, PerJointModel):
         return PER_JOINT
+    if isinstance(model, StackModel):
+        return STACK
     own = {ResidualModel: "knn", GPBlendModel: "gp-blend"}.get(type(model))
     if own is None:
         own = "mlp" if isinstance(model.residual, MLPModel) else "gp"
@@ -157,6 +190,9 @@ def _write(model: Any, path: Path, source: Path, extra: dict[str, Any] | None = 
     if isinstance(model, LagrangianModel):
         shutil.copytree(source, path)
         return
+    if not hasattr(model, "base") and not isinstance(model, PerJointModel | StackModel):
+        write_baseline_into(model, path)  # a black box of the torque: a baseline folder
+        return
     path.mkdir(exist_ok=True)
     if isinstance(model, PerJointModel):  # the candidates it uses, one folder each
         for i, name in _candidate_names(model.picks, model.names).items():
@@ -164,6 +200,15 @@ def _write(model: Any, path: Path, source: Path, extra: dict[str, Any] | None = 
         write_json(path / HYBRID, {
             "hybrid": PER_JOINT, "name": PER_JOINT, "names": model.names,
             "picks": model.picks, "validation_nmse_per_joint":
+            model.validation_nmse_per_joint, **(extra or {})})
+        return
+    if isinstance(model, StackModel):  # the candidates some joint weighs, one folder each
+        for i, name in enumerate(model.names):
+            if model.models[i] is not None:
+                _write(model.models[i], path / f"candidate-{name}", source)
+        write_json(path / HYBRID, {
+            "hybrid": STACK, "name": STACK, "names": model.names,
+            "weights": model.weights, "validation_nmse_per_joint":
             model.validation_nmse_per_joint, **(extra or {})})
         return
     meta: dict[str, Any] = {"base_validation_nmse": model.base_validation_nmse,
@@ -220,7 +265,7 @@ def load_hybrid(folder: str | os.PathLike[str]) -> Any:
 
 def _read(path: Path) -> Any:
     if not (path / HYBRID).is_file():
-        return load_model(path)
+        return load_baseline(path) if is_baseline(path) else load_model(path)
     meta = read_json(path / HYBRID, "hybrid folder")
     if not isinstance(meta, dict):
         raise ModelConfigError(f"{path / HYBRID} must hold a JSON object")
@@ -232,6 +277,16 @@ def _read(path: Path) -> Any:
                       for i in range(max(picks) + 1)]
             return PerJointModel(models, picks, names,
                                  [float(v) for v in meta["validation_nmse_per_joint"]])
+        if meta["hybrid"] == STACK:
+            names = [str(n) for n in meta["names"]]
+            weights = [[float(w) for w in row] for row in meta["weights"]]
+            if any(len(row) != len(names) for row in weights):
+                raise ValueError("a joint's weights do not match the candidates")
+            used = [any(row[i] > 0 for row in weights) for i in range(len(names))]
+            models = [_read(path / f"candidate-{n}") if u else None
+                      for n, u in zip(names, used, strict=True)]
+            return StackModel(models, names, weights,
+                              [float(v) for v in meta["validation_nmse_per_joint"]])
         base = _read(path / "base")
         scores = (float(meta["base_validation_nmse"]), float(meta["validation_nmse"]))
         kind = meta["hybrid"]

@@ -26,6 +26,10 @@ with a non-parametric residual.
   of its residual, weighted per joint by b_j in [0, 1] chosen on the validation part
   (b = 0: the physics alone on that joint): a smooth correction for test states away
   from the training states (other motions), where neighbours have none near.
+* ``fit_stack``: per joint, a convex combination of candidates (a PENN, its hybrids and
+  black-box models of the torque), the weights by non-negative least squares on the
+  candidates' out-of-sample predictions of the validation part (Breiman's stacked
+  regression, 1996): models whose errors differ average them out.
 
 Every model has ``latents(q, qd, qdd)`` (numpy in, N m out) like the other baselines.
 """
@@ -37,7 +41,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -108,6 +112,8 @@ class KNNModel:
     targets: np.ndarray | None = None  # their torques (N m)
     #: per joint, the validation nMSE k was chosen by (before the validation rows joined)
     validation_nmse_per_joint: list[float] | None = None
+    #: the prediction of the validation rows that score is of (N m); from the fit, not saved
+    validation_prediction: np.ndarray | None = field(default=None, repr=False)
 
     def predict(self, q, qd, qdd) -> np.ndarray:
         x = self.scale(np.concatenate([q, qd, qdd], axis=1))
@@ -156,19 +162,20 @@ def fit_knn(train_set: Dataset, val_set: Dataset, ks=KNN_KS,
     scale = _Standardizer.of(_states(train_set))
     y, yv = train_set.tau_m, val_set.tau_m
     ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
-    best = (math.inf, ks[0], weights[0], None)
+    best = (math.inf, ks[0], weights[0], None, None)
     for k in ks:
         for w in weights:
-            per_joint = nmse_per_joint(_neighbour_mean(dist, idx, y, k, w), yv)
+            pred = _neighbour_mean(dist, idx, y, k, w)
+            per_joint = nmse_per_joint(pred, yv)
             score = float(np.mean(per_joint))
             if score < best[0]:
-                best = (score, k, w, per_joint)
-    score, k, w, per_joint = best
+                best = (score, k, w, per_joint, pred)
+    score, k, w, per_joint, pred = best
     rows, targets = scale(np.concatenate([_states(train_set), _states(val_set)])), \
         np.concatenate([y, yv])
     return KNNModel(_regressor(rows, targets, k, w), scale, k, w, score,
                     time.perf_counter() - started, rows, targets,
-                    [float(v) for v in per_joint])
+                    [float(v) for v in per_joint], pred)
 
 
 # -- sparse Gaussian process ----------------------------------------------------------------
@@ -317,6 +324,8 @@ class ResidualModel:
     validation_nmse_per_joint: list[float] | None = None
     rows: np.ndarray | None = None  # the scaled states the neighbours are drawn from
     targets: np.ndarray | None = None  # their (tau_m, base torque) (N m), (rows, 2 dof)
+    #: the prediction of the validation rows those scores are of (N m); not saved
+    validation_prediction: np.ndarray | None = field(default=None, repr=False)
 
     def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
         """The base model's latent terms; ``total`` with the residual added, and
@@ -365,7 +374,7 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
     ks, dist, idx = _neighbours(scale(_states(train_set)), scale(_states(val_set)), ks)
     targets = np.concatenate([train_set.tau_m, own], axis=1)
     dof = train_set.dof
-    best = (math.inf, ks[0], weights[0], None, None)
+    best = (math.inf, ks[0], weights[0], None, None, None)
     for k in ks:
         for w in weights:
             both = _neighbour_mean(dist, idx, targets, k, w)
@@ -374,18 +383,19 @@ def fit_residual(base: Any, train_set: Dataset, val_set: Dataset,
             per_joint = nmse_per_joint(pred, yv)
             score = float(np.mean(per_joint))
             if score < best[0]:
-                best = (score, k, w, blend, per_joint)
-    score, k, w, blend, per_joint = best
+                best = (score, k, w, blend, per_joint, pred)
+    score, k, w, blend, per_joint, pred = best
     if not score < base_score:
         return ResidualModel(base, None, None, None, None, None, base_score, base_score,
                              time.perf_counter() - started,
-                             [float(v) for v in nmse_per_joint(on_val, yv)])
+                             [float(v) for v in nmse_per_joint(on_val, yv)],
+                             validation_prediction=on_val)
     rows = scale(np.concatenate([_states(train_set), _states(val_set)]))
     both = np.concatenate([targets, np.concatenate([yv, on_val], 1)])
     return ResidualModel(base, _regressor(rows, both, k, w), scale, k, w,
                          [float(b) for b in blend], base_score, score,
                          time.perf_counter() - started, [float(v) for v in per_joint],
-                         rows, both)
+                         rows, both, pred)
 
 
 @dataclass
@@ -524,3 +534,77 @@ def pick_per_joint(candidates: dict[str, Any], val_set: Dataset) -> PerJointMode
     picks = [int(i) for i in np.argmin(table, axis=0)]
     return PerJointModel(models, picks, [names[i] for i in picks],
                          [float(table[i, j]) for j, i in enumerate(picks)])
+
+
+# -- a stack of models ------------------------------------------------------------------------
+#: Weights below this are dropped (and the rest renormalized): a candidate that no joint
+#: weighs is not kept.
+STACK_MIN_WEIGHT = 1e-3
+
+
+@dataclass
+class StackModel:
+    """Per joint j, tau_j = sum_c weights[j][c] models[c](q, qd, qdd)_j (N m), the weights
+    of a joint >= 0 summing to 1 (``fit_stack``); ``names`` say what each model is, and
+    ``models[c]`` is None where no joint weighs it."""
+
+    models: list[Any]
+    names: list[str]
+    weights: list[list[float]]  # (dof, candidates)
+    validation_nmse_per_joint: list[float]
+    fit_seconds: float = 0.0
+
+    @property
+    def validation_nmse(self) -> float:
+        return float(np.mean(self.validation_nmse_per_joint))
+
+    def latents(self, q, qd, qdd) -> dict[str, np.ndarray]:
+        """``total`` only (N m): each joint mixes models."""
+        w = np.asarray(self.weights, np.float64)
+        out = np.zeros((len(q), w.shape[0]))
+        for c in np.flatnonzero(w.max(axis=0) > 0):
+            out += w[:, c] * base_latents(self.models[c], q, qd, qdd)["total"]
+        return _black_box(out)
+
+
+def _convex_least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """w >= 0 with sum(w) = 1 minimizing ||a w - b||: non-negative least squares with the
+    sum held by a heavily weighted extra row."""
+    from scipy.optimize import nnls  # noqa: PLC0415
+
+    big = 1e3 * max(float(np.linalg.norm(a)), float(np.linalg.norm(b)), 1.0)
+    w, _ = nnls(np.vstack([a, np.full(a.shape[1], big)]), np.append(b, big))
+    w = np.where(w >= STACK_MIN_WEIGHT, w, 0.0)
+    return w / w.sum() if w.sum() > 0 else np.eye(a.shape[1])[0]
+
+
+def fit_stack(candidates: dict[str, Any], val_set: Dataset) -> StackModel:
+    """Per joint, the convex combination of ``candidates`` (name: fitted model) that
+    predicts ``val_set``'s torque best in least squares (see ``StackModel``). Each
+    candidate's out-of-sample prediction of the validation rows is used: a k-NN's (and a
+    k-NN residual's) from before its validation rows joined the neighbours
+    (``validation_prediction``), the others' own. The stack's validation nMSE is of the
+    weights it was fitted by, so it is optimistic by the few weights it chose."""
+    if not candidates:
+        raise DataError("fit_stack needs at least one candidate model")
+    started = time.perf_counter()
+    names, models = list(candidates), list(candidates.values())
+    preds = []
+    for model in models:
+        own = getattr(model, "validation_prediction", None)
+        if own is None:
+            own = base_latents(model, val_set.q, val_set.qd, val_set.qdd)["total"]
+        own = np.asarray(own, np.float64)
+        if own.shape != val_set.tau_m.shape:
+            raise DataError(f"a candidate predicts {own.shape[1]} joints on "
+                            f"{own.shape[0]} rows; the validation part has "
+                            f"{val_set.tau_m.shape[1]} joints on {len(val_set)} rows")
+        preds.append(own)
+    p = np.stack(preds, axis=2)  # (rows, dof, candidates)
+    y = np.asarray(val_set.tau_m, np.float64)
+    weights = np.stack([_convex_least_squares(p[:, j], y[:, j]) for j in range(val_set.dof)])
+    fitted = np.einsum("rjc,jc->rj", p, weights)
+    used = weights.max(axis=0) > 0
+    return StackModel([m if u else None for m, u in zip(models, used, strict=True)], names,
+                      weights.tolist(), [float(v) for v in nmse_per_joint(fitted, y)],
+                      time.perf_counter() - started)
