@@ -392,6 +392,7 @@ def test_warm_start_is_consistent_least_squares():
     assert after < 1e-3 * before, (before, after)
 
 
+@pytest.mark.slow  # about 9 s on 2 idle cores
 def test_a_chain_killed_inside_an_lbfgs_phase_resumes_to_the_same_model(tmp_path,
                                                                         monkeypatch):
     """An L-BFGS phase writes its checkpoint when it ends; a run killed inside one

@@ -242,6 +242,7 @@ def test_console_script_prints_no_traceback(tmp_path):
 
 
 @pytest.mark.toolchain
+@pytest.mark.slow  # about 9 s on 2 idle cores
 def test_reproduce_fig6_quick(toolchain, tmp_path, capsys):
     out = tmp_path / "fig6"
     assert main(["reproduce", "fig6", "--quick", "--threads", "1", "--out", str(out),

@@ -620,6 +620,7 @@ def test_firmware_in_the_loop_is_the_reference_and_counts_its_cost(toolchain, ta
     assert all(abs(n - counts[-1]) <= 2e-2 * counts[-1] for n in counts)
 
 
+@pytest.mark.slow  # about 9 s on 2 idle cores
 def test_reproduce_fig1_pil_quick(toolchain, tmp_path, capsys):
     """The PIL loop closes: 200 Hz without a missed deadline, the firmware's tracking
     beside the Python model's; 1 kHz is reported against its 1 ms period."""

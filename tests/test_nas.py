@@ -345,6 +345,7 @@ def test_controller_state_restores_exactly(search_data, tmp_path):
                      for t in read_journal(tmp_path / "split")]
 
 
+@pytest.mark.slow  # about 9 s on 2 idle cores
 def test_a_killed_table_build_resumes(tmp_path, monkeypatch):
     out = tmp_path / "table.json"
     kw = dict(robot="robot-a", workers=1, repeats=2, space=SMALL_SPACE)
