@@ -10,6 +10,7 @@ import pytest
 from penndyn import sim, train
 from penndyn.cli import main
 from penndyn.data import Dataset
+from penndyn.errors import DataError
 from penndyn.metrics import nmse_per_joint
 from penndyn.models import ModelConfig
 
@@ -121,6 +122,34 @@ def test_the_stack_cancels_errors_and_scores_out_of_sample(trained, friction_rob
     np.testing.assert_allclose(stack.validation_nmse_per_joint,
                                nmse_per_joint(mixed, val_set.tau_m), rtol=1e-6)
     assert max(stack.validation_nmse_per_joint) > 1e-6  # not the in-sample exact fit
+
+
+def test_the_stack_keeps_only_the_best_of_a_group(trained, friction_robot):
+    """``best_of``: of a group of close candidates (a model and its hybrids) only the one
+    of lowest mean validation nMSE is stacked. Here ``plus`` and ``minus`` would cancel
+    to the truth together, but as one group only the smaller error (``minus``, -0.5 e
+    against +e) is kept, mixed with the candidate outside the group; an unknown name is
+    an error."""
+    _, _, (train_set, val_set, _), _ = trained
+    base = train.fit_least_squares(friction_robot, train_set)
+
+    def truth(q, qd, qdd):
+        return train.base_latents(base, q, qd, qdd)["total"]
+
+    def e(q):
+        return 0.3 * np.sin(3.0 * q) + 0.2
+
+    plus, minus = _Shifted(e), _Shifted(lambda q: -0.5 * e(q))
+    other = _Shifted(lambda q: 0.5 * e(q))
+    for c in (plus, minus, other):
+        c.truth = truth
+    stack = train.fit_stack({"plus": plus, "minus": minus, "other": other}, val_set,
+                            best_of=["plus", "minus"])
+    w = np.array(stack.weights)
+    assert np.all(w[:, 0] == 0.0) and stack.models[0] is None
+    np.testing.assert_allclose(w[:, 1:], [[0.5, 0.5]] * 3, atol=1e-6)  # -e/4 + e/4 = 0
+    with pytest.raises(DataError, match="not candidates"):
+        train.fit_stack({"plus": plus}, val_set, best_of=["penn"])
 
 
 @pytest.mark.parametrize("residual", ["mlp", "knn", "gp"])

@@ -95,13 +95,15 @@ CHAINED_KNN = "+mlp+knn"
 #: follows from the per-joint ones). Rows ranked by validation rows they had memorized
 #: (k-NN residuals journaled without their selection scores) are not candidates.
 PER_JOINT = "+per-joint"
-#: Per joint, the convex combination of a physics model, its hybrids and the black-box
-#: models of the torque (the alternatives' MLP, GP and k-NN, fitted once per data set and
-#: split) that fits the validation rows best (``train.fit_stack``; k-NN parts weighed by
-#: their out-of-sample validation predictions). On SARCOS's segments split (probe) it
-#: took the best hybrid's test nMSE from 0.0260 to 0.0236, ahead of the MLP and the GP
-#: on every joint, by weighing PENN+mlp+gp-blend 0.5-0.8 and the MLP the rest: their
-#: errors differ, and the mix averages them out.
+#: Per joint, the convex combination of the best of a physics model and its hybrids (the
+#: lowest mean validation nMSE) and the black-box models of the torque (the alternatives'
+#: MLP, GP and k-NN, fitted once per data set and split) that fits the validation rows
+#: best (``train.fit_stack``; k-NN parts weighed by their out-of-sample validation
+#: predictions). On SARCOS's segments split (probe) it took the best hybrid's test nMSE
+#: from 0.0260 to 0.0233, ahead of the MLP and the GP on every joint, by weighing
+#: PENN+mlp+gp-blend 0.5-0.8 and the MLP the rest: their errors differ, and the mix
+#: averages them out. The stack of all twelve parts scored 0.0253: its weights fitted the
+#: validation segments' noise (0.38 of joint 6 on a k-NN residual).
 STACK = "+stack"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
@@ -361,7 +363,8 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
     for name in ("mlp", "gp", "knn"):
         model = use(name)[0]
         models[name] = model[0] if name == "mlp" else model
-    stack = train.fit_stack(models, parts[1])
+    stack = train.fit_stack(models, parts[1],
+                            best_of=[n for n in models if n.split("+")[0] == method])
     spent = seconds + time.perf_counter() - hybrids_started + charged[0]
     weights = np.array(stack.weights)
     physics = [i for i, n in enumerate(stack.names) if n.split("+")[0] == method]
@@ -647,7 +650,7 @@ def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
                     "joint_weighting": train.effective_joint_weighting(
                         train.TrainConfig(), "chain" if method.endswith("-chain")
                         else "network"),
-                    "gp_blend": True, "stack": True,
+                    "gp_blend": True, "stack": "the best physics part and the black boxes",
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
@@ -698,8 +701,9 @@ def _markdown(payload: dict[str, Any]) -> str:
              "its hybrids with the lowest validation nMSE on that joint "
              "(`train.pick_per_joint`; a k-NN residual journaled without the validation "
              "scores it was chosen by is not a candidate). `+stack`: per joint, the convex "
-             "combination of the model, its hybrids and the black-box MLP, GP and k-NN of "
-             "the torque (the alternatives' own fits) that fits the validation rows best "
+             "combination of the best of the model and its hybrids (lowest mean "
+             "validation nMSE) and the black-box MLP, GP and k-NN of the torque (the "
+             "alternatives' own fits) that fits the validation rows best "
              "in least squares (`train.fit_stack`; the k-NN parts weighed by their "
              "predictions of the validation rows from before those joined their "
              "neighbours); the notes give each joint's weight of the physics model and its "

@@ -220,6 +220,10 @@ def mlp_hidden_for(parameters: int, dof: int, depth: int = 4) -> tuple[int, ...]
     return best
 
 
+#: A joint's torque scale is at least this fraction of the largest joint's (N m / N m).
+TORQUE_SCALE_FLOOR = 1e-6
+
+
 @keeps_global_rng
 def train_mlp(train_set: Dataset, val_set: Dataset, hidden: tuple[int, ...],
               epochs: int = 300, batch_size: int = 1024, learning_rate: float = 3e-3,
@@ -244,7 +248,11 @@ def train_mlp(train_set: Dataset, val_set: Dataset, hidden: tuple[int, ...],
         mean, std = x.mean(0), x.std(0)
         std = np.where(std > 0, std, 1.0)
         tau_std = np.sqrt(np.mean(train_set.tau_m**2, axis=0))
-        tau_std = np.where(tau_std > 0, tau_std, 1.0)
+        # a joint whose torque is float round-off of the others' (a residual that is
+        # exact there) is not scaled up to unit size: its noise would be the targets
+        # the shared layers learn
+        floor = TORQUE_SCALE_FLOOR * float(tau_std.max()) if tau_std.max() > 0 else 1.0
+        tau_std = np.maximum(tau_std, floor)
         model = MLPModel(train_set.dof, tuple(hidden), mean, std, tau_std)
 
         def tensors(d: Dataset) -> tuple[torch.Tensor, torch.Tensor]:

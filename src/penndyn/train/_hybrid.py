@@ -11,9 +11,10 @@ hybrids ``penndyn reproduce real`` compares with the alternatives:
 - ``mlp+knn``, ``mlp+gp-blend``: the same on the model plus its MLP residual.
 
 ``per-joint`` picks, per joint, the best of the model and these on the validation part
-(``pick_per_joint``); ``stack`` mixes them per joint, and black-box models of the torque
-(an MLP as large as the residual's, the sparse GP the blends share, k-NN), in the convex
-combination that fits the validation part best (``fit_stack``).
+(``pick_per_joint``); ``stack`` mixes per joint the best of them on the validation part
+and black-box models of the torque (an MLP as large as the residual's, the sparse GP the
+blends share, k-NN), in the convex combination that fits the validation part best
+(``fit_stack``).
 
 Every choice (k, weights, blends) is made on ``val_set``. A hybrid folder
 (``save_hybrid``) holds ``hybrid.json`` (what corrects what, with its blend or weights),
@@ -59,7 +60,8 @@ from penndyn.train._nonparametric import (
 HYBRIDS = ("knn", "mlp", "gp", "gp-blend", "mlp+knn", "mlp+gp-blend")
 #: ``fit_hybrid``'s per-joint pick over the model and its ``HYBRIDS``.
 PER_JOINT = "per-joint"
-#: ``fit_hybrid``'s per-joint convex stack of the model, its ``HYBRIDS`` and ``BLACK_BOXES``.
+#: ``fit_hybrid``'s per-joint convex stack of the best of the model and its ``HYBRIDS``
+#: (lowest mean validation nMSE) with ``BLACK_BOXES``.
 STACK = "stack"
 #: The black-box models of the torque a stack may mix in (``black-box-gp``: the GP of
 #: the torque the GP blends correct).
@@ -88,8 +90,9 @@ def fit_hybrid(base: Any, train_set: Dataset, val_set: Dataset, residual: str,
     """``base`` (a trained LagrangianModel, or a hybrid) corrected as ``residual`` says
     (one of ``HYBRIDS``; ``per-joint``: per joint the one of the model and its
     ``HYBRIDS`` with the lowest validation nMSE, ``pick_per_joint``; ``stack``: per
-    joint the convex combination of those and ``BLACK_BOXES`` that fits the validation
-    part best, ``fit_stack``), every choice made on ``val_set``."""
+    joint the convex combination of the best of those (lowest mean validation nMSE) and
+    ``BLACK_BOXES`` that fits the validation part best, ``fit_stack``), every choice
+    made on ``val_set``."""
     if residual not in HYBRID_KINDS:
         raise PenndynError(f"unknown hybrid {residual!r}; use one of {', '.join(HYBRID_KINDS)}")
     fits = _Fits(base, train_set, val_set, budget)
@@ -99,7 +102,7 @@ def fit_hybrid(base: Any, train_set: Dataset, val_set: Dataset, residual: str,
     if residual == PER_JOINT:
         return pick_per_joint(candidates, val_set)
     return fit_stack({**candidates, **{name: fits.black_box(name) for name in BLACK_BOXES}},
-                     val_set)
+                     val_set, best_of=list(candidates))
 
 
 class _Fits:

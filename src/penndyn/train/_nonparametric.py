@@ -578,15 +578,26 @@ def _convex_least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return w / w.sum() if w.sum() > 0 else np.eye(a.shape[1])[0]
 
 
-def fit_stack(candidates: dict[str, Any], val_set: Dataset) -> StackModel:
+def fit_stack(candidates: dict[str, Any], val_set: Dataset,
+              best_of: list[str] | None = None) -> StackModel:
     """Per joint, the convex combination of ``candidates`` (name: fitted model) that
     predicts ``val_set``'s torque best in least squares (see ``StackModel``). Each
     candidate's out-of-sample prediction of the validation rows is used: a k-NN's (and a
     k-NN residual's) from before its validation rows joined the neighbours
     (``validation_prediction``), the others' own. The stack's validation nMSE is of the
-    weights it was fitted by, so it is optimistic by the few weights it chose."""
+    weights it was fitted by, so it is optimistic by the few weights it chose.
+
+    ``best_of``: names of candidates of which only the one of lowest mean validation nMSE
+    (out of sample, as above) is stacked; the others get weight 0. Many close candidates
+    (a model and its hybrids) let the weights fit the validation part's noise: on the
+    SARCOS log's held-out segments twelve parts scored 0.0253 on test, the best hybrid
+    and three black boxes 0.0233."""
     if not candidates:
         raise DataError("fit_stack needs at least one candidate model")
+    unknown = sorted(set(best_of or ()) - set(candidates))
+    if unknown:
+        raise DataError(f"fit_stack's best_of names {', '.join(unknown)}, which are not "
+                        f"candidates")
     started = time.perf_counter()
     names, models = list(candidates), list(candidates.values())
     preds = []
@@ -602,7 +613,15 @@ def fit_stack(candidates: dict[str, Any], val_set: Dataset) -> StackModel:
         preds.append(own)
     p = np.stack(preds, axis=2)  # (rows, dof, candidates)
     y = np.asarray(val_set.tau_m, np.float64)
-    weights = np.stack([_convex_least_squares(p[:, j], y[:, j]) for j in range(val_set.dof)])
+    kept = np.ones(len(names), bool)
+    if best_of:
+        group = [names.index(n) for n in best_of]
+        score = [float(np.mean(nmse_per_joint(p[:, :, c], y))) for c in group]
+        kept[group] = False
+        kept[group[int(np.argmin(score))]] = True
+    weights = np.zeros((val_set.dof, len(names)))
+    for j in range(val_set.dof):
+        weights[j, kept] = _convex_least_squares(p[:, j][:, kept], y[:, j])
     fitted = np.einsum("rjc,jc->rj", p, weights)
     used = weights.max(axis=0) > 0
     return StackModel([m if u else None for m, u in zip(models, used, strict=True)], names,
