@@ -99,11 +99,11 @@ PER_JOINT = "+per-joint"
 #: lowest mean validation nMSE) and the black-box models of the torque (the alternatives'
 #: MLP, GP and k-NN, fitted once per data set and split) that fits the validation rows
 #: best (``train.fit_stack``; k-NN parts weighed by their out-of-sample validation
-#: predictions). On SARCOS's segments split (probe) it took the best hybrid's test nMSE
-#: from 0.0260 to 0.0233, ahead of the MLP and the GP on every joint, by weighing
-#: PENN+mlp+gp-blend 0.5-0.8 and the MLP the rest: their errors differ, and the mix
-#: averages them out. The stack of all twelve parts scored 0.0253: its weights fitted the
-#: validation segments' noise (0.38 of joint 6 on a k-NN residual).
+#: predictions). On SARCOS's segments split it took the best hybrid's test nMSE from
+#: 0.0260 to 0.0251, weighing PENN+mlp+gp-blend 0.38-0.73 and mostly the MLP the rest:
+#: their errors differ, and the mix averages them out. The stack of all twelve parts
+#: scored 0.0253: its weights fitted the validation segments' noise (0.38 of joint 6 on
+#: a k-NN residual).
 STACK = "+stack"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).

@@ -590,8 +590,8 @@ def fit_stack(candidates: dict[str, Any], val_set: Dataset,
     ``best_of``: names of candidates of which only the one of lowest mean validation nMSE
     (out of sample, as above) is stacked; the others get weight 0. Many close candidates
     (a model and its hybrids) let the weights fit the validation part's noise: on the
-    SARCOS log's held-out segments twelve parts scored 0.0253 on test, the best hybrid
-    and three black boxes 0.0233."""
+    SARCOS log's held-out segments twelve parts scored 0.0253 on test (joint 6 0.0913),
+    the best hybrid and three black boxes 0.0251 (joint 6 0.0896)."""
     if not candidates:
         raise DataError("fit_stack needs at least one candidate model")
     unknown = sorted(set(best_of or ()) - set(candidates))
