@@ -10,11 +10,13 @@ import pytest
 from penndyn import sim, train
 from penndyn.cli import main
 from penndyn.data import Dataset
-from penndyn.errors import DataError
+from penndyn.errors import DataError, PenndynError
 from penndyn.metrics import nmse_per_joint
 from penndyn.models import ModelConfig
 
 BUDGET = train.HybridBudget((16,), steps=30, gp_inducing=32, gp_iterations=20, threads=1)
+#: How the fixture's model was validated (``TrainConfig``'s default).
+VALIDATION = train.TrainConfig().validation
 
 
 @pytest.fixture(scope="module")
@@ -39,14 +41,15 @@ def trained(tmp_path_factory, friction_robot):
 @pytest.mark.parametrize("residual", train.HYBRID_KINDS)
 def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, residual):
     root, model, (train_set, val_set, _), held = trained
-    hybrid = train.fit_hybrid(model, train_set, val_set, residual, BUDGET)
+    hybrid = train.fit_hybrid(model, train_set, val_set, residual, BUDGET,
+                              validation=VALIDATION)
     assert train.hybrid_name(hybrid) == residual
     if "+" in residual:  # the correction of the model plus its MLP residual
         assert train.hybrid_name(hybrid.base) == "mlp"
     if residual == "per-joint":  # per joint the model or a hybrid, the best on validation
         for j, name in enumerate(hybrid.names):
-            alone = train.fit_hybrid(model, train_set, val_set, name, BUDGET) \
-                if name != "penn" else model
+            alone = train.fit_hybrid(model, train_set, val_set, name, BUDGET,
+                                     validation=VALIDATION) if name != "penn" else model
             assert train.hybrid_name(alone) == name
             own = getattr(alone, "validation_nmse_per_joint", None)
             if own is None:
@@ -55,9 +58,10 @@ def test_every_hybrid_is_kept_and_loads_to_the_same_torque(trained, tmp_path, re
             assert own[j] == pytest.approx(hybrid.validation_nmse_per_joint[j], rel=1e-9)
     if residual == "stack":  # per joint a convex mix, no worse on validation than a part
         w = np.array(hybrid.weights)
-        assert w.shape == (3, len(train.HYBRIDS) + 1 + len(train.BLACK_BOXES))
+        assert w.shape == (3, len(train.HYBRIDS) + 1 + 2)
         assert np.all(w >= 0) and np.allclose(w.sum(axis=1), 1.0)
-        assert hybrid.names[-3:] == list(train.BLACK_BOXES)
+        # held-out trajectories: extrapolation, so the black boxes but k-NN
+        assert hybrid.names[-2:] == ["black-box-mlp", "black-box-gp"]
         for j in range(3):
             for i in np.flatnonzero(w[j] > 0):
                 own = hybrid.models[i]
@@ -169,11 +173,28 @@ def test_the_hybrid_learns_what_the_model_misses(trained, friction_robot, residu
     base = train.fit_least_squares(friction_robot, train_set)
     budget = train.HybridBudget((32, 32), steps=300, gp_inducing=32, gp_iterations=20,
                                 threads=1)
-    hybrid = train.fit_hybrid(base, shifted(train_set), shifted(val_set), residual, budget)
+    hybrid = train.fit_hybrid(base, shifted(train_set), shifted(val_set), residual, budget,
+                              validation=VALIDATION)
     target = shifted(held)
     for model, expected in ((base, [0.0, 2.0, 0.0]), (hybrid, [0.0, 0.0, 0.0])):
         pred = train.base_latents(model, target.q, target.qd, target.qdd)["total"]
         np.testing.assert_allclose((target.tau_m - pred).mean(axis=0), expected, atol=0.1)
+
+
+def test_the_stack_mixes_in_k_nn_only_where_the_validation_is_by_rows(trained):
+    """Validation by rows (interpolation): the stack may weigh the black-box k-NN; by
+    segments or trajectories (extrapolation) it is not a candidate. An unknown split is a
+    one-line error."""
+    assert train.stacked_black_boxes("rows") == train.BLACK_BOXES
+    for held_out in ("segments", "trajectories"):
+        kept = train.stacked_black_boxes(held_out)
+        assert "black-box-knn" not in kept and set(kept) == \
+            set(train.BLACK_BOXES) - set(train.LEFT_OUT_WHEN_EXTRAPOLATING)
+    with pytest.raises(PenndynError, match="validation must be one of"):
+        train.stacked_black_boxes("time")
+    _, model, (train_set, val_set, _), _ = trained
+    stack = train.fit_hybrid(model, train_set, val_set, "stack", BUDGET, validation="rows")
+    assert stack.names[-3:] == list(train.BLACK_BOXES)
 
 
 def test_cli_hybrid_saves_evaluates_and_refuses(capsys, trained, tmp_path):
@@ -235,7 +256,11 @@ def test_cli_hybrid_stack_reports_its_weights_and_evaluates_the_same(capsys, tra
                  "--json", str(tmp_path / "s.json")]) == 0
     text = capsys.readouterr().out
     assert "weight of the model and its hybrids per joint" in text
+    assert "black boxes stacked: black-box-mlp, black-box-gp (validation by trajectories" \
+        in text
     info = json.loads((tmp_path / "s.json").read_text())
+    assert info["stacked_black_boxes"] == ["black-box-mlp", "black-box-gp"]
+    assert not set(info["stack_weights"]) & set(train.LEFT_OUT_WHEN_EXTRAPOLATING)
     weights = np.array(list(info["stack_weights"].values()))  # (parts kept, joints)
     np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-9)
     physics = sum(np.array(w) for n, w in info["stack_weights"].items()

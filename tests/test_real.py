@@ -425,6 +425,22 @@ def test_reproduce_real_quick(capsys, real_root):
         for m, r in [*parts.items(), *((m, r) for r in given["rows"] if (m := r["method"])
                                        in ("mlp", "gp"))]:
             assert stack["selection_nmse"] <= r["selection_nmse"] * 1.001 + 1e-12, m
+    # held-out segments: the stack mixes in the MLP and the GP, not k-NN (no neighbours
+    # on stretches the log never visited); the journal says which, so a changed rule refits
+    segments = payload["results"][1]
+    for base in ("penn", "penn-chain"):
+        stack = next(r for r in segments["rows"] if r["method"] == base + "+stack")
+        assert "knn" not in stack["stack_weights"]
+        np.testing.assert_allclose(np.array(list(stack["stack_weights"].values())).sum(axis=0),
+                                   1.0, atol=1e-9)
+    stacked = {(r["split"], r["job"]): r["settings"]["stack"]
+               for r in map(json.loads, (out / "real.jsonl").read_text().splitlines())
+               if r["job"] in ("penn", "penn-chain")}
+    assert stacked == {("given", "penn"): "the best physics part and the black boxes",
+                       ("given", "penn-chain"): "the best physics part and the black boxes",
+                       ("segments", "penn"): "the best physics part and the black boxes, "
+                       "but k-NN", ("segments", "penn-chain"): "the best physics part and the "
+                       "black boxes, but k-NN"}
     assert "hidden" not in next(r for r in given["rows"] if r["method"] == "penn-chain")
     for row in given["rows"]:
         if "test" in row:

@@ -145,8 +145,9 @@ def add_parsers(sub) -> None:
                    "gp-blend: the GP of the torque corrected by the model; mlp+X: X on the "
                    "model plus its MLP residual; per-joint: per joint the one of the model "
                    "and these of the lowest validation nMSE; stack: per joint the convex "
-                   "combination of those and black-box models of the torque (MLP, GP, "
-                   "k-NN) that fits the validation part best")
+                   "combination of the best of those and black-box models of the torque "
+                   "(MLP, GP; k-NN too where the model was validated by rows) that fits "
+                   "the validation part best")
     p.add_argument("--test", type=Path, metavar="TEST.npz", help="score on this data set "
                    "(default: the model's test part of DATA, which then the correction "
                    "does not see; with --test it joins the correction's training part)")
@@ -448,7 +449,8 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
     budget = train.HybridBudget(tuple(hidden), steps=args.steps, gp_inducing=args.inducing,
                                 gp_iterations=args.gp_iterations, seed=tc.seed,
                                 threads=args.threads)
-    hybrid = train.fit_hybrid(model, train_set, val_set, args.residual, budget)
+    hybrid = train.fit_hybrid(model, train_set, val_set, args.residual, budget,
+                              validation=tc.validation)
     info: dict[str, Any] = {"residual": args.residual, "model": str(args.model),
                             "train_samples": len(train_set),
                             "validation_samples": len(val_set), "test_samples": len(test_set),
@@ -479,8 +481,13 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
         share = [sum(w for n, w in zip(hybrid.names, row, strict=True)
                      if n not in train.BLACK_BOXES) for row in hybrid.weights]
         info["physics_share_per_joint"] = share
+        boxes = train.stacked_black_boxes(tc.validation)
+        info["stacked_black_boxes"] = list(boxes)
         print("  weight of the model and its hybrids per joint (the rest: black boxes of "
               "the torque): " + " ".join(f"{v:.2f}" for v in share))
+        print(f"    black boxes stacked: {', '.join(boxes)} (validation by "
+              f"{tc.validation}" + (")" if tc.validation == "rows" else
+                                    ": no k-NN, which cannot extrapolate)"))
         for name, ws in info["stack_weights"].items():
             print(f"    {name}: " + " ".join(f"{v:.2f}" for v in ws))
     print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "

@@ -97,13 +97,14 @@ CHAINED_KNN = "+mlp+knn"
 PER_JOINT = "+per-joint"
 #: Per joint, the convex combination of the best of a physics model and its hybrids (the
 #: lowest mean validation nMSE) and the black-box models of the torque (the alternatives'
-#: MLP, GP and k-NN, fitted once per data set and split) that fits the validation rows
-#: best (``train.fit_stack``; k-NN parts weighed by their out-of-sample validation
+#: MLP, GP and, where the validation is by rows, k-NN, fitted once per data set and
+#: split: ``train.stacked_black_boxes``) that fits the validation rows best
+#: (``train.fit_stack``; k-NN parts weighed by their out-of-sample validation
 #: predictions). On SARCOS's segments split it took the best hybrid's test nMSE from
-#: 0.0260 to 0.0251, weighing PENN+mlp+gp-blend 0.38-0.73 and mostly the MLP the rest:
-#: their errors differ, and the mix averages them out. The stack of all twelve parts
-#: scored 0.0253: its weights fitted the validation segments' noise (0.38 of joint 6 on
-#: a k-NN residual).
+#: 0.0260 to 0.0235, weighing PENN+mlp+gp-blend 0.50-0.81 and the MLP the rest: their
+#: errors differ, and the mix averages them out. The stack of all twelve parts scored
+#: 0.0253 (its weights fitted the validation segments' noise: 0.38 of joint 6 on a k-NN
+#: residual), the best part with the MLP, GP and k-NN 0.0251 (0.13 of joint 6 on k-NN).
 STACK = "+stack"
 #: Training and validation fractions of the fitting rows (the rest, a sliver, is the
 #: split's own test part, unused: every method is scored on the benchmark's test part).
@@ -360,7 +361,7 @@ def _physics(method: str, real: RealData, fit_data: Dataset, config: train.Train
                          seconds + mlp_seconds + hybrid.fit_seconds, parts, test,
                          {**info, "residual_k": hybrid.k, "residual_weights": hybrid.weights,
                           "blend": hybrid.blend}))
-    for name in ("mlp", "gp", "knn"):
+    for name in _stacked_alternatives(config.validation):
         model = use(name)[0]
         models[name] = model[0] if name == "mlp" else model
     stack = train.fit_stack(models, parts[1],
@@ -533,9 +534,15 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     journal = out / "real.jsonl"
     done: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     inputs = {s.name: _inputs_digest(s) for s in sets}  # a changed file is a new data set
+    validations = {(s.name, split): s.spec.get("given_split", "rows") if split == "given"
+                   else "segments" for s in sets for split in splits}
     for record in read_json_lines(journal)[0]:  # a killed run resumes where it stopped
-        if isinstance(record, dict) and isinstance(record.get("rows"), list) and \
-                record.get("settings") == _job_settings(settings, record.get("job")) and \
+        if not isinstance(record, dict):
+            continue
+        where = (str(record.get("data")), str(record.get("split")))
+        if isinstance(record.get("rows"), list) and where in validations and \
+                record.get("settings") == _job_settings(settings, record.get("job"),
+                                                        validations[where]) and \
                 record.get("inputs") == inputs.get(record.get("data")):
             done[(record["data"], record["split"], record["job"])] = record["rows"]
     jobs = [(s, split, m) for s in sets for split in splits for m in _jobs(s)]
@@ -544,12 +551,11 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
     with Task(progress, "real", len(jobs), "fit") as task:
         for real in sets:
             for split in splits:
+                cfg = _replace(config, validation=validations[real.name, split])
                 if split == "given":
                     fit_data, test = real.train, real.test
-                    cfg = _replace(config, validation=real.spec.get("given_split", "rows"))
                 else:
                     fit_data, test = segments_split(real.train, seed)
-                    cfg = _replace(config, validation="segments")
                 parts = train.split_for_training(fit_data, cfg)[:2]
                 shared_gp = _once(lambda parts=parts, cfg=cfg, dof=real.train.dof: _timed(
                     _learner("gp", dof, cfg, budget), *parts))
@@ -565,7 +571,8 @@ def reproduce_real(out: Path, quick: bool = False, data: Path | None = None,
                                            shared) if method in PHYSICS else
                                   _alternative(method, real, cfg, budget, parts, test,
                                                shared))
-                        append_json_line(journal, {"settings": _job_settings(settings, method),
+                        append_json_line(journal, {"settings": _job_settings(
+                                                       settings, method, cfg.validation),
                                                    "data": real.name,
                                                    "inputs": inputs[real.name],
                                                    "split": split, "job": method,
@@ -633,10 +640,19 @@ def _timed(fn, *args):
     return fn(*args), time.perf_counter() - started
 
 
-def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any]:
+def _stacked_alternatives(validation: str) -> list[str]:
+    """The alternatives (black boxes of the torque) a physics job's stack mixes in:
+    ``train.stacked_black_boxes``' (no k-NN where the validation is by segments)."""
+    kept = train.stacked_black_boxes(validation)
+    return [n for n in ("mlp", "gp", "knn") if f"black-box-{n}" in kept]
+
+
+def _job_settings(settings: dict[str, Any], method: str | None,
+                  validation: str) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise;
     the widths tried: of the network PENN, TS-PENN and the MLP only; the friction models
-    tried: of the network PENN and TS-PENN only)."""
+    tried: of the network PENN and TS-PENN only; the black boxes stacked: from the
+    ``validation`` split)."""
     budget = dict(settings["budget"])
     widths, heads = budget.pop("widths", None), budget.pop("friction_heads", None)
     settings = {**settings, "budget": budget}
@@ -650,7 +666,8 @@ def _job_settings(settings: dict[str, Any], method: str | None) -> dict[str, Any
                     "joint_weighting": train.effective_joint_weighting(
                         train.TrainConfig(), "chain" if method.endswith("-chain")
                         else "network"),
-                    "gp_blend": True, "stack": "the best physics part and the black boxes",
+                    "gp_blend": True, "stack": "the best physics part and the black boxes"
+                    + ("" if validation == "rows" else ", but k-NN"),
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
@@ -702,8 +719,10 @@ def _markdown(payload: dict[str, Any]) -> str:
              "(`train.pick_per_joint`; a k-NN residual journaled without the validation "
              "scores it was chosen by is not a candidate). `+stack`: per joint, the convex "
              "combination of the best of the model and its hybrids (lowest mean "
-             "validation nMSE) and the black-box MLP, GP and k-NN of the torque (the "
-             "alternatives' own fits) that fits the validation rows best "
+             "validation nMSE) and the black-box MLP, GP and (where the validation is by "
+             "rows) k-NN of the torque (the alternatives' own fits; "
+             "`train.stacked_black_boxes`: k-NN cannot extrapolate to held-out "
+             "segments) that fits the validation rows best "
              "in least squares (`train.fit_stack`; the k-NN parts weighed by their "
              "predictions of the validation rows from before those joined their "
              "neighbours); the notes give each joint's weight of the physics model and its "

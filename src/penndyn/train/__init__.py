@@ -32,6 +32,7 @@ from penndyn.train._hybrid import (
     BLACK_BOXES,
     HYBRID_KINDS,
     HYBRIDS,
+    LEFT_OUT_WHEN_EXTRAPOLATING,
     PER_JOINT,
     STACK,
     HybridBudget,
@@ -40,6 +41,7 @@ from penndyn.train._hybrid import (
     is_hybrid,
     load_hybrid,
     save_hybrid,
+    stacked_black_boxes,
 )
 from penndyn.train._nonparametric import (
     KNN_KS,
@@ -122,6 +124,7 @@ __all__ = [
     "STACK",
     "BLACK_BOXES",
     "HYBRID_KINDS",
+    "LEFT_OUT_WHEN_EXTRAPOLATING",
     "StackModel",
     "fit_stack",
     "HybridBudget",
@@ -130,6 +133,7 @@ __all__ = [
     "is_hybrid",
     "load_hybrid",
     "save_hybrid",
+    "stacked_black_boxes",
     "load_baseline",
     "save_baseline",
     "fit_least_squares",
