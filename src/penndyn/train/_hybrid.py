@@ -1,7 +1,7 @@
 """Hybrids, fitted and kept: a trained PENN corrected by a model of what it misses.
 
-``fit_hybrid(base, train_set, val_set, residual, budget)`` fits one of ``HYBRIDS``, the
-hybrids ``penndyn reproduce real`` compares with the alternatives:
+``fit_hybrid(base, train_set, val_set, residual, budget, validation=SPLIT)`` fits one of
+``HYBRIDS``, the hybrids ``penndyn reproduce real`` compares with the alternatives:
 
 - ``knn``: k nearest neighbours on the model's residual, the physics' correction of the
   neighbours blended per joint (``fit_residual``);
