@@ -267,3 +267,39 @@ def test_reproduce_fig8_quick_and_fig9_reuses_the_runs(tmp_path, capsys):
     assert main(["reproduce", "fig9", "--quick", "--out", str(out)]) == 0
     assert {p: p.read_text() for p in out.glob("searches/*/journal.jsonl")} == journals
     assert (out / "fig9.png").exists() and (out / "fig8.png").exists()
+
+
+@pytest.mark.slow
+def test_reproduce_fig8_on_another_board_and_build(tmp_path, capsys, monkeypatch):
+    """--target and --int8 put the deadline on that board's latency model: on the
+    MKR1000's int8 build the quick space's 128-wide layers are over 5 ms, so the searches
+    that know the deadline leave some proposals untrained. The default folder names the
+    board; an unknown board is a one-line error and nothing is written."""
+    from penndyn.embedded import load_latency_models
+    from penndyn.nas import Constraint, SearchSpace
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["reproduce", "fig8", "--quick", "--target", "mkr1000", "--int8"]) == 0
+    out = tmp_path / "reproductions" / "fig8-mkr1000-int8-quick"
+    payload = json.loads((out / "fig8.json").read_text())
+    assert payload["target"] == "mkr1000" and payload["int8_latency"] is True
+    model = load_latency_models()[("mkr1000", True)]
+    space = SearchSpace(widths=(0, 8, 128), max_layers=3, alphas=(1.0, 10.0))
+    constraint = Constraint("mkr1000", 3, 5e-3, int8=True, latency_model=model)
+    assert 0 < constraint.check(space) < len(list(space.architectures()))  # it binds
+    for line in (out / "searches" / "seed-0" / "rl" / "journal.jsonl").read_text().splitlines():
+        trial = json.loads(line)
+        arch_latency = constraint.latency(
+            next(a for a in space.architectures() if list(a.hidden) == trial["hidden"]
+                 and a.alpha == trial["alpha"])) * 1e3
+        assert trial["latency_ms"] == pytest.approx(arch_latency)
+        assert (trial["status"] == "over_deadline") == (arch_latency > 5.0)
+    assert "mkr1000 (5 ms deadline on the int8 build's latency" in (out / "fig8.md").read_text()
+    capsys.readouterr()
+    assert main(["reproduce", "fig8", "--quick", "--target", "esp32", "--out",
+                 str(tmp_path / "no")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "esp32" in err and "stm32f4" in err
+    assert not (tmp_path / "no").exists()
+    assert main(["reproduce", "real", "--quick", "--target", "mkr1000"]) == 2
+    assert "--target applies to reproduce fig8 and fig9" in capsys.readouterr().err

@@ -211,6 +211,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--seed", type=count(0), default=0)
     p.add_argument("--threads", type=count(1, 1024), default=2, help="torch threads for training")
     p.add_argument("--workers", type=count(1, 1024), default=2, help="fig8/fig9: parallel children")
+    p.add_argument("--target", help="fig8/fig9: the board whose "
+                   "latency the 5 ms deadline is on (default stm32f4)")
+    p.add_argument("--int8", action="store_true", help="fig8/fig9: the int8 build's latency "
+                   "(default: float32)")
     p.add_argument("--out", type=Path, help="output folder (default reproductions/WHAT)")
     p.add_argument("--json", type=output_file, metavar="FILE")
     p.set_defaults(handler=cmd_reproduce)
@@ -643,7 +647,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     what = REPRODUCTIONS[args.what]
     options = {}
     for name in ("robots", "methods", "splits", "data", "friction_head", "mass_model",
-                 "report_only", "threads", "workers"):
+                 "report_only", "threads", "workers", "target", "int8"):
         value = getattr(args, name)
         if name in what.options:
             if value not in (None, False):
@@ -653,7 +657,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             takes = [k for k, r in REPRODUCTIONS.items() if name in r.options]
             raise PenndynError(f"--{name.replace('_', '-')} applies to reproduce "
                                f"{' and '.join(takes)}, not {args.what}")
-    out = args.out or Path("reproductions") / (what.stem + ("-quick" if args.quick else ""))
+    board = ("-" + args.target if args.target else "") + ("-int8" if args.int8 else "")
+    out = args.out or Path("reproductions") / (what.stem + board
+                                               + ("-quick" if args.quick else ""))
     if out.exists() and not out.is_dir():
         raise PenndynError(f"--out {out} exists and is not a folder")
     payload = what(out, args.quick, seed=args.seed, progress=progress(), **options)

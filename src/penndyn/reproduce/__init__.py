@@ -27,7 +27,8 @@ class Reproduction:
     """One reproduction: ``run(out, quick, seed=, progress=, **options)`` writes
     ``out/STEM.md`` (and more) and returns its payload. ``options`` maps the option names
     it takes beyond those (``threads``, ``workers``, ``robots``, ``methods``, ``splits``,
-    ``data``, ``friction_head``, ``mass_model``, ``report_only``) to ``run``'s keywords.
+    ``data``, ``friction_head``, ``mass_model``, ``report_only``, ``target``, ``int8``)
+    to ``run``'s keywords.
     ``own_progress``: it draws its own progress (``progress=True`` always)."""
 
     run: Callable[..., dict[str, Any]]
@@ -45,14 +46,15 @@ class Reproduction:
 
 
 _THREADS = {"threads": "threads"}
+_SEARCH = {"workers": "workers", "target": "target", "int8": "int8"}
 #: Every reproduction by the name the CLI gives it (fig9 shares fig8's runs and report).
 REPRODUCTIONS: dict[str, Reproduction] = {
     "table1": Reproduction(reproduce_table1, "table1", {**_THREADS, "robots": "robot_names"}),
     "fig1-pil": Reproduction(reproduce_fig1_pil, "fig1-pil", _THREADS),
     "fig5": Reproduction(reproduce_fig5, "fig5", _THREADS),
     "fig6": Reproduction(reproduce_fig6, "fig6", _THREADS, own_progress=True),
-    "fig8": Reproduction(reproduce_fig8, "fig8", {"workers": "workers"}, own_progress=True),
-    "fig9": Reproduction(reproduce_fig8, "fig8", {"workers": "workers"}, own_progress=True),
+    "fig8": Reproduction(reproduce_fig8, "fig8", _SEARCH, own_progress=True),
+    "fig9": Reproduction(reproduce_fig8, "fig8", _SEARCH, own_progress=True),
     "arms": Reproduction(reproduce_arms, "arms", {
         **_THREADS, "robots": "arms", "methods": "methods", "splits": "splits",
         "friction_head": "friction_head", "mass_model": "mass_model",

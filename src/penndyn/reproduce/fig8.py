@@ -1,5 +1,6 @@
 """Figs. 8 and 9 of the paper: architecture-search traces for a 3-DoF robot on the
-STM32F4 (float32 latency model, 5 ms deadline): random search, the baseline NAS (the
+STM32F4 (float32 latency model, 5 ms deadline; ``target`` and ``int8`` choose another
+board or the int8 build's latency): random search, the baseline NAS (the
 controller without the latency term) and NAS with the latency constraint. Fig. 8: error
 against latency per trial; Fig. 9: error, latency and alpha against trial number. The
 three searches share the child training, seeds and trial budget; their journals make the
@@ -16,7 +17,8 @@ import numpy as np
 
 from penndyn import sim
 from penndyn._plotting import pyplot, save_png
-from penndyn.nas import ChildBudget, Constraint, SearchSpace, read_journal, search
+from penndyn.embedded import load_latency_models
+from penndyn.nas import ChildBudget, Constraint, SearchError, SearchSpace, read_journal, search
 from penndyn.nas._run import RUNGS, read_journal_file
 from penndyn.reproduce._common import write_outputs
 from penndyn.robots import load
@@ -41,11 +43,19 @@ FIG9_RATIO_BAR = 3.0
 
 
 def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int = 2,
-                   progress: bool = False, seeds: int | None = None) -> dict:
+                   progress: bool = False, seeds: int | None = None, target: str = TARGET,
+                   int8: bool = False) -> dict:
     """Run random search, the baseline NAS and NAS with the constraint, 100 trials each,
     for ``seeds`` search seeds (from ``seed``), and write fig8.{md,json,csv,png} and
-    fig9.png. Resumable: each search keeps its journal under searches/seed-K/."""
+    fig9.png. The deadline is on ``target`` (a board of ``penndyn.embedded``), with the
+    float32 build's latency or, with ``int8``, the int8 build's (the children's error is
+    of the float model either way). Resumable: each search keeps its journal under
+    searches/seed-K/."""
     start = time.time()
+    constraint = Constraint(target, 3, DEADLINE_MS / 1e3, int8=int8)  # checked first
+    if constraint.latency_model is None:
+        raise SearchError(f"no latency model of {target}{' int8' if int8 else ''}; boards "
+                          f"with one: {', '.join(sorted({t for t, _ in load_latency_models()}))}")
     robot = load(ROBOT)
     trials = 6 if quick else 100
     seeds = seeds or (1 if quick else SEEDS)
@@ -58,7 +68,7 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
         sim.simulate(robot, refs, seconds, rate, seed=seed).save(data_path)
     space = SearchSpace() if not quick else SearchSpace(widths=(0, 8, 128), max_layers=3,
                                                         alphas=(1.0, 10.0))
-    constraint = Constraint(TARGET, robot.dof, DEADLINE_MS / 1e3, int8=False)
+    constraint = Constraint(target, robot.dof, DEADLINE_MS / 1e3, int8=int8)
     by_seed: dict[int, dict[str, list[dict]]] = {}
     noise = fidelity = None
     for k in range(seed, seed + seeds):
@@ -80,7 +90,8 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
     fig9 = _fig9(by_seed)
     bars = _bars(summary, fig9)
     payload = {
-        "robot": ROBOT, "target": TARGET, "deadline_ms": DEADLINE_MS, "trials": trials,
+        "robot": ROBOT, "target": target, "int8_latency": int8, "deadline_ms": DEADLINE_MS,
+        "trials": trials,
         "budget": budget.settings(), "space": {"widths": space.widths,
                                                "max_layers": space.max_layers,
                                                "alphas": space.alphas},
@@ -104,7 +115,7 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
                          "error, and only children trained to the full budget count as "
                          "found",
     }
-    _plot_fig8(runs, out / "fig8.png")
+    _plot_fig8(runs, out / "fig8.png", f"{target}{' int8' if int8 else ''}")
     _plot_fig9(runs["NAS with 5 ms constraint"], out / "fig9.png", by_seed)
     rows = [{"seed": k, "method": label, **{k2: v for k2, v in t.items() if k2 != "method"}}
             for k, r in by_seed.items() for label, journal in r.items() for t in journal]
@@ -205,8 +216,10 @@ def _markdown(p: dict) -> str:
              f"children trained up to {b['steps']} optimizer steps (batch {b['batch_size']}, "
              f"learning rate {b['learning_rate']:g}) by successive halving over "
              f"{b['rungs']} rungs of eta {b['eta']}")
+    build = "int8" if p.get("int8_latency") else "float32"
     lines = [f"# Figs. 8 and 9: architecture search on {p['target']} "
-             f"({p['deadline_ms']:g} ms deadline, {p['robot']})", "",
+             f"({p['deadline_ms']:g} ms deadline on the {build} build's latency, "
+             f"{p['robot']})", "",
              f"{p['trials']} trials per method and seed, {child}; seeds {p['seeds']} (Fig. 8: "
              f"seed {p['seeds'][0]}). Counting rule: {p['counting_rule']}.", "",
              "| method | trained (full budget) | over deadline, not trained | best error % "
@@ -291,7 +304,7 @@ def _markdown(p: dict) -> str:
     return "\n".join(lines)
 
 
-def _plot_fig8(runs: dict, path: Path) -> None:
+def _plot_fig8(runs: dict, path: Path, board: str) -> None:
     plt = pyplot()
     from matplotlib.ticker import NullFormatter  # noqa: PLC0415 - with pyplot, lazily
 
@@ -316,7 +329,7 @@ def _plot_fig8(runs: dict, path: Path) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_title(label)
-        ax.set_xlabel("latency on STM32F4 (ms)")
+        ax.set_xlabel(f"latency on {board} (ms)")
     axes[0].set_ylabel("validation error (%): full budget (outlined), estimate (pale)")
     fig.tight_layout()
     save_png(fig, path)
