@@ -489,9 +489,10 @@ def cmd_hybrid(args: argparse.Namespace) -> int:
         info["stacked_black_boxes"] = list(boxes)
         print("  weight of the model and its hybrids per joint (the rest: black boxes of "
               "the torque): " + " ".join(f"{v:.2f}" for v in share))
+        left_out = [b for b in train.BLACK_BOXES if b not in boxes]
         print(f"    black boxes stacked: {', '.join(boxes)} (validation by "
-              f"{tc.validation}" + (")" if tc.validation == "rows" else
-                                    ": no k-NN, which cannot extrapolate)"))
+              f"{tc.validation}" + (f": not {', '.join(left_out)}, which cannot "
+                                    "extrapolate)" if left_out else ")"))
         for name, ws in info["stack_weights"].items():
             print(f"    {name}: " + " ".join(f"{v:.2f}" for v in ws))
     print(f"  validation nMSE {hybrid.validation_nmse:.4g} (the model alone "

@@ -52,11 +52,11 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
     of the float model either way). Resumable: each search keeps its journal under
     searches/seed-K/."""
     start = time.time()
-    constraint = Constraint(target, 3, DEADLINE_MS / 1e3, int8=int8)  # checked first
-    if constraint.latency_model is None:
+    robot = load(ROBOT)
+    constraint = Constraint(target, robot.dof, DEADLINE_MS / 1e3, int8=int8)
+    if constraint.latency_model is None:  # before anything is written
         raise SearchError(f"no latency model of {target}{' int8' if int8 else ''}; boards "
                           f"with one: {', '.join(sorted({t for t, _ in load_latency_models()}))}")
-    robot = load(ROBOT)
     trials = 6 if quick else 100
     seeds = seeds or (1 if quick else SEEDS)
     budget = ChildBudget(steps=9, rungs=2, eta=3, batch_size=64) if quick else BUDGET
@@ -68,7 +68,6 @@ def reproduce_fig8(out: Path, quick: bool = False, seed: int = 0, workers: int =
         sim.simulate(robot, refs, seconds, rate, seed=seed).save(data_path)
     space = SearchSpace() if not quick else SearchSpace(widths=(0, 8, 128), max_layers=3,
                                                         alphas=(1.0, 10.0))
-    constraint = Constraint(target, robot.dof, DEADLINE_MS / 1e3, int8=int8)
     by_seed: dict[int, dict[str, list[dict]]] = {}
     noise = fidelity = None
     for k in range(seed, seed + seeds):

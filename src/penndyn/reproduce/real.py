@@ -647,6 +647,14 @@ def _stacked_alternatives(validation: str) -> list[str]:
     return [n for n in ("mlp", "gp", "knn") if f"black-box-{n}" in kept]
 
 
+def _stack_setting(validation: str) -> str:
+    """The journal's words for what a physics job's stack mixes in."""
+    names = {"mlp": "MLP", "gp": "GP", "knn": "k-NN"}
+    left_out = [names[n] for n in names if n not in _stacked_alternatives(validation)]
+    return "the best physics part and the black boxes" + (
+        ", but " + ", ".join(left_out) if left_out else "")
+
+
 def _job_settings(settings: dict[str, Any], method: str | None,
                   validation: str) -> dict[str, Any]:
     """The settings a job's rows depend on (TS-PENN's static thresholds: from the noise;
@@ -666,8 +674,7 @@ def _job_settings(settings: dict[str, Any], method: str | None,
                     "joint_weighting": train.effective_joint_weighting(
                         train.TrainConfig(), "chain" if method.endswith("-chain")
                         else "network"),
-                    "gp_blend": True, "stack": "the best physics part and the black boxes"
-                    + ("" if validation == "rows" else ", but k-NN"),
+                    "gp_blend": True, "stack": _stack_setting(validation),
                     "auto_spread": [train.AUTO_SPREAD, train.AUTO_SPREAD_TSPENN]}
     if method is not None and method.startswith("tspenn"):
         return {**settings, "static": "from noise"}
